@@ -1,0 +1,5 @@
+"""Allow ``python -m dve``."""
+
+from dve.cli import main
+
+main()

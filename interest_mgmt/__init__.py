@@ -1,0 +1,1 @@
+"""dve.interest_mgmt package."""

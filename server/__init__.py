@@ -1,0 +1,1 @@
+"""dve.server package."""
