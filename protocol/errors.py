@@ -1,0 +1,71 @@
+"""Exception classes of the wire protocol.
+
+Every malformed datagram raises exactly one subclass of :class:`ProtocolError`, so
+callers can count rejects by reason (``exc.reason``) without catching anything else.
+"""
+
+from __future__ import annotations
+
+
+class ProtocolError(Exception):
+    """Base class: the bytes are not a valid dve/DIS datagram."""
+
+    reason = "protocol_error"
+
+
+class TruncatedPdu(ProtocolError):
+    """Fewer bytes than the header or the PDU layout needs."""
+
+    reason = "truncated"
+
+
+class LengthMismatch(ProtocolError):
+    """The header's length field disagrees with the bytes or the layout."""
+
+    reason = "length_mismatch"
+
+
+class BadVersion(ProtocolError):
+    """A protocol version this codec does not read."""
+
+    reason = "bad_version"
+
+
+class UnknownPduType(ProtocolError):
+    """A PDU type (or protocol family) with no registered layout."""
+
+    reason = "unknown_type"
+
+
+class NonFiniteValue(ProtocolError):
+    """A NaN or infinite float where the standard needs a real number."""
+
+    reason = "non_finite"
+
+
+class OversizeMessage(ProtocolError):
+    """A datagram, PDU or extension body above the configured maximum."""
+
+    reason = "oversize"
+
+
+class SchemaMismatch(ProtocolError):
+    """An extension PDU body that is not valid msgpack or does not fit its schema."""
+
+    reason = "schema_mismatch"
+
+
+class BadBundle(ProtocolError):
+    """A datagram whose PDU lengths do not add up to the datagram size."""
+
+    reason = "bad_bundle"
+
+
+class EncodeError(ProtocolError):
+    """A PDU record that cannot be written: a value out of range for its field."""
+
+    reason = "encode_error"
+
+
+class CaptureError(Exception):
+    """A capture file (pcap/pcapng) that cannot be read."""
