@@ -54,7 +54,9 @@ def bundle_fixed(block: bytes, pdu_size: int, max_size: int = DEFAULT_BUNDLE_SIZ
     """Split a block of equal-size PDUs (the batch codec's output) into datagrams."""
     check_bundle_size(max_size)
     if pdu_size <= 0 or len(block) % pdu_size:
-        raise ValueError(f"block of {len(block)} bytes is not a whole number of {pdu_size}-byte PDUs")
+        raise ValueError(
+            f"block of {len(block)} bytes is not a whole number of {pdu_size}-byte PDUs"
+        )
     step = max(1, max_size // pdu_size) * pdu_size
     return [block[start : start + step] for start in range(0, len(block), step)]
 
@@ -75,7 +77,9 @@ def unbundle(datagram: bytes | memoryview) -> list[memoryview]:
     offset = 0
     while offset < total:
         if total - offset < HEADER_SIZE:
-            raise BadBundle(f"{total - offset} trailing bytes at offset {offset}, shorter than a header")
+            raise BadBundle(
+                f"{total - offset} trailing bytes at offset {offset}, shorter than a header"
+            )
         (length,) = _LENGTH.unpack_from(view, offset + _LENGTH_OFFSET)
         if length < HEADER_SIZE:
             raise BadBundle(f"PDU at offset {offset} claims length {length}, below the header size")

@@ -1,0 +1,289 @@
+"""dve's own PDUs: a standard DIS header plus a versioned msgpack body.
+
+They use PDU types 150-169 (the experimental range, clear of 129-135 and 200-201 that
+Wireshark names) in dve's private protocol family 150, so DIS tools skip them cleanly.
+Adding one is one declaration::
+
+    @extension_pdu(pdu_type=170, version=1)
+    class ChatPdu(ExtensionPdu):
+        text: str
+
+The body is a msgpack map ``{"v": version, <field>: <value>, ...}``; the decoder checks
+the version, refuses unknown or missing fields and validates every value against the
+field's type hint (finite floats, list limits from ``field(metadata={"max_len": N})``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Callable
+from dataclasses import field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+from .errors import EncodeError, OversizeMessage, SchemaMismatch
+from .header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader, ProtocolFamily
+from .plain import PlainDataError, check_fields, to_plain
+from .records import EntityId
+
+#: (x, y, z) in metres or metres per second, world frame.
+Vec3 = tuple[float, float, float]
+#: Unit quaternion in VRPN order (x, y, z, w).
+Quaternion = tuple[float, float, float, float]
+
+EXTENSION_FAMILY = ProtocolFamily.DVE_EXTENSION
+_RESERVED_TYPES = frozenset(range(129, 136)) | {200, 201}
+
+#: Every extension PDU class by its PDU type.
+EXTENSION_PDUS: dict[int, type[ExtensionPdu]] = {}
+
+T = TypeVar("T", bound="type[ExtensionPdu]")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ExtensionPdu:
+    """Base of the extension PDUs; the header's type, family and length are filled here."""
+
+    PDU_TYPE: ClassVar[int]
+    SCHEMA_VERSION: ClassVar[int]
+    FAMILY: ClassVar[int] = EXTENSION_FAMILY
+
+    header: PduHeader = field(default_factory=PduHeader, compare=False)
+
+    def __post_init__(self) -> None:
+        try:
+            checked = check_fields(
+                self.body(), type(self), json=False, path=type(self).__name__, skip=("header",)
+            )
+        except PlainDataError as exc:
+            raise EncodeError(str(exc)) from exc
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
+        size = HEADER_SIZE + len(self._pack_body())
+        if size > MAX_PDU_SIZE:
+            raise OversizeMessage(f"{type(self).__name__} of {size} bytes above the DIS maximum")
+        header = PduHeader._make(self.header)._replace(
+            pdu_type=int(self.PDU_TYPE), protocol_family=int(self.FAMILY), length=size
+        )
+        object.__setattr__(self, "header", header)
+
+    def body(self) -> dict[str, Any]:
+        """The body's fields as plain data (without the version key)."""
+        return {
+            f.name: to_plain(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.name != "header"
+        }
+
+    def _pack_body(self) -> bytes:
+        return msgpack.packb({"v": self.SCHEMA_VERSION, **self.body()}, use_bin_type=True)
+
+    def encode(self) -> bytes:
+        body = self._pack_body()
+        return HEADER.pack(*self.header._replace(length=HEADER_SIZE + len(body))) + body
+
+    def fields(self) -> dict[str, Any]:
+        """The constructor's keyword arguments that rebuild this PDU."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def replace(self, **changes: Any) -> ExtensionPdu:
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def decode_body(cls, view: bytes | memoryview) -> ExtensionPdu:
+        """Decode one PDU whose header the caller already checked."""
+        header = PduHeader._make(HEADER.unpack_from(view))
+        try:
+            body = msgpack.unpackb(
+                bytes(view[HEADER_SIZE:]),
+                raw=False,
+                strict_map_key=True,
+            )
+        except (
+            ValueError,
+            TypeError,
+            msgpack.ExtraData,
+            msgpack.FormatError,
+            msgpack.StackError,
+        ) as exc:
+            raise SchemaMismatch(f"{cls.__name__} body is not valid msgpack: {exc}") from exc
+        if not isinstance(body, dict):
+            raise SchemaMismatch(f"{cls.__name__} body is a {type(body).__name__}, not a map")
+        version = body.pop("v", None)
+        if version != cls.SCHEMA_VERSION:
+            raise SchemaMismatch(
+                f"{cls.__name__} body schema version {version!r}, this build reads {cls.SCHEMA_VERSION}"
+            )
+        try:
+            pdu = cls(**check_fields(body, cls, json=False, path=cls.__name__, skip=("header",)))
+        except (PlainDataError, EncodeError) as exc:
+            raise SchemaMismatch(str(exc)) from exc
+        object.__setattr__(pdu, "header", header)
+        return pdu
+
+
+def extension_pdu(pdu_type: int, version: int = 1) -> Callable[[T], T]:
+    """Declare and register an extension PDU class (made a frozen keyword-only dataclass)."""
+    if not 150 <= pdu_type <= 255 or pdu_type in _RESERVED_TYPES:
+        raise ValueError(f"extension PDU type {pdu_type} outside 150..255 or reserved by Wireshark")
+
+    def register(cls: T) -> T:
+        if pdu_type in EXTENSION_PDUS:
+            raise ValueError(
+                f"PDU type {pdu_type} already used by {EXTENSION_PDUS[pdu_type].__name__}"
+            )
+        made = dataclasses.dataclass(frozen=True, kw_only=True)(cls)
+        made.PDU_TYPE = pdu_type
+        made.SCHEMA_VERSION = version
+        typing.get_type_hints(made)  # fail at import time on a hint that does not resolve
+        EXTENSION_PDUS[pdu_type] = made
+        return made
+
+    return register
+
+
+# --- the session -----------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class GroupPlan:
+    """How the world's cells map to multicast groups (see interest management)."""
+
+    cell_size: float
+    group_base: str
+    group_count: int
+    port: int
+
+
+@extension_pdu(pdu_type=150)
+class JoinPdu(ExtensionPdu):
+    """A client asks to join: who it is and what it can do."""
+
+    client_name: str
+    nonce: int
+    wants_avatar: bool = True
+    multicast: bool = True
+    capabilities: tuple[str, ...] = ()
+
+
+@extension_pdu(pdu_type=151)
+class WelcomePdu(ExtensionPdu):
+    """The server's answer to Join: ids, token, group plan, world, current time."""
+
+    nonce: int
+    session_token: bytes
+    site: int
+    application: int
+    avatar: EntityId | None
+    group_plan: GroupPlan
+    world_hash: str
+    world_url: str
+    simulation_time: float
+    heartbeat_interval: float
+    timeout: float
+
+
+@extension_pdu(pdu_type=152)
+class LeavePdu(ExtensionPdu):
+    """A client leaves (or the server tells it that it was dropped)."""
+
+    session_token: bytes
+    reason: str = ""
+
+
+@extension_pdu(pdu_type=153)
+class HeartbeatPdu(ExtensionPdu):
+    """Keeps a session alive; ``sent_time`` lets the peer measure round trips."""
+
+    session_token: bytes
+    sequence: int
+    sent_time: float
+
+
+# --- interest -------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MediumInterest:
+    """Aura, focus and nimbus of one medium (MASSIVE/DIVE spatial model), in metres."""
+
+    medium: str
+    aura: float
+    focus: float
+    nimbus: float
+    focus_half_angle: float | None = None
+
+
+@extension_pdu(pdu_type=154)
+class InterestPdu(ExtensionPdu):
+    """What a subscriber can perceive: per-medium spatial model and subscribed cells."""
+
+    entity_id: EntityId
+    media: tuple[MediumInterest, ...] = field(default=(), metadata={"max_len": 8})
+    cells: tuple[int, ...] = field(default=(), metadata={"max_len": 1024})
+
+
+# --- devices -------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerSensor:
+    """One 6-DOF sensor report, laid out after VRPN's tracker reports."""
+
+    sensor: int
+    position: Vec3
+    orientation: Quaternion
+    timestamp: float
+    linear_velocity: Vec3 | None = None
+    angular_velocity: Vec3 | None = None
+    linear_acceleration: Vec3 | None = None
+    lost: bool = False
+
+
+@extension_pdu(pdu_type=155)
+class TrackerStatePdu(ExtensionPdu):
+    """Tracked sensors of one client, with its buttons (≤ 256) and analog axes (≤ 128)."""
+
+    entity_id: EntityId
+    sensors: tuple[TrackerSensor, ...] = field(default=(), metadata={"max_len": 64})
+    buttons: tuple[bool, ...] = field(default=(), metadata={"max_len": 256})
+    analog: tuple[float, ...] = field(default=(), metadata={"max_len": 128})
+
+
+@extension_pdu(pdu_type=156)
+class HapticStatePdu(ExtensionPdu):
+    """A haptic tool's state: tip pose and velocity, buttons, the force it renders."""
+
+    entity_id: EntityId
+    tool_position: Vec3
+    tool_orientation: Quaternion
+    tool_velocity: Vec3
+    commanded_force: Vec3
+    timestamp: float
+    buttons: tuple[bool, ...] = field(default=(), metadata={"max_len": 32})
+
+
+@extension_pdu(pdu_type=157)
+class ForceFeedbackPdu(ExtensionPdu):
+    """The server's contact answer for a haptic tool: force and the contact it comes from."""
+
+    entity_id: EntityId
+    force: Vec3
+    contact_point: Vec3
+    contact_normal: Vec3
+    stiffness: float
+    damping: float
+    timestamp: float
+
+
+# --- reliability ----------------------------------------------------------------------
+
+
+@extension_pdu(pdu_type=158)
+class NackPdu(ExtensionPdu):
+    """Missing event sequence numbers of one channel, as inclusive ranges."""
+
+    channel: int
+    ranges: tuple[tuple[int, int], ...] = field(default=(), metadata={"max_len": 256})

@@ -1,0 +1,168 @@
+"""DIS 7 records (IEEE 1278.1-2012 §6.2) as immutable NamedTuples with wire layouts.
+
+Field names follow the standard in snake case, so ``pdu.entity_id.site`` and
+``pdu.location.x`` read as the standard's text does.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from .layout import F32, F64, I32, U8, U16, U32, Pad, Text, raw, record
+
+
+@record(("site", U16), ("application", U16), ("entity", U16))
+class EntityId(NamedTuple):
+    """Entity Identifier (§6.2.28): site, application, entity number."""
+
+    site: int = 0
+    application: int = 0
+    entity: int = 0
+
+
+@record(("site", U16), ("application", U16), ("event_number", U16))
+class EventId(NamedTuple):
+    """Event Identifier (§6.2.34), used by Collision PDUs."""
+
+    site: int = 0
+    application: int = 0
+    event_number: int = 0
+
+
+@record(
+    ("kind", U8),
+    ("domain", U8),
+    ("country", U16),
+    ("category", U8),
+    ("subcategory", U8),
+    ("specific", U8),
+    ("extra", U8),
+)
+class EntityType(NamedTuple):
+    """Entity Type (§6.2.30), the SISO-REF-010 seven-part enumeration."""
+
+    kind: int = 0
+    domain: int = 0
+    country: int = 0
+    category: int = 0
+    subcategory: int = 0
+    specific: int = 0
+    extra: int = 0
+
+
+@record(("x", F32), ("y", F32), ("z", F32))
+class Vector3Float(NamedTuple):
+    """Single-precision vector: velocities, accelerations, entity coordinates."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+
+
+@record(("x", F64), ("y", F64), ("z", F64))
+class Vector3Double(NamedTuple):
+    """Double-precision world location (§6.2.96)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+
+
+@record(("psi", F32), ("theta", F32), ("phi", F32))
+class EulerAngles(NamedTuple):
+    """Orientation as DIS Euler angles in radians (§6.2.32)."""
+
+    psi: float = 0.0
+    theta: float = 0.0
+    phi: float = 0.0
+
+
+@record(
+    ("algorithm", U8),
+    ("other_parameters", raw(15)),
+    ("linear_acceleration", Vector3Float),
+    ("angular_velocity", Vector3Float),
+)
+class DeadReckoningParameters(NamedTuple):
+    """Dead Reckoning Parameters (§6.2.19); angular velocity is in body axes."""
+
+    algorithm: int = 1
+    other_parameters: bytes = bytes(15)
+    linear_acceleration: Vector3Float = Vector3Float()
+    angular_velocity: Vector3Float = Vector3Float()
+
+
+@record(("character_set", U8), ("text", Text(11)))
+class EntityMarking(NamedTuple):
+    """Entity Marking (§6.2.29): character set (1 = ASCII) and 11 NUL-padded characters."""
+
+    character_set: int = 1
+    text: str = ""
+
+
+@record(("record_type", U8), ("data", raw(15)))
+class VariableParameter(NamedTuple):
+    """Variable Parameter record (§6.2.94): a type byte and 15 bytes whose meaning it sets."""
+
+    record_type: int = 0
+    data: bytes = bytes(15)
+
+
+@record(("hour", I32), ("time_past_hour", U32))
+class ClockTime(NamedTuple):
+    """Clock Time (§6.2.14): hours since 1970 and a DIS timestamp past the hour."""
+
+    hour: int = 0
+    time_past_hour: int = 0
+
+
+@record(("datum_id", U32), ("value", U32))
+class FixedDatum(NamedTuple):
+    """Fixed Datum record (§6.2.37): a 32-bit identifier and 32 bits of value."""
+
+    datum_id: int = 0
+    value: int = 0
+
+
+class VariableDatum(NamedTuple):
+    """Variable Datum record (§6.2.93): length in bits, value padded to 64 bits on the wire.
+
+    ``length_bits`` may be smaller than ``8 * len(value)`` for values that are not whole
+    bytes; ``None`` means all of ``value``.
+    """
+
+    datum_id: int = 0
+    value: bytes = b""
+    length_bits: int | None = None
+
+
+class RecordSet(NamedTuple):
+    """Record Set of a Record Specification (§6.2.73): values padded to 64 bits on the wire.
+
+    ``record_length`` is the length of one record in bits; ``values`` holds
+    ``record_count`` records back to back.
+    """
+
+    record_id: int = 0
+    serial_number: int = 0
+    record_length: int = 0
+    record_count: int = 0
+    values: bytes = b""
+
+
+__all__ = [
+    "ClockTime",
+    "DeadReckoningParameters",
+    "EntityId",
+    "EntityMarking",
+    "EntityType",
+    "EulerAngles",
+    "EventId",
+    "FixedDatum",
+    "Pad",
+    "RecordSet",
+    "VariableDatum",
+    "VariableParameter",
+    "Vector3Double",
+    "Vector3Float",
+]

@@ -1,0 +1,197 @@
+"""Variable-length parts that follow a PDU's fixed layout.
+
+Each tail is held in the PDU as its exact wire bytes (so a received PDU re-encodes
+byte for byte and equality is canonical) and parsed into records on attribute access.
+Every tail checks its structure when the PDU is decoded.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from typing import Any
+
+from .errors import EncodeError, LengthMismatch, TruncatedPdu
+from .layout import layout_of
+from .records import RecordSet, VariableDatum
+
+
+def _pad(size: int, unit: int) -> int:
+    return -size % unit
+
+
+def _bytes_for_bits(bits: int) -> int:
+    return (bits + 7) // 8
+
+
+class _RecordSequence:
+    """A tail of records whose count field is simply their number."""
+
+    def count_of(self, value: Sequence[Any], given: int | None) -> int:
+        if given is not None and given != len(value):
+            raise EncodeError(f"count {given} given for {len(value)} records")
+        return len(value)
+
+
+class RecordList(_RecordSequence):
+    """``count`` fixed-size records back to back (Variable Parameters, Fixed Datums)."""
+
+    def __init__(self, record_cls: type) -> None:
+        self.record_cls = record_cls
+        self.layout = layout_of(record_cls)
+        self.struct = struct.Struct(">" + self.layout.code)
+        self.hint: Any = tuple[record_cls, ...]  # type: ignore[valid-type]
+
+    def encode(self, value: Sequence[Any]) -> bytes:
+        pack = self.struct.pack
+        to_flat = self.layout.to_flat
+        make = self.record_cls._make
+        try:
+            return b"".join(pack(*to_flat(make(item))) for item in value)
+        except (struct.error, TypeError) as exc:
+            raise EncodeError(f"bad {self.record_cls.__name__}: {exc}") from exc
+
+    def decode(self, view: memoryview | bytes, offset: int, count: int) -> tuple[bytes, int]:
+        end = offset + count * self.struct.size
+        if end > len(view):
+            raise TruncatedPdu(
+                f"{count} {self.record_cls.__name__} records need {end} bytes, PDU has {len(view)}"
+            )
+        return bytes(view[offset:end]), end
+
+    def parse(self, data: bytes, count: int) -> tuple[Any, ...]:
+        from_flat = self.layout.from_flat
+        return tuple(from_flat(values) for values in self.struct.iter_unpack(data))
+
+
+_DATUM_HEAD = struct.Struct(">II")
+
+
+class VariableDatums(_RecordSequence):
+    """Variable Datum records: id, length in bits, value padded to a 64-bit boundary."""
+
+    hint: Any = tuple[VariableDatum, ...]
+
+    def encode(self, value: Sequence[Any]) -> bytes:
+        parts: list[bytes] = []
+        for item in value:
+            datum = VariableDatum._make(item)
+            data = bytes(datum.value)
+            bits = 8 * len(data) if datum.length_bits is None else datum.length_bits
+            if _bytes_for_bits(bits) != len(data):
+                raise EncodeError(f"datum {datum.datum_id}: {bits} bits for {len(data)} bytes")
+            try:
+                parts.append(_DATUM_HEAD.pack(datum.datum_id, bits))
+            except struct.error as exc:
+                raise EncodeError(f"bad variable datum: {exc}") from exc
+            parts.append(data + bytes(_pad(len(data), 8)))
+        return b"".join(parts)
+
+    def decode(self, view: memoryview | bytes, offset: int, count: int) -> tuple[bytes, int]:
+        start = offset
+        for _ in range(count):
+            if offset + 8 > len(view):
+                raise TruncatedPdu(f"variable datum header at {offset} runs past the PDU")
+            _, bits = _DATUM_HEAD.unpack_from(view, offset)
+            size = _bytes_for_bits(bits)
+            offset += 8 + size + _pad(size, 8)
+            if offset > len(view):
+                raise TruncatedPdu(f"variable datum of {bits} bits runs past the PDU")
+        return bytes(view[start:offset]), offset
+
+    def parse(self, data: bytes, count: int) -> tuple[VariableDatum, ...]:
+        items: list[VariableDatum] = []
+        offset = 0
+        for _ in range(count):
+            datum_id, bits = _DATUM_HEAD.unpack_from(data, offset)
+            size = _bytes_for_bits(bits)
+            value = data[offset + 8 : offset + 8 + size]
+            items.append(VariableDatum(datum_id, value, bits))
+            offset += 8 + size + _pad(size, 8)
+        return tuple(items)
+
+
+_RECORD_SET_HEAD = struct.Struct(">IIIHH")
+
+
+class RecordSets(_RecordSequence):
+    """Record Specification record sets (Transfer Ownership), each padded to 64 bits."""
+
+    hint: Any = tuple[RecordSet, ...]
+
+    def encode(self, value: Sequence[Any]) -> bytes:
+        parts: list[bytes] = []
+        for item in value:
+            rs = RecordSet._make(item)
+            data = bytes(rs.values)
+            if _bytes_for_bits(rs.record_length * rs.record_count) != len(data):
+                raise EncodeError(
+                    f"record set {rs.record_id}: {rs.record_count} records of "
+                    f"{rs.record_length} bits do not make {len(data)} bytes"
+                )
+            try:
+                head = _RECORD_SET_HEAD.pack(
+                    rs.record_id, rs.serial_number, 0, rs.record_length, rs.record_count
+                )
+            except struct.error as exc:
+                raise EncodeError(f"bad record set: {exc}") from exc
+            parts.append(head + data + bytes(_pad(len(data), 8)))
+        return b"".join(parts)
+
+    def decode(self, view: memoryview | bytes, offset: int, count: int) -> tuple[bytes, int]:
+        start = offset
+        for _ in range(count):
+            if offset + _RECORD_SET_HEAD.size > len(view):
+                raise TruncatedPdu(f"record set header at {offset} runs past the PDU")
+            _, _, _, length, records = _RECORD_SET_HEAD.unpack_from(view, offset)
+            size = _bytes_for_bits(length * records)
+            offset += _RECORD_SET_HEAD.size + size + _pad(size, 8)
+            if offset > len(view):
+                raise TruncatedPdu(f"record set of {records}×{length} bits runs past the PDU")
+        return bytes(view[start:offset]), offset
+
+    def parse(self, data: bytes, count: int) -> tuple[RecordSet, ...]:
+        items: list[RecordSet] = []
+        offset = 0
+        for _ in range(count):
+            rid, serial, _, length, records = _RECORD_SET_HEAD.unpack_from(data, offset)
+            size = _bytes_for_bits(length * records)
+            body = data[offset + _RECORD_SET_HEAD.size : offset + _RECORD_SET_HEAD.size + size]
+            items.append(RecordSet(rid, serial, length, records, body))
+            offset += _RECORD_SET_HEAD.size + size + _pad(size, 8)
+        return tuple(items)
+
+
+class BitData:
+    """Signal data: ``count`` bits, padded to 32 bits by the encoder.
+
+    On decode the padding may be absent (opendis and some radios omit it), so anything
+    from the data's bytes up to the padded size is accepted and kept as received.
+    """
+
+    hint: Any = bytes
+
+    def count_of(self, value: bytes, given: int | None) -> int:
+        bits = 8 * len(value) if given is None else given
+        if _bytes_for_bits(bits) != len(value):
+            raise EncodeError(f"{bits} bits of signal data for {len(value)} bytes")
+        return bits
+
+    def encode(self, value: bytes) -> bytes:
+        data = bytes(value)
+        return data + bytes(_pad(len(data), 4))
+
+    def decode(self, view: memoryview | bytes, offset: int, count: int) -> tuple[bytes, int]:
+        size = _bytes_for_bits(count)
+        remaining = len(view) - offset
+        if remaining < size:
+            raise TruncatedPdu(f"{count} bits of signal data, only {remaining} bytes present")
+        if remaining > size + _pad(size, 4):
+            raise LengthMismatch(f"{remaining} bytes after the signal fields for {count} bits")
+        return bytes(view[offset:]), len(view)
+
+    def parse(self, data: bytes, count: int) -> bytes:
+        return data[: _bytes_for_bits(count)]
+
+
+Tail = RecordList | VariableDatums | RecordSets | BitData
