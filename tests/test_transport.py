@@ -301,7 +301,7 @@ def test_config_refuses_bad_values(changes: dict[str, object]) -> None:
         MulticastConfig(**changes)  # type: ignore[arg-type]
 
 
-def test_config_is_frozen_and_canonical() -> None:
+def test_config_is_frozen() -> None:
     config = MulticastConfig(group="239.255.0.7")
     with pytest.raises(AttributeError):
         config.port = 1  # type: ignore[misc]
