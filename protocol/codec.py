@@ -24,8 +24,28 @@ def pdu_class(pdu_type: int, protocol_family: int) -> type[AnyPdu]:
     raise UnknownPduType(f"PDU type {pdu_type} in protocol family {protocol_family}")
 
 
+#: Decoders by PDU type for the hot path (standard types need no family check).
+_DECODERS = {pdu_type: cls.decode_body for pdu_type, cls in STANDARD_PDUS.items()}
+
+
 def decode(data: bytes | memoryview) -> AnyPdu:
     """Decode exactly one PDU; any malformation raises a :class:`ProtocolError` subclass."""
+    n = len(data)
+    if (
+        n < HEADER_SIZE
+        or n > MAX_PDU_SIZE
+        or data[0] not in READABLE_VERSIONS
+        or ((data[8] << 8) | data[9]) != n
+    ):
+        _raise_header_error(data)
+    decoder = _DECODERS.get(data[2])
+    if decoder is None:
+        decoder = pdu_class(data[2], data[3]).decode_body
+    return decoder(data)
+
+
+def _raise_header_error(data: bytes | memoryview) -> None:
+    """The specific error for a header that failed the hot path's combined check."""
     n = len(data)
     if n < HEADER_SIZE:
         raise TruncatedPdu(f"{n} bytes is shorter than the {HEADER_SIZE}-byte PDU header")
@@ -34,11 +54,9 @@ def decode(data: bytes | memoryview) -> AnyPdu:
     if data[0] not in READABLE_VERSIONS:
         raise BadVersion(f"protocol version {data[0]} (reads 6 and 7)")
     length = (data[8] << 8) | data[9]
-    if length != n:
-        if length > n:
-            raise TruncatedPdu(f"header says {length} bytes, only {n} present")
-        raise LengthMismatch(f"header says {length} bytes, PDU has {n}")
-    return pdu_class(data[2], data[3]).decode_body(data)
+    if length > n:
+        raise TruncatedPdu(f"header says {length} bytes, only {n} present")
+    raise LengthMismatch(f"header says {length} bytes, PDU has {n}")
 
 
 def encode(pdu: AnyPdu) -> bytes:

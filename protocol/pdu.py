@@ -100,6 +100,7 @@ class Pdu(tuple):
             )
         cls._flatten = compile_lambda(f"h, f, c: (*h, {', '.join(flat_parts)},)", namespace)
         cls.decode_body = _make_decoder(cls)
+        cls.encode = _make_encoder(cls)  # type: ignore[method-assign]
 
     def __new__(cls, header: PduHeader | None = None, **fields: Any) -> Pdu:
         header = PduHeader._make(header) if header is not None else PduHeader()
@@ -140,10 +141,7 @@ class Pdu(tuple):
 
     def encode(self) -> bytes:
         """The PDU's wire bytes (the header's length was filled at construction)."""
-        n = self._n_fixed
-        if len(self) == n:
-            return self.fixed_struct.pack(*self)
-        return self.fixed_struct.pack(*self[:n]) + b"".join(self[n:])
+        raise NotImplementedError  # replaced per class by a generated function
 
     def fields(self) -> dict[str, Any]:
         """The constructor's keyword arguments that rebuild this PDU."""
@@ -200,6 +198,25 @@ def _coerce_field(name: str, spec: Any, value: Any) -> Any:
     return value
 
 
+def _make_encoder(cls: type[Pdu]) -> Any:
+    """Generate ``encode(self)``: one ``pack`` of the fixed values plus the tails' bytes.
+
+    When every tail is empty (the common Entity State), a struct with one trailing
+    ``0s`` per tail packs the whole tuple without slicing it.
+    """
+    n = cls._n_fixed
+    if not cls.TAILS:
+        return compile_lambda("self: _pack(*self)", {"_pack": cls.fixed_struct.pack})
+    empty = struct.Struct(cls.fixed_struct.format + "0s" * len(cls.TAILS))
+    slots = range(n, n + len(cls.TAILS))
+    any_tail = " or ".join(f"self[{i}]" for i in slots)
+    tails = " + ".join(f"self[{i}]" for i in slots)
+    return compile_lambda(
+        f"self: _pack(*self[:{n}]) + {tails} if {any_tail} else _pack_empty(*self)",
+        {"_pack": cls.fixed_struct.pack, "_pack_empty": empty.pack},
+    )
+
+
 def _make_decoder(cls: type[Pdu]) -> Any:
     """Generate ``decode_body(view)`` for a PDU whose header was already checked."""
     size = cls.fixed_struct.size
@@ -207,7 +224,6 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         "_unpack": cls.fixed_struct.unpack_from,
         "_tn": tuple.__new__,
         "_cls": cls,
-        "_finite": cls._finite,
         "_slots": cls._float_slots,
         "_first": first_non_finite,
         "NonFiniteValue": NonFiniteValue,
@@ -220,7 +236,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         f"    if n < {size}:",
         f"        raise TruncatedPdu(f'{cls.__name__} needs {size} bytes, PDU has {{n}}')",
         "    v = _unpack(view)",
-        "    if not _finite(v):",
+        f"    if not ({finite_check_source(cls._float_slots)}):",
         f"        raise NonFiniteValue(f'{cls.__name__}: NaN or infinity in wire slot '"
         "f'{_first(v, _slots)}')",
     ]
@@ -235,7 +251,8 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         names = []
         for i, (name, tail) in enumerate(cls.TAILS):
             namespace[f"_tail{i}"] = tail.decode
-            lines.append(f"    t{i}, off = _tail{i}(view, off, v[{cls._count_slots[name]}])")
+            count = f"v[{cls._count_slots[name]}]"
+            lines.append(f"    t{i}, off = _tail{i}(view, off, {count}) if {count} else (b'', off)")
             names.append(f"t{i}")
         lines += [
             "    if off != n:",
