@@ -1,0 +1,141 @@
+"""Broad phase: uniform-grid spatial hashing by sorting cell keys (seed ch. 6.2.11).
+
+Every moving body is entered into each grid cell its (motion-inflated) box touches; the
+entries are sorted by cell key and every run of equal keys yields its pairs, all with
+array operations. A pair found in several shared cells is kept only in the cell holding
+the low corner of the two boxes' intersection, so no de-duplication sort is needed.
+Static bodies live in a second grid built only when static geometry changes and are
+looked up by binary search; planes are tested against everyone; meshes through their
+AABB trees (seed ch. 6.2.2: movers vs movers plus movers vs statics, never statics vs
+statics).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .shapes import ShapeType
+
+_OFF = 1 << 20
+_LARGE_STATIC_CELLS = 4096
+
+
+def _keys(c: np.ndarray) -> np.ndarray:
+    """Pack integer cell coordinates (k, 3) into one int64 key each."""
+    c = c.astype(np.int64) + _OFF
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def cell_entries(lo: np.ndarray, hi: np.ndarray, cell: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(body index, cell coords, key) for every cell each box overlaps."""
+    cmin = np.floor(lo / cell).astype(np.int64)
+    span = np.floor(hi / cell).astype(np.int64) - cmin + 1
+    count = np.prod(span, axis=1)
+    body = np.repeat(np.arange(lo.shape[0]), count)
+    start = np.cumsum(count) - count
+    k = np.arange(body.shape[0]) - np.repeat(start, count)
+    sx, sy = span[body, 0], span[body, 1]
+    coords = cmin[body] + np.stack((k % sx, (k // sx) % sy, k // (sx * sy)), axis=1)
+    return body, coords, _keys(coords)
+
+
+def _overlap(lo: np.ndarray, hi: np.ndarray, i: np.ndarray, j: np.ndarray,
+             lo2: np.ndarray | None = None, hi2: np.ndarray | None = None) -> np.ndarray:
+    lo2 = lo if lo2 is None else lo2
+    hi2 = hi if hi2 is None else hi2
+    return np.all((lo[i] <= hi2[j]) & (lo2[j] <= hi[i]), axis=1)
+
+
+def _owned(lo_i: np.ndarray, lo_j: np.ndarray, coords: np.ndarray, cell: float) -> np.ndarray:
+    """True where this cell holds the low corner of the two boxes' intersection."""
+    corner = np.floor(np.maximum(lo_i, lo_j) / cell).astype(np.int64)
+    return np.all(corner == coords, axis=1)
+
+
+def self_pairs(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """All overlapping pairs ``(i, j)``, ``i != j``, among one set of boxes."""
+    body, coords, keys = cell_entries(lo, hi, cell)
+    order = np.argsort(keys, kind="stable")
+    body, coords, keys = body[order], coords[order], keys[order]
+    n = keys.shape[0]
+    if n < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    new_run = np.empty(n, dtype=bool)
+    new_run[0] = True
+    new_run[1:] = keys[1:] != keys[:-1]
+    run_id = np.cumsum(new_run) - 1
+    run_end = np.append(np.nonzero(new_run)[0][1:], n)[run_id]
+    partners = run_end - np.arange(n) - 1
+    first = np.repeat(np.arange(n), partners)
+    offset = np.arange(first.shape[0]) - np.repeat(np.cumsum(partners) - partners, partners)
+    second = first + 1 + offset
+    i, j = body[first], body[second]
+    keep = _overlap(lo, hi, i, j) & _owned(lo[i], lo[j], coords[first], cell)
+    return i[keep], j[keep]
+
+
+@dataclass
+class StaticGrid:
+    """Sorted cell entries of the finite static bodies, rebuilt only when statics change."""
+
+    version: int
+    cell: float
+    rows: np.ndarray  # world rows of the statics in the grid
+    lo: np.ndarray
+    hi: np.ndarray
+    keys: np.ndarray  # sorted
+    entry_body: np.ndarray  # index into rows, aligned with keys
+    large: np.ndarray  # indices into rows of statics too big for the grid
+
+    @staticmethod
+    def build(version: int, cell: float, rows: np.ndarray, lo: np.ndarray,
+              hi: np.ndarray) -> StaticGrid:
+        cells = np.prod(np.floor(hi / cell) - np.floor(lo / cell) + 1, axis=1)
+        large = np.nonzero(cells > _LARGE_STATIC_CELLS)[0]
+        small = np.nonzero(cells <= _LARGE_STATIC_CELLS)[0]
+        body, _, keys = cell_entries(lo[small], hi[small], cell)
+        order = np.argsort(keys, kind="stable")
+        return StaticGrid(version, cell, rows, lo, hi, keys[order], small[body[order]], large)
+
+    def query(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs ``(mover index, static index into rows)`` with overlapping boxes."""
+        body, coords, keys = cell_entries(lo, hi, self.cell)
+        left = np.searchsorted(self.keys, keys, side="left")
+        count = np.searchsorted(self.keys, keys, side="right") - left
+        entry = np.repeat(left, count) + (
+            np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+        q = np.repeat(np.arange(keys.shape[0]), count)
+        i, j = body[q], self.entry_body[entry]
+        keep = _overlap(lo, hi, i, j, self.lo, self.hi) & _owned(lo[i], self.lo[j], coords[q],
+                                                                 self.cell)
+        i, j = i[keep], j[keep]
+        if self.large.shape[0]:
+            bi = np.repeat(np.arange(lo.shape[0]), self.large.shape[0])
+            bj = np.tile(self.large, lo.shape[0])
+            hit = _overlap(lo, hi, bi, bj, self.lo, self.hi)
+            i, j = np.concatenate((i, bi[hit])), np.concatenate((j, bj[hit]))
+        return i, j
+
+
+def shape_aabbs(shape_type: np.ndarray, dims: np.ndarray, pos: np.ndarray,
+                rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World boxes of spheres, capsules and boxes (planes and meshes get +-inf)."""
+    ext = np.full(pos.shape, np.inf)
+    s = shape_type == ShapeType.SPHERE
+    ext[s] = dims[s, 0:1]
+    c = shape_type == ShapeType.CAPSULE
+    ext[c] = np.abs(rot[c, :, 2]) * dims[c, 1:2] + dims[c, 0:1]
+    b = shape_type == ShapeType.BOX
+    ext[b] = np.einsum("mij,mj->mi", np.abs(rot[b]), dims[b])
+    return pos - ext, pos + ext
+
+
+def auto_cell_size(lo: np.ndarray, hi: np.ndarray) -> float:
+    """A power-of-two cell edge near the 95th percentile of the movers' box sizes."""
+    if lo.shape[0] == 0:
+        return 1.0
+    size = float(np.percentile((hi - lo).max(axis=1), 95))
+    return float(2.0 ** np.ceil(np.log2(max(size, 1e-3))))

@@ -1,0 +1,180 @@
+"""Collision detection for one step: broad phase, then the narrow-phase kernel of each
+shape-pair type (the only loop is over pair *types* and mesh instances, never bodies).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import quat
+from .broadphase import StaticGrid, auto_cell_size, self_pairs, shape_aabbs
+from .contacts import Contacts
+from .narrow_box import box_box, box_closest, box_plane
+from .narrow_mesh import box_triangle, round_triangle
+from .narrow_round import core_segments, round_plane, round_round, round_vs_convex
+from .shapes import ShapeType, bounding_radius
+from .world import BodyKind, World
+
+S, C, B, P, M = (ShapeType.SPHERE, ShapeType.CAPSULE, ShapeType.BOX, ShapeType.PLANE,
+                 ShapeType.MESH)
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Knobs of contact generation."""
+
+    margin: float = 0.02  # speculative distance: gaps up to this become contacts
+    cell_size: float | None = None  # broad-phase grid edge; None picks one from body sizes
+
+
+@dataclass
+class Snapshot:
+    """Per-step geometry of all bodies, computed once and shared by every kernel."""
+
+    pos: np.ndarray
+    rot: np.ndarray
+    dims: np.ndarray
+    shape: np.ndarray
+
+    @staticmethod
+    def of(world: World) -> Snapshot:
+        return Snapshot(world.position.copy(), quat.to_matrix(world.orientation),
+                        world.shape_dims.copy(), world.shape_type.astype(np.int64))
+
+
+class CollisionCache:
+    """State kept between steps by the detector (the static grid)."""
+
+    def __init__(self) -> None:
+        self.static_grid: StaticGrid | None = None
+
+
+def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionConfig,
+                     cache: CollisionCache) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
+    """Broad phase: row pairs of finite/plane shapes, and per-mesh (row, mesh row, tri)."""
+    kind = world.kind
+    finite = snap.shape <= B
+    lo, hi = shape_aabbs(snap.shape, snap.dims, snap.pos, snap.rot)
+    motion = world.linear_velocity * dt
+    lo_m = lo + np.minimum(motion, 0.0) - config.margin
+    hi_m = hi + np.maximum(motion, 0.0) + config.margin
+    movers = np.nonzero(finite & (kind != BodyKind.STATIC))[0]
+    statics = np.nonzero(finite & (kind == BodyKind.STATIC))[0]
+    cell = config.cell_size or auto_cell_size(lo_m[movers], hi_m[movers])
+
+    i, j = self_pairs(lo_m[movers], hi_m[movers], cell)
+    pa, pb = [movers[i]], [movers[j]]
+    grid = cache.static_grid
+    if grid is None or grid.version != world.static_version or grid.cell != cell \
+            or grid.rows.shape[0] != statics.shape[0] or not np.array_equal(grid.rows, statics):
+        grid = StaticGrid.build(world.static_version, cell, statics, lo[statics], hi[statics])
+        cache.static_grid = grid
+    if statics.shape[0] and movers.shape[0]:
+        i, j = grid.query(lo_m[movers], hi_m[movers])
+        pa.append(movers[i])
+        pb.append(statics[j])
+    planes = np.nonzero(snap.shape == P)[0]
+    if planes.shape[0] and movers.shape[0]:
+        centre = 0.5 * (lo_m[movers] + hi_m[movers])
+        half = 0.5 * (hi_m[movers] - lo_m[movers])
+        normal = snap.rot[planes, :, 2]
+        reach = np.abs(normal) @ half.T  # (planes, movers)
+        height = normal @ centre.T - np.einsum("pi,pi->p", normal, snap.pos[planes])[:, None]
+        pi, mi = np.nonzero(height <= reach)
+        pa.append(movers[mi])
+        pb.append(planes[pi])
+    mesh_pairs = []
+    for row in np.nonzero(snap.shape == M)[0]:
+        inst = world.meshes[world.mesh_index[row]]
+        if inst is None or movers.shape[0] == 0:
+            continue
+        mlo, mhi = inst.tree.bounds
+        near = movers[np.all((lo_m[movers] <= mhi) & (hi_m[movers] >= mlo), axis=1)]
+        if near.shape[0]:
+            qi, tri = inst.tree.query(lo_m[near], hi_m[near])
+            mesh_pairs.append((near[qi], np.full(qi.shape[0], row), tri, inst))
+    return np.concatenate(pa), np.concatenate(pb), mesh_pairs
+
+
+def _filter(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairs worth a narrow-phase test: filters match and something can move."""
+    g, m = world.group, world.mask
+    ok = ((g[a] & m[b]) != 0) & ((g[b] & m[a]) != 0)
+    kind, awake = world.kind, world.awake
+    dyn_a, dyn_b = kind[a] == BodyKind.DYNAMIC, kind[b] == BodyKind.DYNAMIC
+    active = (dyn_a & awake[a]) | (dyn_b & awake[b])
+    active |= (dyn_a & (kind[b] == BodyKind.KINEMATIC)) | (dyn_b & (kind[a] == BodyKind.KINEMATIC))
+    return ok & active
+
+
+def _pair_margin(world: World, snap: Snapshot, a: np.ndarray, b: np.ndarray, dt: float,
+                 base: float) -> np.ndarray:
+    """Speculative distance per pair: base margin plus how far the pair can close in dt."""
+    radius = bounding_radius(snap.shape, snap.dims)
+    radius = np.where(np.isfinite(radius), radius, 0.0)
+    speed = (np.linalg.norm(world.linear_velocity, axis=1)
+             + np.linalg.norm(world.angular_velocity, axis=1) * radius)
+    return base + dt * (speed[a] + speed[b])
+
+
+def find_contacts(world: World, dt: float, config: CollisionConfig,
+                  cache: CollisionCache) -> Contacts:
+    """All contacts (including speculative ones within the margin) for this step."""
+    snap = Snapshot.of(world)
+    a, b, mesh_pairs = _candidate_pairs(world, snap, dt, config, cache)
+    # Canonical order: lower shape code first, then lower entity id (stable warm starting).
+    ids = world.id
+    swap = (snap.shape[a] > snap.shape[b]) | ((snap.shape[a] == snap.shape[b]) & (ids[a] > ids[b]))
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    keep = _filter(world, a, b)
+    a, b = a[keep], b[keep]
+    margin = _pair_margin(world, snap, a, b, dt, config.margin)
+    ta, tb = snap.shape[a], snap.shape[b]
+    seg_p, seg_q, radius = core_segments(snap.pos, snap.rot, snap.dims)
+    parts: list[Contacts] = []
+
+    sel = np.nonzero((ta <= C) & (tb <= C))[0]
+    if sel.shape[0]:
+        x, y = a[sel], b[sel]
+        parts.append(round_round(x, y, seg_p[x], seg_q[x], radius[x], seg_p[y], seg_q[y],
+                                 radius[y], margin[sel]))
+    sel = np.nonzero((ta <= C) & (tb == B))[0]
+    if sel.shape[0]:
+        x, y = a[sel], b[sel]
+        parts.append(round_vs_convex(x, y, seg_p[x], seg_q[x], radius[x], margin[sel],
+                                     box_closest(snap.pos[y], snap.rot[y], snap.dims[y]),
+                                     ta[sel] == C))
+    sel = np.nonzero((ta <= C) & (tb == P))[0]
+    if sel.shape[0]:
+        x, y = a[sel], b[sel]
+        parts.append(round_plane(x, y, seg_p[x], seg_q[x], radius[x], snap.pos[y],
+                                 snap.rot[y, :, 2], margin[sel]))
+    sel = np.nonzero((ta == B) & (tb == B))[0]
+    if sel.shape[0]:
+        x, y = a[sel], b[sel]
+        parts.append(box_box(x, y, snap.pos[x], snap.rot[x], snap.dims[x], snap.pos[y],
+                             snap.rot[y], snap.dims[y], margin[sel]))
+    sel = np.nonzero((ta == B) & (tb == P))[0]
+    if sel.shape[0]:
+        x, y = a[sel], b[sel]
+        parts.append(box_plane(x, y, snap.pos[x], snap.rot[x], snap.dims[x], snap.pos[y],
+                               snap.rot[y, :, 2], margin[sel]))
+    for x, y, tri, inst in mesh_pairs:
+        keep = _filter(world, x, y)
+        x, y, tri = x[keep], y[keep], tri[keep]
+        mm = _pair_margin(world, snap, x, y, dt, config.margin)
+        tx = snap.shape[x]
+        r = tx <= C
+        if np.any(r):
+            parts.append(round_triangle(x[r], y[r], seg_p[x[r]], seg_q[x[r]], radius[x[r]],
+                                        inst.triangles[tri[r]], inst.normals[tri[r]], tri[r],
+                                        tx[r] == C, mm[r]))
+        bx = tx == B
+        if np.any(bx):
+            xb = x[bx]
+            parts.append(box_triangle(xb, y[bx], snap.pos[xb], snap.rot[xb], snap.dims[xb],
+                                      inst.triangles[tri[bx]], inst.normals[tri[bx]], tri[bx],
+                                      mm[bx]))
+    return Contacts.concat(parts)
