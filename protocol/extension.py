@@ -114,7 +114,8 @@ class ExtensionPdu:
         version = body.pop("v", None)
         if version != cls.SCHEMA_VERSION:
             raise SchemaMismatch(
-                f"{cls.__name__} body schema version {version!r}, this build reads {cls.SCHEMA_VERSION}"
+                f"{cls.__name__} body schema version {version!r}, "
+                f"this build reads {cls.SCHEMA_VERSION}"
             )
         try:
             pdu = cls(**check_fields(body, cls, json=False, path=cls.__name__, skip=("header",)))

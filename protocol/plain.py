@@ -51,7 +51,7 @@ def to_plain(value: Any, *, json: bool = False) -> Any:
 
 
 def from_plain(value: Any, hint: Any, *, json: bool = False, path: str = "") -> Any:
-    """Plain data to the typed value ``hint`` describes; :class:`PlainDataError` if it does not fit."""
+    """Plain data to the typed value ``hint`` describes, or :class:`PlainDataError`."""
     origin = typing.get_origin(hint)
     if hint is Any:
         return value
