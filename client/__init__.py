@@ -1,1 +1,1 @@
-"""dve.client package."""
+"""Thin clients (issue #7): the other place, beside the server, that does I/O."""

@@ -1,1 +1,1 @@
-"""dve.server package."""
+"""The authoritative server daemon (issue #6): one of the two places that do I/O."""
