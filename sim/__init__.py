@@ -1,1 +1,23 @@
-"""dve.sim package."""
+"""dve.sim: the authoritative rigid-body simulation core (pure library, no I/O, no clock).
+
+Typical use::
+
+    from dve.sim import load_default_world, step
+    loaded = load_default_world()
+    result = step(loaded.world, 1 / 60)
+    for i in range(len(result.events)): ...
+"""
+
+from .errors import BodyError, MeshError, ShapeError, SimError, UnknownBodyError, WorldFileError
+from .events import CollisionEvents
+from .shapes import Shape, ShapeType, box, capsule, mesh, plane, sphere
+from .step import StepConfig, StepResult, step
+from .world import BodyKind, World
+from .worldfile import LoadedWorld, Portal, Room, load_default_world, load_world
+
+__all__ = [
+    "BodyError", "BodyKind", "CollisionEvents", "LoadedWorld", "MeshError", "Portal", "Room",
+    "Shape", "ShapeError", "ShapeType", "SimError", "StepConfig", "StepResult",
+    "UnknownBodyError", "World", "WorldFileError", "box", "capsule", "load_default_world",
+    "load_world", "mesh", "plane", "sphere", "step",
+]

@@ -149,7 +149,9 @@ def face_manifold(ref_pos: np.ndarray, ref_rot: np.ndarray, ref_half: np.ndarray
     hu, hv = ref_half[r, i1], ref_half[r, i2]
     planes_n = np.stack((u, -u, v, -v), axis=1)
     cu, cv = dot(u, ref_pos), dot(v, ref_pos)
-    planes_d = np.stack((cu + hu, -cu + hu, cv + hv, -cv + hv), axis=1)
+    # A little slack keeps corners of coincident faces as corners (stable warm starting).
+    slack = 1e-3 * np.maximum(hu, hv)
+    planes_d = np.stack((cu + hu, -cu + hu, cv + hv, -cv + hv), axis=1) + slack[:, None]
     pts, valid, code = clip_polygon(poly, poly_valid, poly_code, planes_n, planes_d)
     face_offset = dot(ref_n, ref_pos) + ref_half[r, ref_axis]
     depth = face_offset[:, None] - dot(pts, ref_n[:, None])

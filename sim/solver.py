@@ -1,0 +1,291 @@
+"""Impulse-based contact resolution (seed ch. 6.3.2), vectorized over contacts.
+
+Sequential impulses (projected Gauss-Seidel) with *graph colouring*: contacts are split
+into colours so that no two contacts of one colour share a moving body; a colour is then
+solved as one batch of array operations with exact Gauss-Seidel semantics, and the loop
+runs over solver iterations and colours only. The colouring is itself vectorized (Luby-
+style rounds of local minima of a fixed pseudo-random priority), so it is deterministic.
+Accumulated impulses are clamped (non-negative normal, Coulomb cone for friction) and
+carried to the next step for warm starting.
+
+Contacts with a gap (negative depth) are speculative: they allow the bodies to close the
+gap within the step but no further, which is also the continuous collision check for fast
+bodies. Penetration beyond ``slop`` is removed by a Baumgarte bias. Restitution is applied
+in a separate pass from the approach speed measured before the solve, and the position of
+a bouncing body is corrected for the time of impact inside the step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import quat
+from .contacts import Contacts
+from .geometry import dot
+from .world import BodyKind, World
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Iteration counts and stabilisation constants."""
+
+    substeps: int = 8
+    iterations: int = 2  # colour sweeps per sub-step
+    restitution_iterations: int = 4
+    baumgarte: float = 0.2
+    slop: float = 0.001
+    max_push_speed: float = 1.0  # m/s cap of the penetration-removal velocity
+    restitution_threshold: float = 0.5  # m/s approach speed below which contacts do not bounce
+    warm_start: float = 1.0  # fraction of last step's impulses applied up front
+    match_distance: float = 0.02  # m: a contact this close to last step's inherits its impulse
+
+
+@dataclass
+class SolverCache:
+    """Impulses of the previous step, sorted by body pair, for warm starting.
+
+    Contacts are matched by pair and by their anchor point in body ``a``'s frame rather
+    than by feature codes: clipping creates and drops points as boxes shift by fractions of
+    a millimetre, and a lost match makes a resting stack rock.
+    """
+
+    pair: np.ndarray
+    anchor: np.ndarray  # (m, 3) contact point in the frame of body a
+    impulse: np.ndarray  # (m, 3): normal, tangent 1, tangent 2
+
+    @staticmethod
+    def empty() -> SolverCache:
+        return SolverCache(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+@dataclass
+class SolveResult:
+    """Per-contact outcome of the solve (used for events and statistics)."""
+
+    normal_impulse: np.ndarray
+    relative_velocity: np.ndarray  # before the solve, b relative to a, at the contact
+    displacement: np.ndarray  # (n, 3) per body over the step (incl. time-of-impact fix)
+    rotation: np.ndarray  # (n, 3) per body: rotation vector over the step
+
+
+def pair_keys(ids_a: np.ndarray, ids_b: np.ndarray) -> np.ndarray:
+    """One int64 per body pair (entity ids below 2**31)."""
+    return (ids_a.astype(np.int64) << 32) | ids_b.astype(np.int64)
+
+
+def match_previous(pair: np.ndarray, anchor: np.ndarray, cache: SolverCache,
+                   tolerance: float) -> np.ndarray:
+    """For each contact, the row of the nearest same-pair contact in ``cache`` or -1."""
+    m = pair.shape[0]
+    out = np.full(m, -1)
+    if cache.pair.shape[0] == 0 or m == 0:
+        return out
+    start = np.searchsorted(cache.pair, pair, side="left")
+    count = np.searchsorted(cache.pair, pair, side="right") - start
+    new = np.repeat(np.arange(m), count)
+    old = np.repeat(start, count) + (np.arange(new.shape[0])
+                                     - np.repeat(np.cumsum(count) - count, count))
+    d2 = np.einsum("ij,ij->i", anchor[new] - cache.anchor[old], anchor[new] - cache.anchor[old])
+    order = np.lexsort((d2, new))
+    first = np.ones(order.shape[0], dtype=bool)
+    first[1:] = new[order][1:] != new[order][:-1]
+    best = order[first]
+    ok = d2[best] < tolerance * tolerance
+    out[new[best[ok]]] = old[best[ok]]
+    return out
+
+
+def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents per normal, chosen deterministically."""
+    helper = np.where((np.abs(n[:, 0]) < 0.57)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    t1 = np.cross(n, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
+class _Bodies:
+    """Velocities and inverse mass of the rows taking part in the solve."""
+
+    def __init__(self, world: World) -> None:
+        moving = (world.kind == BodyKind.DYNAMIC) & world.awake
+        self.n = world.count
+        self.v = world.linear_velocity.copy()
+        self.w = world.angular_velocity.copy()
+        self.inv_mass = np.where(moving, world.inv_mass, 0.0)
+        r = quat.to_matrix(world.orientation)
+        inv_i = np.where(moving[:, None], world.inv_inertia, 0.0)
+        self.inv_inertia = np.einsum("nij,nj,nkj->nik", r, inv_i, r)
+
+    def apply(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
+              impulse: np.ndarray) -> None:
+        """Add contact impulses (on b, minus on a) to the body velocities."""
+        idx = np.concatenate((a, b))
+        lin = np.concatenate((-impulse, impulse))
+        ang = np.concatenate((-np.cross(ra, impulse), np.cross(rb, impulse)))
+        dp = np.stack([np.bincount(idx, lin[:, k], self.n) for k in range(3)], axis=1)
+        dl = np.stack([np.bincount(idx, ang[:, k], self.n) for k in range(3)], axis=1)
+        self.v += dp * self.inv_mass[:, None]
+        self.w += np.einsum("nij,nj->ni", self.inv_inertia, dl)
+
+    def relative_velocity(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
+                          rb: np.ndarray) -> np.ndarray:
+        return (self.v[b] + np.cross(self.w[b], rb)) - (self.v[a] + np.cross(self.w[a], ra))
+
+
+def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.ndarray]:
+    """Split contacts into batches in which no moving body appears twice."""
+    m = a.shape[0]
+    if m == 0:
+        return []
+    prio = np.empty(m, dtype=np.int64)
+    prio[np.argsort((np.arange(m, dtype=np.uint64) * np.uint64(2654435761)) % np.uint64(2**32),
+                    kind="stable")] = np.arange(m)
+    ma, mb = moving[a], moving[b]
+    left = np.ones(m, dtype=bool)
+    batches = []
+    n = moving.shape[0]
+    while np.any(left):
+        best = np.full(n, m, dtype=np.int64)
+        np.minimum.at(best, a[left & ma], prio[left & ma])
+        np.minimum.at(best, b[left & mb], prio[left & mb])
+        sel = left & (~ma | (best[a] == prio)) & (~mb | (best[b] == prio))
+        batches.append(np.nonzero(sel)[0])
+        left &= ~sel
+    return batches
+
+
+class _Rows:
+    """Per-contact Jacobians, pre-multiplied by the inverse mass, for one direction."""
+
+    def __init__(self, bodies: _Bodies, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
+                 rb: np.ndarray, d: np.ndarray) -> None:
+        self.d = d
+        self.ca, self.cb = np.cross(ra, d), np.cross(rb, d)
+        self.ia = np.einsum("mij,mj->mi", bodies.inv_inertia[a], self.ca)
+        self.ib = np.einsum("mij,mj->mi", bodies.inv_inertia[b], self.cb)
+        k = bodies.inv_mass[a] + bodies.inv_mass[b] + dot(self.ca, self.ia) + dot(self.cb, self.ib)
+        self.k = np.where(k > 1e-12, 1.0 / np.where(k > 1e-12, k, 1.0), 0.0)
+
+    def speed(self, i: np.ndarray, va: np.ndarray, wa: np.ndarray, vb: np.ndarray,
+              wb: np.ndarray) -> np.ndarray:
+        """Relative velocity of the contacts ``i`` along this direction."""
+        return (dot(self.d[i], vb - va) + dot(self.cb[i], wb) - dot(self.ca[i], wa))
+
+
+class _Batch:
+    """Solves colour batches of contacts in place (velocities and accumulated impulses)."""
+
+    def __init__(self, bodies: _Bodies, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
+                 rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray,
+                 mu: np.ndarray) -> None:
+        self.bodies, self.a, self.b, self.mu = bodies, a, b, mu
+        self.rows = (_Rows(bodies, a, b, ra, rb, n), _Rows(bodies, a, b, ra, rb, t1),
+                     _Rows(bodies, a, b, ra, rb, t2))
+
+    def sweep(self, i: np.ndarray, lam: np.ndarray, target: np.ndarray,
+              friction: bool = True) -> None:
+        """One Gauss-Seidel update of the contacts ``i`` (no moving body repeats in ``i``)."""
+        bd = self.bodies
+        a, b = self.a[i], self.b[i]
+        va, wa, vb, wb = bd.v[a], bd.w[a], bd.v[b], bd.w[b]
+        rn, r1, r2 = self.rows
+        old = lam[i]
+        ln = np.maximum(old[:, 0] - (rn.speed(i, va, wa, vb, wb) - target) * rn.k[i], 0.0)
+        d = np.zeros_like(old)
+        d[:, 0] = ln - old[:, 0]
+        if friction:
+            l1 = old[:, 1] - r1.speed(i, va, wa, vb, wb) * r1.k[i]
+            l2 = old[:, 2] - r2.speed(i, va, wa, vb, wb) * r2.k[i]
+            limit = self.mu[i] * ln
+            mag = np.hypot(l1, l2)
+            scale = np.where(mag > limit, limit / np.where(mag > 0.0, mag, 1.0), 1.0)
+            d[:, 1] = l1 * scale - old[:, 1]
+            d[:, 2] = l2 * scale - old[:, 2]
+        lam[i] = old + d
+        p = rn.d[i] * d[:, 0:1] + r1.d[i] * d[:, 1:2] + r2.d[i] * d[:, 2:3]
+        dwa = rn.ia[i] * d[:, 0:1] + r1.ia[i] * d[:, 1:2] + r2.ia[i] * d[:, 2:3]
+        dwb = rn.ib[i] * d[:, 0:1] + r1.ib[i] * d[:, 1:2] + r2.ib[i] * d[:, 2:3]
+        bd.v[a] = va - p * bd.inv_mass[a][:, None]
+        bd.w[a] = wa - dwa
+        bd.v[b] = vb + p * bd.inv_mass[b][:, None]
+        bd.w[b] = wb + dwb
+
+
+def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
+          cache: SolverCache) -> tuple[SolveResult, SolverCache, _Bodies]:
+    """Resolve all contacts over ``dt`` in sub-steps; gravity is applied here too.
+
+    Contacts are detected once per step; each sub-step re-estimates every contact's depth
+    from the bodies' motion so far, warm starts from the previous sub-step and runs a few
+    colour sweeps. Many short sub-steps converge far better on tall stacks than the same
+    number of iterations in one long step.
+    """
+    bodies = _Bodies(world)
+    m = len(contacts)
+    a, b, n = contacts.a, contacts.b, contacts.normal
+    ra = contacts.point - world.position[a]
+    rb = contacts.point - world.position[b]
+    t1, t2 = tangent_basis(n) if m else (n.copy(), n.copy())
+    mu = np.sqrt(world.friction[a] * world.friction[b])
+    e = np.maximum(world.restitution[a], world.restitution[b])
+    batch = _Batch(bodies, a, b, ra, rb, n, t1, t2, mu)
+    moving = bodies.inv_mass > 0.0
+    colors = color_batches(a, b, moving)
+    h = dt / config.substeps
+    gravity_dv = np.where(moving[:, None], world.gravity * h, 0.0)
+    v_pre = bodies.relative_velocity(a, b, ra, rb)
+    vn_pre = dot(v_pre, n)
+
+    pair = pair_keys(world.id[a], world.id[b])
+    anchor = np.einsum("mji,mj->mi", quat.to_matrix(world.orientation[a]), ra)
+    lam = np.zeros((m, 3))
+    if config.warm_start > 0.0:
+        prev = match_previous(pair, anchor, cache, config.match_distance)
+        hit = prev >= 0
+        lam[hit] = cache.impulse[prev[hit]] * config.warm_start
+    total = np.zeros(m)
+    disp = np.zeros((bodies.n, 3))
+    turn = np.zeros((bodies.n, 3))
+    for _ in range(config.substeps):
+        bodies.v += gravity_dv
+        closing = dot((disp[b] + np.cross(turn[b], rb)) - (disp[a] + np.cross(turn[a], ra)), n)
+        depth = contacts.depth - closing
+        target = np.where(depth < 0.0, depth / h,
+                          np.minimum(config.baumgarte * np.maximum(depth - config.slop, 0.0) / h,
+                                     config.max_push_speed))
+        bodies.apply(a, b, ra, rb, n * lam[:, 0:1] + t1 * lam[:, 1:2] + t2 * lam[:, 2:3])
+        for _ in range(config.iterations):
+            for idx in colors:
+                batch.sweep(idx, lam, target[idx])
+        total += lam[:, 0]
+        disp += bodies.v * h
+        turn += bodies.w * h
+
+    pos_fix = np.zeros((bodies.n, 3))
+    rot_fix = np.zeros((bodies.n, 3))
+    bounce = (vn_pre < -config.restitution_threshold) & (e > 0.0) & (total > 0.0)
+    if np.any(bounce):
+        goal = -e * vn_pre
+        rest = np.zeros((m, 3))
+        sub = [idx[bounce[idx]] for idx in colors]
+        sub = [idx for idx in sub if idx.shape[0]]
+        for _ in range(config.restitution_iterations):
+            for idx in sub:
+                batch.sweep(idx, rest, goal[idx], friction=False)
+        total += rest[:, 0]
+        # The sub-steps stopped the body on the surface; the bounce really began at the
+        # time of impact t* = gap / approach speed, so let it travel for dt - t*.
+        sel = np.nonzero(bounce)[0]
+        t_hit = np.where(contacts.depth[sel] < 0.0,
+                         np.clip(contacts.depth[sel] / vn_pre[sel], 0.0, dt), 0.0)
+        impulse = n[sel] * (rest[sel, 0] * (dt - t_hit))[:, None]
+        fix = _Bodies.__new__(_Bodies)
+        fix.n, fix.inv_mass, fix.inv_inertia = bodies.n, bodies.inv_mass, bodies.inv_inertia
+        fix.v, fix.w = pos_fix, rot_fix
+        fix.apply(a[sel], b[sel], ra[sel], rb[sel], impulse)
+
+    result = SolveResult(total, v_pre, disp + pos_fix, turn + rot_fix)
+    order = np.argsort(pair, kind="stable")
+    return result, SolverCache(pair[order], anchor[order], lam[order]), bodies
