@@ -9,8 +9,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from dve.sim import (BodyError, BodyKind, ShapeError, UnknownBodyError, World, WorldFileError,
-                     load_default_world, load_world, shapes)
+from dve.sim import (
+    BodyError,
+    BodyKind,
+    ShapeError,
+    UnknownBodyError,
+    World,
+    WorldFileError,
+    load_default_world,
+    load_world,
+    shapes,
+)
 from dve.sim.bvh import AABBTree
 from dve.sim.mass import mass_properties
 from dve.sim.mesh import MeshInstance, load_mesh
@@ -54,8 +63,8 @@ def test_mass_properties_match_formulas() -> None:
     rng = np.random.default_rng(0)
     p = rng.uniform([-r, -r, -h - r], [r, r, h + r], (400_000, 3))
     inside = np.hypot(p[:, 0], p[:, 1]) ** 2 + np.maximum(np.abs(p[:, 2]) - h, 0) ** 2 <= r * r
-    izz = mass[2] * np.mean((p[inside, 0] ** 2 + p[inside, 1] ** 2))
-    ixx = mass[2] * np.mean((p[inside, 1] ** 2 + p[inside, 2] ** 2))
+    izz = mass[2] * np.mean(p[inside, 0] ** 2 + p[inside, 1] ** 2)
+    ixx = mass[2] * np.mean(p[inside, 1] ** 2 + p[inside, 2] ** 2)
     assert inertia[2, 2] == pytest.approx(izz, rel=0.02)
     assert inertia[2, 0] == pytest.approx(ixx, rel=0.02)
 
