@@ -134,8 +134,14 @@ def shape_aabbs(shape_type: np.ndarray, dims: np.ndarray, pos: np.ndarray,
 
 
 def auto_cell_size(lo: np.ndarray, hi: np.ndarray) -> float:
-    """A power-of-two cell edge near the 95th percentile of the movers' box sizes."""
+    """A cell edge just above the 95th percentile of the movers' box sizes.
+
+    Most bodies then overlap at most 2 cells per axis. The value is rounded up to a
+    multiple of 1/16 of its power of two so it rarely changes from step to step (a change
+    rebuilds the static grid).
+    """
     if lo.shape[0] == 0:
         return 1.0
-    size = float(np.percentile((hi - lo).max(axis=1), 95))
-    return float(2.0 ** np.ceil(np.log2(max(size, 1e-3))))
+    size = max(float(np.percentile((hi - lo).max(axis=1), 95)), 1e-3)
+    quantum = 2.0 ** np.floor(np.log2(size)) / 16.0
+    return float(np.ceil(size / quantum) * quantum)

@@ -135,11 +135,12 @@ def find_contacts(world: World, dt: float, config: CollisionConfig,
     seg_p, seg_q, radius = core_segments(snap.pos, snap.rot, snap.dims)
     parts: list[Contacts] = []
 
-    sel = np.nonzero((ta <= C) & (tb <= C))[0]
-    if sel.shape[0]:
-        x, y = a[sel], b[sel]
-        parts.append(round_round(x, y, seg_p[x], seg_q[x], radius[x], seg_p[y], seg_q[y],
-                                 radius[y], margin[sel]))
+    for sel, ends in ((np.nonzero((ta == S) & (tb == S))[0], False),
+                      (np.nonzero((ta <= C) & (tb == C))[0], True)):
+        if sel.shape[0]:
+            x, y = a[sel], b[sel]
+            parts.append(round_round(x, y, seg_p[x], seg_q[x], radius[x], seg_p[y], seg_q[y],
+                                     radius[y], margin[sel], ends))
     sel = np.nonzero((ta <= C) & (tb == B))[0]
     if sel.shape[0]:
         x, y = a[sel], b[sel]

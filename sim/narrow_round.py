@@ -39,11 +39,21 @@ def _dedupe(points: np.ndarray, valid: np.ndarray, tol: np.ndarray) -> np.ndarra
 
 def round_round(a: np.ndarray, b: np.ndarray, pa: np.ndarray, qa: np.ndarray,
                 ra: np.ndarray, pb: np.ndarray, qb: np.ndarray, rb: np.ndarray,
-                margin: np.ndarray) -> Contacts:
-    """Sphere/capsule pairs: closest points of the core segments plus end-point contacts."""
+                margin: np.ndarray, with_ends: bool = True) -> Contacts:
+    """Sphere/capsule pairs: closest points of the core segments plus end-point contacts.
+
+    ``with_ends=False`` skips the end-point candidates (sphere-sphere pairs need one point).
+    """
     s, t = closest_segment_segment(pa, qa, pb, qb)
     ca0 = pa + (qa - pa) * s[:, None]
     cb0 = pb + (qb - pb) * t[:, None]
+    if not with_ends:
+        n, dist = safe_normalize(cb0 - ca0, np.broadcast_to(UP, ca0.shape))
+        depth = ra + rb - dist
+        keep = depth > -margin
+        point = ca0 + n * (ra - 0.5 * depth)[:, None]
+        return Contacts(a[keep], b[keep], point[keep], n[keep], depth[keep],
+                        np.zeros(int(keep.sum()), dtype=np.int64))
     # End points of each segment against the other segment (parallel capsules rest on two).
     def _on(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
         d = q - p

@@ -156,22 +156,21 @@ def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.n
     return batches
 
 
-class _Rows:
-    """Per-contact Jacobians, pre-multiplied by the inverse mass, for one direction."""
+class _Jacobians:
+    """Per-contact Jacobian rows for the normal and both tangents, stacked as ``(m, 3, 3)``
+    (contact, direction, xyz), plus the rows pre-multiplied by the inverse inertia."""
 
     def __init__(self, bodies: _Bodies, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
-                 rb: np.ndarray, d: np.ndarray) -> None:
-        self.d = d
-        self.ca, self.cb = np.cross(ra, d), np.cross(rb, d)
-        self.ia = np.einsum("mij,mj->mi", bodies.inv_inertia[a], self.ca)
-        self.ib = np.einsum("mij,mj->mi", bodies.inv_inertia[b], self.cb)
-        k = bodies.inv_mass[a] + bodies.inv_mass[b] + dot(self.ca, self.ia) + dot(self.cb, self.ib)
+                 rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> None:
+        self.d = np.stack((n, t1, t2), axis=1)
+        self.ca = np.cross(ra[:, None, :], self.d)
+        self.cb = np.cross(rb[:, None, :], self.d)
+        self.ia = np.einsum("mij,mkj->mki", bodies.inv_inertia[a], self.ca)
+        self.ib = np.einsum("mij,mkj->mki", bodies.inv_inertia[b], self.cb)
+        k = (bodies.inv_mass[a][:, None] + bodies.inv_mass[b][:, None]
+             + np.einsum("mkj,mkj->mk", self.ca, self.ia)
+             + np.einsum("mkj,mkj->mk", self.cb, self.ib))
         self.k = np.where(k > 1e-12, 1.0 / np.where(k > 1e-12, k, 1.0), 0.0)
-
-    def speed(self, i: np.ndarray, va: np.ndarray, wa: np.ndarray, vb: np.ndarray,
-              wb: np.ndarray) -> np.ndarray:
-        """Relative velocity of the contacts ``i`` along this direction."""
-        return (dot(self.d[i], vb - va) + dot(self.cb[i], wb) - dot(self.ca[i], wa))
 
 
 class _Batch:
@@ -181,36 +180,34 @@ class _Batch:
                  rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray,
                  mu: np.ndarray) -> None:
         self.bodies, self.a, self.b, self.mu = bodies, a, b, mu
-        self.rows = (_Rows(bodies, a, b, ra, rb, n), _Rows(bodies, a, b, ra, rb, t1),
-                     _Rows(bodies, a, b, ra, rb, t2))
+        self.j = _Jacobians(bodies, a, b, ra, rb, n, t1, t2)
 
     def sweep(self, i: np.ndarray, lam: np.ndarray, target: np.ndarray,
               friction: bool = True) -> None:
         """One Gauss-Seidel update of the contacts ``i`` (no moving body repeats in ``i``)."""
-        bd = self.bodies
+        bd, j = self.bodies, self.j
         a, b = self.a[i], self.b[i]
         va, wa, vb, wb = bd.v[a], bd.w[a], bd.v[b], bd.w[b]
-        rn, r1, r2 = self.rows
+        d, ca, cb, k = j.d[i], j.ca[i], j.cb[i], j.k[i]
+        speed = (np.einsum("mkj,mj->mk", d, vb - va) + np.einsum("mkj,mj->mk", cb, wb)
+                 - np.einsum("mkj,mj->mk", ca, wa))
         old = lam[i]
-        ln = np.maximum(old[:, 0] - (rn.speed(i, va, wa, vb, wb) - target) * rn.k[i], 0.0)
-        d = np.zeros_like(old)
-        d[:, 0] = ln - old[:, 0]
+        new = old - speed * k
+        new[:, 0] = np.maximum(old[:, 0] - (speed[:, 0] - target) * k[:, 0], 0.0)
         if friction:
-            l1 = old[:, 1] - r1.speed(i, va, wa, vb, wb) * r1.k[i]
-            l2 = old[:, 2] - r2.speed(i, va, wa, vb, wb) * r2.k[i]
-            limit = self.mu[i] * ln
-            mag = np.hypot(l1, l2)
+            limit = self.mu[i] * new[:, 0]
+            mag = np.hypot(new[:, 1], new[:, 2])
             scale = np.where(mag > limit, limit / np.where(mag > 0.0, mag, 1.0), 1.0)
-            d[:, 1] = l1 * scale - old[:, 1]
-            d[:, 2] = l2 * scale - old[:, 2]
-        lam[i] = old + d
-        p = rn.d[i] * d[:, 0:1] + r1.d[i] * d[:, 1:2] + r2.d[i] * d[:, 2:3]
-        dwa = rn.ia[i] * d[:, 0:1] + r1.ia[i] * d[:, 1:2] + r2.ia[i] * d[:, 2:3]
-        dwb = rn.ib[i] * d[:, 0:1] + r1.ib[i] * d[:, 1:2] + r2.ib[i] * d[:, 2:3]
+            new[:, 1:] *= scale[:, None]
+        else:
+            new[:, 1:] = old[:, 1:]
+        lam[i] = new
+        delta = new - old
+        p = np.einsum("mk,mkj->mj", delta, d)
         bd.v[a] = va - p * bd.inv_mass[a][:, None]
-        bd.w[a] = wa - dwa
+        bd.w[a] = wa - np.einsum("mk,mkj->mj", delta, j.ia[i])
         bd.v[b] = vb + p * bd.inv_mass[b][:, None]
-        bd.w[b] = wb + dwb
+        bd.w[b] = wb + np.einsum("mk,mkj->mj", delta, j.ib[i])
 
 
 def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
