@@ -1,0 +1,55 @@
+"""Hysteresis on sets of (subscriber, group) keys, kept as sorted int64 arrays.
+
+A subscriber joins what it *wants* (inside the join radius) and keeps what it has as long as it
+is still inside the larger *keep* region; so a subscriber standing on a border does not thrash.
+Sorted key arrays make every set operation a vectorized merge over all subscribers at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .csr import Csr, csr_from_sorted_rows
+
+
+@dataclass(frozen=True)
+class MembershipChanges:
+    """Per subscriber: the groups to join and to leave this tick (CSR rows = subscribers)."""
+
+    joins: Csr
+    leaves: Csr
+
+
+class HysteresisMembership:
+    """The joined groups of many subscribers; key = subscriber * n_groups + group."""
+
+    def __init__(self, n_subscribers: int, n_groups: int) -> None:
+        self.n_subscribers = n_subscribers
+        self.n_groups = n_groups
+        self.keys = np.zeros(0, np.int64)
+
+    def encode(self, subscribers: np.ndarray, groups: np.ndarray) -> np.ndarray:
+        return np.unique(subscribers.astype(np.int64) * self.n_groups + groups)
+
+    def update(self, want: np.ndarray, keep: np.ndarray) -> MembershipChanges:
+        """``want`` and ``keep`` are unique sorted key arrays; ``want`` must lie inside ``keep``."""
+        kept = np.intersect1d(self.keys, keep, assume_unique=True)
+        new = np.union1d(want, kept)
+        joins = np.setdiff1d(new, self.keys, assume_unique=True)
+        leaves = np.setdiff1d(self.keys, new, assume_unique=True)
+        self.keys = new
+        return MembershipChanges(self._csr(joins), self._csr(leaves))
+
+    def groups_of(self, subscriber: int) -> np.ndarray:
+        lo, hi = np.searchsorted(self.keys, [subscriber * self.n_groups,
+                                             (subscriber + 1) * self.n_groups])
+        return self.keys[lo:hi] - subscriber * self.n_groups
+
+    def joined(self) -> Csr:
+        return self._csr(self.keys)
+
+    def _csr(self, keys: np.ndarray) -> Csr:
+        return csr_from_sorted_rows(keys // self.n_groups, keys % self.n_groups,
+                                    self.n_subscribers)
