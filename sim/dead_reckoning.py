@@ -165,10 +165,16 @@ def rotation_matrices(
     )
 
 
+def validate_algorithms(codes: np.ndarray) -> None:
+    """Raise :class:`DeadReckoningError` unless every code is a DIS algorithm (0-9)."""
+    bad = (codes < 0) | (codes >= _CODES)
+    if np.any(bad):
+        raise DeadReckoningError(f"DIS dead-reckoning algorithms are 0-9, got {codes[bad][0]}")
+
+
 def _codes(algorithm: np.ndarray | int, n: int) -> np.ndarray:
     codes = np.broadcast_to(np.asarray(algorithm), (n,)).astype(np.intp)
-    if codes.size and (codes.min() < 0 or codes.max() >= _CODES):
-        raise DeadReckoningError(f"DIS dead-reckoning algorithms are 0-9, got {codes.max()}")
+    validate_algorithms(codes)
     return codes
 
 

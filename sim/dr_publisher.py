@@ -1,0 +1,340 @@
+"""Sender side of dead reckoning: which entities must send an Entity State update this tick.
+
+The publisher keeps, per entity, the state it last published (exactly what receivers
+extrapolate from) and compares that extrapolation with the true state every tick, for all
+entities at once. An entity publishes when its position error exceeds its position
+threshold (DIS default 1 m), its orientation error exceeds its orientation threshold
+(3 degrees), its heartbeat is due (5 s), or the caller flags a discontinuous change
+(created, teleported, appearance changed).
+
+Algorithm policy ("shadow models"): besides the algorithm it publishes with, each adaptive
+entity dead-reckons the same published state with every candidate algorithm and records
+when each of them would have crossed a threshold. At the next publication the entity
+switches to the candidate that would have lasted longest (ties: lowest peak error, then the
+earlier, simpler candidate). Uniform motion keeps FPW, accelerating and falling bodies move
+to RVW, steady turns to the body-axis models, spinning bodies to a rotating model, because
+that is what the recent past rewarded; a single interval of history is enough and costs one
+extrapolation per candidate per tick. Entities flagged non-adaptive keep their algorithm.
+Acceleration, when the caller does not supply it, is the median of the last three
+finite-difference accelerations, so a single-tick spike (a bounce) does not enter an update.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntFlag
+
+import numpy as np
+
+from .dead_reckoning import (
+    DeadReckoningError,
+    DRAlgorithm,
+    DRState,
+    dr_parameters,
+    validate_algorithms,
+)
+from .orientation import angle_between
+from .world import BodyKind
+
+DEFAULT_POSITION_THRESHOLD = 1.0  # m
+DEFAULT_ORIENTATION_THRESHOLD = math.radians(3.0)
+DEFAULT_HEARTBEAT = 5.0  # s
+
+#: Candidates of the shadow policy, simplest first (the order breaks ties).
+DEFAULT_CANDIDATES: tuple[DRAlgorithm, ...] = (
+    DRAlgorithm.FPW,
+    DRAlgorithm.RPW,
+    DRAlgorithm.RVW,
+    DRAlgorithm.RPB,
+    DRAlgorithm.RVB,
+)
+
+
+class PublishReason(IntFlag):
+    """Why an entity publishes; several can hold at once."""
+
+    NONE = 0
+    POSITION = 1
+    ORIENTATION = 2
+    HEARTBEAT = 4
+    DISCONTINUITY = 8
+
+
+def algorithm_for_body_kind(kind: np.ndarray) -> np.ndarray:
+    """Starting algorithm per simulation body kind: static bodies never move (make them
+    non-adaptive too), dynamic ones fall and collide (second order), kinematic ones
+    (avatars, driven objects) mostly move steadily and turn."""
+    table = np.zeros(max(BodyKind) + 1, np.int8)
+    table[BodyKind.STATIC] = DRAlgorithm.STATIC
+    table[BodyKind.DYNAMIC] = DRAlgorithm.RVW
+    table[BodyKind.KINEMATIC] = DRAlgorithm.RPW
+    return table[np.asarray(kind, dtype=np.intp)]
+
+
+@dataclass
+class PublishDecision:
+    """The rows that publish this tick, why, and the states to put in their PDUs."""
+
+    rows: np.ndarray  # (M,) int, ascending
+    reasons: np.ndarray  # (M,) uint8, PublishReason bits
+    state: DRState  # M rows, in the order of ``rows``
+
+
+@dataclass
+class _Shadow:
+    """Per candidate and entity: the candidate's parameters and how it has done so far."""
+
+    velocity: np.ndarray  # (C, N, 3)
+    acceleration: np.ndarray  # (C, N, 3)
+    cross_time: np.ndarray  # (C, N): seconds after publication of the first crossing, inf
+    peak: np.ndarray  # (C, N): largest error / threshold seen
+
+
+class DeadReckoningPublisher:
+    """Publication decisions for ``count`` entities whose rows follow the caller's world.
+
+    Thresholds, heartbeat, algorithm and the adaptive flag are public per-entity arrays the
+    caller may set per entity kind.
+    """
+
+    def __init__(
+        self,
+        count: int,
+        algorithm: DRAlgorithm | np.ndarray = DRAlgorithm.FPW,
+        *,
+        adaptive: bool | np.ndarray = True,
+        candidates: Sequence[DRAlgorithm] = DEFAULT_CANDIDATES,
+        position_threshold: float | np.ndarray = DEFAULT_POSITION_THRESHOLD,
+        orientation_threshold: float | np.ndarray = DEFAULT_ORIENTATION_THRESHOLD,
+        heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
+    ) -> None:
+        self.candidates = np.array(candidates, np.int8)
+        self.count = 0
+        self.algorithm = np.zeros(0, np.int8)
+        self.adaptive = np.zeros(0, bool)
+        self.position_threshold = np.zeros(0)
+        self.orientation_threshold = np.zeros(0)
+        self.heartbeat = np.zeros(0)
+        self.published = DRState.empty(0)
+        self._fresh = np.zeros(0, bool)  # never published: must publish (created)
+        self._prev_time = np.zeros(0)
+        self._prev_velocity = np.zeros((0, 3))
+        self._accel_history = np.zeros((3, 0, 3))
+        c = len(self.candidates)
+        self._shadow = _Shadow(
+            np.zeros((c, 0, 3)), np.zeros((c, 0, 3)), np.zeros((c, 0)), np.zeros((c, 0))
+        )
+        self.add(
+            count,
+            algorithm,
+            adaptive=adaptive,
+            position_threshold=position_threshold,
+            orientation_threshold=orientation_threshold,
+            heartbeat=heartbeat,
+        )
+
+    # ------------------------------------------------------------------ rows
+    def add(
+        self,
+        n: int,
+        algorithm: DRAlgorithm | np.ndarray = DRAlgorithm.FPW,
+        *,
+        adaptive: bool | np.ndarray = True,
+        position_threshold: float | np.ndarray = DEFAULT_POSITION_THRESHOLD,
+        orientation_threshold: float | np.ndarray = DEFAULT_ORIENTATION_THRESHOLD,
+        heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
+    ) -> np.ndarray:
+        """Append ``n`` entities (they publish on their first tick); returns their rows."""
+        rows = np.arange(self.count, self.count + n)
+
+        def grow(arr: np.ndarray, value, axis: int = 0) -> np.ndarray:
+            shape = list(arr.shape)
+            shape[axis] = n
+            extra = np.empty(shape, arr.dtype)
+            extra[...] = np.expand_dims(value, 0) if axis == 1 else value
+            return np.concatenate((arr, extra), axis=axis)
+
+        self.algorithm = grow(self.algorithm, np.asarray(algorithm, np.int8))
+        self.adaptive = grow(self.adaptive, adaptive)
+        self.position_threshold = grow(self.position_threshold, position_threshold)
+        self.orientation_threshold = grow(self.orientation_threshold, orientation_threshold)
+        self.heartbeat = grow(self.heartbeat, heartbeat)
+        new = DRState.empty(n)
+        self.published = DRState(
+            **{k: np.concatenate((v, new.fields()[k])) for k, v in self.published.fields().items()}
+        )
+        self._fresh = grow(self._fresh, True)
+        self._prev_time = grow(self._prev_time, np.nan)
+        self._prev_velocity = grow(self._prev_velocity, 0.0)
+        self._accel_history = grow(self._accel_history, 0.0, axis=1)
+        s = self._shadow
+        self._shadow = _Shadow(
+            grow(s.velocity, 0.0, axis=1),
+            grow(s.acceleration, 0.0, axis=1),
+            grow(s.cross_time, np.inf, axis=1),
+            grow(s.peak, 0.0, axis=1),
+        )
+        self.count += n
+        validate_algorithms(self.algorithm)
+        return rows
+
+    def remove(self, rows: np.ndarray | Sequence[int]) -> None:
+        """Drop rows the way :meth:`dve.sim.world.World.remove` does: the last surviving rows
+        move into the holes, in order, so the publisher stays aligned with the world."""
+        rows = np.unique(np.asarray(rows, np.intp))
+        keep = np.ones(self.count, bool)
+        keep[rows] = False
+        new_count = self.count - len(rows)
+        holes = rows[rows < new_count]
+        movers = np.flatnonzero(keep[new_count:]) + new_count
+        s = self._shadow
+        per_row = [
+            self.algorithm,
+            self.adaptive,
+            self.position_threshold,
+            self.orientation_threshold,
+            self.heartbeat,
+            self._fresh,
+            self._prev_time,
+            self._prev_velocity,
+            *self.published.fields().values(),
+        ]
+        for arr in per_row:
+            arr[holes] = arr[movers]
+        for arr in (self._accel_history, s.velocity, s.acceleration, s.cross_time, s.peak):
+            arr[:, holes] = arr[:, movers]
+        self.count = new_count
+        self._truncate()
+
+    def _truncate(self) -> None:
+        n = self.count
+        for name in (
+            "algorithm",
+            "adaptive",
+            "position_threshold",
+            "orientation_threshold",
+            "heartbeat",
+            "_fresh",
+            "_prev_time",
+            "_prev_velocity",
+        ):
+            setattr(self, name, getattr(self, name)[:n])
+        self.published = self.published.take(np.arange(n))
+        self._accel_history = self._accel_history[:, :n]
+        s = self._shadow
+        self._shadow = _Shadow(
+            s.velocity[:, :n], s.acceleration[:, :n], s.cross_time[:, :n], s.peak[:, :n]
+        )
+
+    # ------------------------------------------------------------------ the tick
+    def decide(
+        self,
+        now: float,
+        position: np.ndarray,
+        orientation: np.ndarray,
+        velocity: np.ndarray,
+        angular_velocity: np.ndarray,
+        acceleration: np.ndarray | None = None,
+        discontinuous: np.ndarray | None = None,
+    ) -> PublishDecision:
+        """Compare every entity's true state at ``now`` with what receivers believe.
+
+        Velocities, acceleration and angular velocity are in world axes (as the physics
+        keeps them); rows that publish have their published state replaced, so the call
+        both decides and records.
+        """
+        if len(position) != self.count:
+            raise DeadReckoningError(f"{len(position)} states for {self.count} entities")
+        jump = self._fresh.copy()
+        if discontinuous is not None:
+            jump |= discontinuous
+        accel = self._acceleration(now, velocity, jump) if acceleration is None else acceleration
+
+        believed_p, believed_q = self.published.at(now)
+        pos_err = np.linalg.norm(believed_p - position, axis=1)
+        ori_err = angle_between(believed_q, orientation)
+        age = now - self.published.time
+        reasons = np.zeros(self.count, np.uint8)
+        reasons[pos_err > self.position_threshold] |= PublishReason.POSITION
+        reasons[ori_err > self.orientation_threshold] |= PublishReason.ORIENTATION
+        reasons[age >= self.heartbeat] |= PublishReason.HEARTBEAT
+        reasons[jump] |= PublishReason.DISCONTINUITY
+
+        self._score_shadows(now, position, orientation, age)
+        rows = np.flatnonzero(reasons)
+        if rows.size:
+            switch = rows[self.adaptive[rows] & ~jump[rows]]
+            self.algorithm[switch] = self._best_candidate(switch, age[switch])
+            self._record(now, rows, position, orientation, velocity, accel, angular_velocity)
+        self._fresh[rows] = False
+        return PublishDecision(rows, reasons[rows], self.published.take(rows))
+
+    def _acceleration(self, now: float, velocity: np.ndarray, jump: np.ndarray) -> np.ndarray:
+        dt = now - self._prev_time
+        ok = np.isfinite(dt) & (dt > 0.0) & ~jump
+        latest = np.zeros_like(velocity)
+        latest[ok] = (velocity[ok] - self._prev_velocity[ok]) / dt[ok, None]
+        hist = np.roll(self._accel_history, 1, axis=0)
+        hist[0] = latest
+        hist[:, jump] = 0.0
+        self._accel_history = hist
+        self._prev_velocity = np.array(velocity, dtype=float, copy=True)
+        self._prev_time = np.full(self.count, float(now))
+        return np.median(hist, axis=0)
+
+    def _score_shadows(self, now, position, orientation, age) -> None:
+        if not len(self.candidates):
+            return
+        s = self._shadow
+        pub = self.published
+        for i, code in enumerate(self.candidates):
+            p, q = DRState(
+                np.full(self.count, code, np.int8),
+                pub.time,
+                pub.position,
+                pub.orientation,
+                s.velocity[i],
+                s.acceleration[i],
+                pub.angular_velocity,
+            ).at(now)
+            err = np.maximum(
+                np.linalg.norm(p - position, axis=1) / self.position_threshold,
+                angle_between(q, orientation) / self.orientation_threshold,
+            )
+            crossed = (err > 1.0) & np.isinf(s.cross_time[i])
+            s.cross_time[i, crossed] = age[crossed]
+            np.maximum(s.peak[i], err, out=s.peak[i])
+
+    def _best_candidate(self, rows: np.ndarray, age: np.ndarray) -> np.ndarray:
+        if not len(self.candidates):
+            return self.algorithm[rows]
+        s = self._shadow
+        cross = s.cross_time[:, rows]
+        lasted = np.where(np.isinf(cross), age + (1.0 - np.minimum(s.peak[:, rows], 1.0)), cross)
+        return self.candidates[np.argmax(lasted, axis=0)]
+
+    def _record(self, now, rows, position, orientation, velocity, accel, angular_velocity) -> None:
+        q = orientation[rows]
+        v_world, a_world, w_world = velocity[rows], accel[rows], angular_velocity[rows]
+        v, a, w_body = dr_parameters(self.algorithm[rows], q, v_world, a_world, w_world)
+        self.published.put(
+            rows,
+            DRState(
+                self.algorithm[rows],
+                np.full(len(rows), float(now)),
+                position[rows].astype(float),
+                q.astype(float),
+                v,
+                a,
+                w_body,
+            ),
+        )
+        s = self._shadow
+        for i, code in enumerate(self.candidates):
+            cv, ca, _ = dr_parameters(code, q, v_world, a_world, w_world)
+            s.velocity[i, rows] = cv
+            s.acceleration[i, rows] = ca
+        s.cross_time[:, rows] = np.inf
+        s.peak[:, rows] = 0.0
