@@ -92,38 +92,67 @@ class SignedDistanceGrid:
         grad = np.where(far[:, None], outside / np.where(far, out_dist, 1.0)[:, None], grad)
         return phi, grad
 
-    def sample_one(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
-        """``(phi, gx, gy, gz)`` of one point with plain floats (no numpy call overhead)."""
+    def _outside_one(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+        """Lower-bound potential and outward direction of a point outside the grid box."""
+        x0, y0, z0, x1, y1, z1 = self._bounds
+        dx = x - min(max(x, x0), x1)
+        dy = y - min(max(y, y0), y1)
+        dz = z - min(max(z, z0), z1)
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        return d + self.margin, dx / d, dy / d, dz / d
+
+    def _cell_one(self, x: float, y: float, z: float) -> tuple[int, ...] | None:
+        """Flat offsets of the 8 corners of the cell holding a point plus its fractions."""
         x0, y0, z0, x1, y1, z1 = self._bounds
         if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
-            cx = min(max(x, x0), x1)
-            cy = min(max(y, y0), y1)
-            cz = min(max(z, z0), z1)
-            dx, dy, dz = x - cx, y - cy, z - cz
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            return d + self.margin, dx / d, dy / d, dz / d
+            return None
         inv = 1.0 / self.spacing
         nx, ny, nz = self.shape
         fx, fy, fz = (x - x0) * inv, (y - y0) * inv, (z - z0) * inv
         ix, iy, iz = min(int(fx), nx - 2), min(int(fy), ny - 2), min(int(fz), nz - 2)
-        tx, ty, tz = fx - ix, fy - iy, fz - iz
+        sx, sy, sz = self._strides
+        return ix * sx + iy * sy + iz * sz, fx - ix, fy - iy, fz - iz  # type: ignore[return-value]
+
+    def potential_one(self, x: float, y: float, z: float) -> float:
+        """Trilinear potential of one point with plain floats."""
+        cell = self._cell_one(x, y, z)
+        if cell is None:
+            return self._outside_one(x, y, z)[0]
+        b, tx, ty, tz = cell
         sx, sy, sz = self._strides
         v = self._packed
-        b = ix * sx + iy * sy + iz * sz
         ux, uy, uz = 1.0 - tx, 1.0 - ty, 1.0 - tz
-        w000, w001 = ux * uy * uz, ux * uy * tz
-        w010, w011 = ux * ty * uz, ux * ty * tz
-        w100, w101 = tx * uy * uz, tx * uy * tz
-        w110, w111 = tx * ty * uz, tx * ty * tz
-        b001, b010, b011 = b + sz, b + sy, b + sy + sz
-        b100, b101, b110, b111 = b + sx, b + sx + sz, b + sx + sy, b + sx + sy + sz
-        out = [
-            w000 * v[b + k] + w001 * v[b001 + k] + w010 * v[b010 + k] + w011 * v[b011 + k]
-            + w100 * v[b100 + k] + w101 * v[b101 + k] + w110 * v[b110 + k]
-            + w111 * v[b111 + k]
-            for k in range(4)
-        ]
-        return out[0], out[1], out[2], out[3]
+        c = b + sx
+        return (ux * (uy * (uz * v[b] + tz * v[b + sz])
+                      + ty * (uz * v[b + sy] + tz * v[b + sy + sz]))
+                + tx * (uy * (uz * v[c] + tz * v[c + sz])
+                        + ty * (uz * v[c + sy] + tz * v[c + sy + sz])))
+
+    def sample_one(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+        """``(phi, gx, gy, gz)`` of one point with plain floats (no numpy call overhead)."""
+        cell = self._cell_one(x, y, z)
+        if cell is None:
+            return self._outside_one(x, y, z)
+        b, tx, ty, tz = cell
+        sx, sy, sz = self._strides
+        v = self._packed
+        ux, uy, uz = 1.0 - tx, 1.0 - ty, 1.0 - tz
+        w0, w1, w2, w3 = ux * uy * uz, ux * uy * tz, ux * ty * uz, ux * ty * tz
+        w4, w5, w6, w7 = tx * uy * uz, tx * uy * tz, tx * ty * uz, tx * ty * tz
+        b1, b2 = b + sz, b + sy
+        b3, b4 = b2 + sz, b + sx
+        b5, b6 = b4 + sz, b4 + sy
+        b7 = b6 + sz
+        return (
+            w0 * v[b] + w1 * v[b1] + w2 * v[b2] + w3 * v[b3]
+            + w4 * v[b4] + w5 * v[b5] + w6 * v[b6] + w7 * v[b7],
+            w0 * v[b + 1] + w1 * v[b1 + 1] + w2 * v[b2 + 1] + w3 * v[b3 + 1]
+            + w4 * v[b4 + 1] + w5 * v[b5 + 1] + w6 * v[b6 + 1] + w7 * v[b7 + 1],
+            w0 * v[b + 2] + w1 * v[b1 + 2] + w2 * v[b2 + 2] + w3 * v[b3 + 2]
+            + w4 * v[b4 + 2] + w5 * v[b5 + 2] + w6 * v[b6 + 2] + w7 * v[b7 + 2],
+            w0 * v[b + 3] + w1 * v[b1 + 3] + w2 * v[b2 + 3] + w3 * v[b3 + 3]
+            + w4 * v[b4 + 3] + w5 * v[b5 + 3] + w6 * v[b6 + 3] + w7 * v[b7 + 3],
+        )
 
 
 def _node_ranges(lo: np.ndarray, hi: np.ndarray, origin: np.ndarray, spacing: float,
