@@ -2,12 +2,13 @@
 
 Haptic tools drive a proxy this way: the proxy collides like any dynamic body but follows
 the device pose, and the force it may exert is limited so it cannot crush the scene. The
-spring is integrated implicitly, so any stiffness is stable at any step size.
+spring is integrated implicitly, so any stiffness is stable at any step size. Couplings
+are kept as a small struct-of-arrays table on the world (one row per coupled body).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,40 +30,59 @@ class Coupling:
     max_torque: float = 10.0  # N m
 
 
-def couplings(world: World) -> dict[int, Coupling]:
-    """The world's couplings by body id (created on first use)."""
-    table = getattr(world, "_couplings", None)
-    if table is None:
-        table = {}
-        world._couplings = table  # type: ignore[attr-defined]
-    return table
+@dataclass
+class CouplingTable:
+    """All couplings of a world, one row each."""
+
+    body: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    target_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    target_orientation: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    params: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # k, c, F, T
 
 
-def couple(world: World, coupling: Coupling) -> None:
-    """Attach or update a coupling; the body must be dynamic."""
-    if world.kind[world.row(coupling.body)] != BodyKind.DYNAMIC:
+def table(world: World) -> CouplingTable:
+    """The world's coupling table (created on first use)."""
+    t = getattr(world, "couplings", None)
+    if t is None:
+        t = CouplingTable()
+        world.couplings = t  # type: ignore[attr-defined]
+    return t
+
+
+def couple(world: World, c: Coupling) -> None:
+    """Attach or update the coupling of one dynamic body."""
+    if world.kind[world.row(c.body)] != BodyKind.DYNAMIC:
         raise BodyError("only dynamic bodies can be virtually coupled")
-    couplings(world)[coupling.body] = coupling
+    t = table(world)
+    row = np.nonzero(t.body == c.body)[0]
+    values = (np.asarray(c.target_position, float), np.asarray(c.target_orientation, float),
+              np.array([c.stiffness, c.damping, c.max_force, c.max_torque]))
+    if row.shape[0]:
+        t.target_position[row[0]], t.target_orientation[row[0]], t.params[row[0]] = values
+        return
+    t.body = np.append(t.body, c.body)
+    t.target_position = np.vstack((t.target_position, values[0]))
+    t.target_orientation = np.vstack((t.target_orientation, values[1]))
+    t.params = np.vstack((t.params, values[2]))
 
 
 def apply_couplings(world: World, dt: float) -> None:
     """Change coupled bodies' velocities by the (clamped) implicit spring-damper force."""
-    table = couplings(world)
-    table = {k: c for k, c in table.items() if k in world}
-    world._couplings = table  # type: ignore[attr-defined]
-    if not table:
+    t = table(world)
+    alive = world.alive(t.body)
+    if not np.all(alive):
+        t.body, t.target_position = t.body[alive], t.target_position[alive]
+        t.target_orientation, t.params = t.target_orientation[alive], t.params[alive]
+    if t.body.shape[0] == 0:
         return
-    cs = list(table.values())
-    rows = world.rows([c.body for c in cs])
-    k = np.array([c.stiffness for c in cs])[:, None]
-    c = np.array([c.damping for c in cs])[:, None]
-    fmax = np.array([x.max_force for x in cs])
-    tmax = np.array([x.max_torque for x in cs])
-    err = np.stack([x.target_position for x in cs]) - world.position[rows]
-    ang_err = rotation_vector(world.orientation[rows], np.stack([x.target_orientation for x in cs]))
+    rows = world.rows(t.body)
+    k, c = t.params[:, 0:1], t.params[:, 1:2]
+    err = t.target_position - world.position[rows]
+    ang_err = rotation_vector(world.orientation[rows], t.target_orientation)
     for vel, e, limit, inv in (
-        (world.linear_velocity, err, fmax, world.inv_mass[rows][:, None] * np.ones((1, 3))),
-        (world.angular_velocity, ang_err, tmax, world.inv_inertia[rows]),
+        (world.linear_velocity, err, t.params[:, 2], np.repeat(world.inv_mass[rows][:, None], 3,
+                                                              axis=1)),
+        (world.angular_velocity, ang_err, t.params[:, 3], world.inv_inertia[rows]),
     ):
         v = vel[rows]
         # Implicit: v' = (v + dt k e) / (1 + dt c + dt^2 k), per unit mass.

@@ -142,6 +142,13 @@ class World:
         """Row of one entity id."""
         return int(self.rows(body_id)[0])
 
+    def alive(self, ids: np.ndarray) -> np.ndarray:
+        """Vectorized membership: which of ``ids`` are bodies of this world."""
+        ids = np.asarray(ids, dtype=np.int64)
+        ok = (ids >= 0) & (ids < self._row_of_id.shape[0])
+        ok[ok] = self._row_of_id[ids[ok]] >= 0
+        return ok
+
     def __contains__(self, body_id: int) -> bool:
         return 0 <= body_id < self._row_of_id.shape[0] and self._row_of_id[body_id] >= 0
 
