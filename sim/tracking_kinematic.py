@@ -39,6 +39,8 @@ class KinematicKalmanFilter:
     ``(S, 3)``. ``velocity_correction`` applies the seed's §2.4.6 step: after each update the
     derivatives are replaced by finite differences of the filtered positions. ``noise_forgetting``
     switches on the adaptive measurement noise (residual-based, forgetting factor in (0, 1)).
+    ``initial_variance`` gives one variance per derivative; by default the position starts with
+    the measurement variance and the derivatives with 1 (m/s)² and 100 (m/s²)².
     """
 
     def __init__(
@@ -64,16 +66,19 @@ class KinematicKalmanFilter:
         n = self.sensors * AXES
         self._q = self._per_axis(process_noise, "process noise")
         self._r = self._per_axis(measurement_noise, "measurement noise")
-        if initial_variance is None:
-            initial_variance = (float(self._r.max()), 1.0, 100.0)[:order]
-        if len(initial_variance) != order or min(initial_variance) <= 0.0:
+        if initial_variance is not None and (
+            len(initial_variance) != order or min(initial_variance) <= 0.0
+        ):
             raise TrackingError(f"need {order} positive initial variances, got {initial_variance}")
         self._rows, self._cols = _upper_triangle(order)
         self._x = np.zeros((order, n))
         self._x[0] = position.reshape(-1)
-        diagonal = self._rows == self._cols
         self._c = np.zeros((self._rows.size, n))
-        self._c[diagonal] = np.asarray(initial_variance, dtype=float)[self._rows[diagonal], None]
+        for entry, (i, j) in enumerate(zip(self._rows, self._cols, strict=True)):
+            if i == j:
+                # Default: the first measurement is as good as any, derivatives are unknown.
+                default = self._r if i == 0 else (1.0, 100.0)[i - 1]
+                self._c[entry] = default if initial_variance is None else initial_variance[i]
         self.velocity_correction = velocity_correction
         self.noise_forgetting = noise_forgetting
         self.noise_floor = noise_floor

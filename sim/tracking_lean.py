@@ -62,13 +62,16 @@ class LeanTracker:
         self._axes = [(float(x), 0.0) for x in position]
         q = _three(process_noise, "process noise")
         r = _three(measurement_noise, "measurement noise")
-        pos_var, vel_var = initial_variance or (max(r), 1.0)
-        if min(pos_var, vel_var) <= 0.0:
+        if initial_variance is not None and min(initial_variance) <= 0.0:
             raise TrackingError(f"initial variances must be positive, got {initial_variance}")
         shared = noise_forgetting is None and len(set(q)) == 1 and len(set(r)) == 1
         distinct = 1 if shared else AXES
         self._q, self._r = q[:distinct], r[:distinct]
-        self._blocks: list[Block] = [(float(pos_var), 0.0, float(vel_var))] * distinct
+        # Default as in the batch filter: position variance = measurement variance, velocity 1.
+        pos_var, vel_var = initial_variance or (None, 1.0)
+        self._blocks: list[Block] = [
+            (ra if pos_var is None else float(pos_var), 0.0, float(vel_var)) for ra in self._r
+        ]
         self.velocity_correction = velocity_correction
         self.noise_forgetting = noise_forgetting
         self.noise_floor = noise_floor
