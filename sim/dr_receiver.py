@@ -4,9 +4,11 @@ Every remote entity is extrapolated from its latest update at frame time. When a
 arrives, the entity does not jump to the new extrapolation: the table snapshots what it
 showed at that moment (position, velocity, acceleration, orientation, angular velocity),
 keeps extrapolating that snapshot, and blends from it to the new extrapolation with a
-smoothstep weight over ``blend_time`` seconds (projective velocity blending). The weight
-has zero slope at both ends, so shown position and velocity stay continuous, and an update
-arriving mid-blend simply starts a new blend from what is on screen. Orientation blends the
+smoothstep weight (projective velocity blending). The weight has zero slope at both ends, so
+shown position and velocity stay continuous, and an update arriving mid-blend simply starts
+a new blend from what is on screen. A blend lasts ``blend_time`` or the time since the
+entity's previous update, whichever is shorter: an entity updated every tick then follows
+its updates at once instead of lagging behind a chain of restarted blends. Orientation blends the
 same way by slerp. Entities silent for longer than ``timeout`` (DIS: 12 s) are dropped.
 """
 
@@ -24,6 +26,7 @@ from .orientation import from_rotation_vector, slerp
 DEFAULT_TIMEOUT = 12.0  # s: 2.4 x the 5 s heartbeat
 DEFAULT_BLEND_TIME = 0.25  # s
 _DERIVATIVE_STEP = 1e-3  # s, for the acceleration of a body-axis path
+_MIN_BLEND = 1e-3  # s, for two updates of one entity at the same instant
 
 
 @dataclass
@@ -31,6 +34,7 @@ class _Snapshot:
     """What was on screen when the latest update arrived, extrapolated on its own."""
 
     time: np.ndarray
+    blend: np.ndarray  # seconds this blend lasts
     position: np.ndarray
     velocity: np.ndarray  # world axes
     acceleration: np.ndarray  # world axes
@@ -64,6 +68,7 @@ class RemoteEntityTable:
         self.state = DRState.empty(0)
         self.last_update = np.zeros(0)
         self._snap = _Snapshot(
+            np.zeros(0),
             np.zeros(0),
             np.zeros((0, 3)),
             np.zeros((0, 3)),
@@ -121,6 +126,7 @@ class RemoteEntityTable:
         snap.angular_velocity[rows] = (
             keep * snap.angular_velocity[rows] + take * old.angular_velocity
         )
+        snap.blend[rows] = np.clip(now - self.last_update[rows], _MIN_BLEND, self.blend_time)
         snap.time[rows] = now
         snap.position[rows] = p
         snap.velocity[rows] = v
@@ -137,7 +143,15 @@ class RemoteEntityTable:
         p, q = state.at(now)
         # A snapshot one blend time old: the weight is already 1, a new entity shows at once.
         zeros = np.zeros((n, 3))
-        fresh = _Snapshot(np.full(n, now - self.blend_time), p, zeros, zeros, q, zeros)
+        fresh = _Snapshot(
+            np.full(n, now - self.blend_time),
+            np.full(n, self.blend_time),
+            p,
+            zeros,
+            zeros,
+            q,
+            zeros,
+        )
         snap = self._snap
         self._snap = _Snapshot(
             *(np.concatenate((getattr(snap, f), getattr(fresh, f))) for f in _SNAP_FIELDS)
@@ -160,13 +174,13 @@ class RemoteEntityTable:
         new = self.state.take(rows)
         new_p, new_q = new.at(now)
         old_p, old_q = snap.at(now)
-        weight, slope = _smoothstep((now - snap.time) / self.blend_time)
+        weight, slope = _smoothstep((now - snap.time) / snap.blend)
         tau = (now - snap.time)[:, None]
         old_v = snap.velocity + snap.acceleration * tau
         w = weight[:, None]
         p = old_p + w * (new_p - old_p)
         v = (1.0 - w) * old_v + w * new.velocity_at(now)
-        v += (slope / self.blend_time)[:, None] * (new_p - old_p)
+        v += (slope / snap.blend)[:, None] * (new_p - old_p)
         q = slerp(old_q, new_q, weight)
         return p, q, v, weight
 
@@ -195,4 +209,12 @@ class RemoteEntityTable:
         self._order = np.argsort(self.ids, kind="stable")
 
 
-_SNAP_FIELDS = ("time", "position", "velocity", "acceleration", "orientation", "angular_velocity")
+_SNAP_FIELDS = (
+    "time",
+    "blend",
+    "position",
+    "velocity",
+    "acceleration",
+    "orientation",
+    "angular_velocity",
+)

@@ -62,10 +62,12 @@ def test_smoothing_has_no_jumps_and_converges(second_update_at):
         shown_q.append(q[0])
     shown_p, shown_q = np.array(shown_p), np.array(shown_q)
     step = np.linalg.norm(np.diff(shown_p, axis=0), axis=1)
-    # plain motion (~3.5 m/s) plus at most 1.5x the mean correction speed of the blend
-    assert step.max() <= frame * (3.6 + 1.5 * 2.5 / blend)
+    # plain motion (~3.5 m/s) plus at most 1.5x the mean correction speed of the blend; a
+    # blend lasts at most the time since the entity's previous update
+    shortest = min(blend, second_update_at - 0.3)
+    assert step.max() <= frame * (3.6 + 1.5 * 2.5 / shortest)
     turn = angle_between(shown_q[:-1], shown_q[1:])
-    assert turn.max() <= frame * (1.0 + 1.5 * 0.8 / blend) + 1e-9
+    assert turn.max() <= frame * (1.0 + 1.5 * 0.8 / shortest) + 1e-9
     # after the blend, what is shown is the plain extrapolation
     end = times[-1]
     p, q = table.extrapolated(end)
