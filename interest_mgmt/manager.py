@@ -161,9 +161,14 @@ class InterestManager:
         ent = order[flat]
         row = key_sub[owner]
         observer = self.subscribers[row]
-        not_self = ent != observer
-        ent, row, observer = ent[not_self], row[not_self], observer[not_self]
         offset = positions[ent] - positions[observer]
+        # cheap distance cut first: beyond the observer's widest focus and both auras nothing
+        # can be perceived or touched, so the per-medium work runs only on plausible pairs
+        reach = np.maximum(profile.focus.max(axis=1)[observer],
+                           profile.aura.max(axis=1)[observer] + profile.aura.max(axis=1)[ent])
+        near = (np.einsum("ij,ij->i", offset, offset) < reach.astype(np.float64) ** 2) & (
+            ent != observer)
+        ent, row, observer, offset = ent[near], row[near], observer[near], offset[near]
         forward = forward_vectors(np.asarray(orientations)[observer])
         level, aura = pair_awareness(offset, forward, profile, observer, ent)
         r = self.n_rooms
