@@ -88,7 +88,9 @@ def pair_awareness(offset: np.ndarray, forward: np.ndarray, profile: AwarenessPr
         g = 1.0 - d[:, None] / profile.nimbus[observed]
     level = np.clip(np.minimum(f, g), 0.0, 1.0)
     level = np.nan_to_num(level, copy=False)
-    facing = np.einsum("ij,ij->i", offset, forward) >= profile.cone_cos[observer] * d
+    cone = profile.cone_cos[observer]
+    # a full sphere (cos <= -1) must not lose a pair to float32 rounding of d
+    facing = (cone <= -1.0) | (np.einsum("ij,ij->i", offset, forward) >= cone * d)
     level[:, Medium.VISUAL] *= facing
     reach = profile.aura[observer] + profile.aura[observed]
     bits = (d[:, None] < reach) << np.arange(N_MEDIA, dtype=np.uint8)
