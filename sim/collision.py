@@ -5,6 +5,7 @@ shape-pair type (the only loop is over pair *types* and mesh instances, never bo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -120,7 +121,7 @@ def _pair_margin(world: World, snap: Snapshot, a: np.ndarray, b: np.ndarray, dt:
 
 
 def find_contacts(world: World, dt: float, config: CollisionConfig,
-                  cache: CollisionCache) -> Contacts:
+                  cache: CollisionCache, backend: Any = None) -> Contacts:
     """All contacts (including speculative ones within the margin) for this step."""
     snap = Snapshot.of(world)
     a, b, mesh_pairs = _candidate_pairs(world, snap, dt, config, cache)
@@ -135,8 +136,15 @@ def find_contacts(world: World, dt: float, config: CollisionConfig,
     seg_p, seg_q, radius = core_segments(snap.pos, snap.rot, snap.dims)
     parts: list[Contacts] = []
 
-    for sel, ends in ((np.nonzero((ta == S) & (tb == S))[0], False),
-                      (np.nonzero((ta <= C) & (tb == C))[0], True)):
+    sphere_sel = np.nonzero((ta == S) & (tb == S))[0]
+    if backend is not None and backend.name == "opencl" and sphere_sel.shape[0]:
+        x, y = a[sphere_sel], b[sphere_sel]
+        depth, normal, point = backend.sphere_pairs(x, y, snap.pos, snap.dims[:, 0])
+        keep = depth > -margin[sphere_sel]
+        parts.append(Contacts(x[keep], y[keep], point[keep], normal[keep], depth[keep],
+                              np.zeros(int(keep.sum()), dtype=np.int64)))
+        sphere_sel = sphere_sel[:0]
+    for sel, ends in ((sphere_sel, False), (np.nonzero((ta <= C) & (tb == C))[0], True)):
         if sel.shape[0]:
             x, y = a[sel], b[sel]
             parts.append(round_round(x, y, seg_p[x], seg_q[x], radius[x], seg_p[y], seg_q[y],

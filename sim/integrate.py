@@ -4,6 +4,8 @@ resulting motion. Kinematic bodies turn their pose targets into velocities here.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from . import quat
@@ -29,12 +31,16 @@ def kinematic_velocities(world: World, dt: float) -> np.ndarray:
 
 
 def integrate_positions(world: World, dt: float, displacement: np.ndarray,
-                        rotation: np.ndarray, targets: np.ndarray) -> None:
+                        rotation: np.ndarray, targets: np.ndarray, backend: Any = None) -> None:
     """Move bodies by the solver's displacement and rotation; targets land exactly."""
     moving = ((world.kind == BodyKind.DYNAMIC) & world.awake) | (world.kind == BodyKind.KINEMATIC)
     rows = np.nonzero(moving)[0]
-    world.position[rows] += displacement[rows]
-    world.orientation[rows] = quat.integrate(world.orientation[rows], rotation[rows] / dt, dt)
+    if backend is not None and backend.name == "opencl":
+        backend.integrate(world.position, world.orientation, displacement, rotation, rows)
+    else:
+        world.position[rows] += displacement[rows]
+        world.orientation[rows] = quat.integrate(world.orientation[rows], rotation[rows] / dt,
+                                                 dt)
     world.position[targets] = world.target_position[targets]
     world.orientation[targets] = world.target_orientation[targets]
     world.has_target[targets] = False

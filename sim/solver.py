@@ -18,6 +18,7 @@ a bouncing body is corrected for the time of impact inside the step.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -210,8 +211,48 @@ class _Batch:
         bd.w[b] = wb + np.einsum("mk,mkj->mj", delta, j.ib[i])
 
 
+class _Targets:
+    """Per-sub-step velocity targets from the contact depth re-estimated from motion."""
+
+    def __init__(self, depth: np.ndarray, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
+                 rb: np.ndarray, n: np.ndarray, h: float, config: SolverConfig) -> None:
+        self.depth, self.a, self.b, self.ra, self.rb, self.n = depth, a, b, ra, rb, n
+        self.h, self.baumgarte, self.slop = h, config.baumgarte, config.slop
+        self.max_push = config.max_push_speed
+
+    def __call__(self, disp: np.ndarray, turn: np.ndarray) -> np.ndarray:
+        a, b = self.a, self.b
+        closing = dot((disp[b] + np.cross(turn[b], self.rb))
+                      - (disp[a] + np.cross(turn[a], self.ra)), self.n)
+        depth = self.depth - closing
+        push = np.minimum(self.baumgarte * np.maximum(depth - self.slop, 0.0) / self.h,
+                          self.max_push)
+        return np.where(depth < 0.0, depth / self.h, push)
+
+
+def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_dv: np.ndarray,
+              target: _Targets, h: float, substeps: int, iterations: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The numpy sub-step loop: gravity, warm start, colour sweeps, motion."""
+    bodies, j = batch.bodies, batch.j
+    total = np.zeros(lam.shape[0])
+    disp = np.zeros((bodies.n, 3))
+    turn = np.zeros((bodies.n, 3))
+    for _ in range(substeps):
+        bodies.v += gravity_dv
+        goal = target(disp, turn)
+        bodies.apply(batch.a, batch.b, target.ra, target.rb, np.einsum("mk,mkj->mj", lam, j.d))
+        for _ in range(iterations):
+            for idx in colors:
+                batch.sweep(idx, lam, goal[idx])
+        total += lam[:, 0]
+        disp += bodies.v * h
+        turn += bodies.w * h
+    return total, disp, turn
+
+
 def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
-          cache: SolverCache) -> tuple[SolveResult, SolverCache, _Bodies]:
+          cache: SolverCache, backend: Any = None) -> tuple[SolveResult, SolverCache, _Bodies]:
     """Resolve all contacts over ``dt`` in sub-steps; gravity is applied here too.
 
     Contacts are detected once per step; each sub-step re-estimates every contact's depth
@@ -242,23 +283,13 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
         prev = match_previous(pair, anchor, cache, config.match_distance)
         hit = prev >= 0
         lam[hit] = cache.impulse[prev[hit]] * config.warm_start
-    total = np.zeros(m)
-    disp = np.zeros((bodies.n, 3))
-    turn = np.zeros((bodies.n, 3))
-    for _ in range(config.substeps):
-        bodies.v += gravity_dv
-        closing = dot((disp[b] + np.cross(turn[b], rb)) - (disp[a] + np.cross(turn[a], ra)), n)
-        depth = contacts.depth - closing
-        target = np.where(depth < 0.0, depth / h,
-                          np.minimum(config.baumgarte * np.maximum(depth - config.slop, 0.0) / h,
-                                     config.max_push_speed))
-        bodies.apply(a, b, ra, rb, n * lam[:, 0:1] + t1 * lam[:, 1:2] + t2 * lam[:, 2:3])
-        for _ in range(config.iterations):
-            for idx in colors:
-                batch.sweep(idx, lam, target[idx])
-        total += lam[:, 0]
-        disp += bodies.v * h
-        turn += bodies.w * h
+    target = _Targets(contacts.depth, a, b, ra, rb, n, h, config)
+    if backend is not None and backend.name != "numpy":
+        total, disp, turn = backend.substeps(batch, colors, lam, gravity_dv, target, h,
+                                             config.substeps, config.iterations)
+    else:
+        total, disp, turn = _substeps(batch, colors, lam, gravity_dv, target, h,
+                                      config.substeps, config.iterations)
 
     pos_fix = np.zeros((bodies.n, 3))
     rot_fix = np.zeros((bodies.n, 3))

@@ -8,9 +8,11 @@ inputs give bit-identical results (the replay issue relies on it).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from .backend import select_backend
 from .collision import CollisionCache, CollisionConfig, find_contacts
 from .contacts import Contacts
 from .coupling import apply_couplings
@@ -29,6 +31,7 @@ class StepConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     sleep: SleepConfig = field(default_factory=SleepConfig)
     event_impulse: float = 0.05  # N s: weaker first touches raise no event
+    backend: str = "numpy"  # "numpy" (reference, bit-reproducible), "opencl" or "auto"
 
 
 @dataclass
@@ -38,6 +41,8 @@ class StepCache:
     collision: CollisionCache = field(default_factory=CollisionCache)
     solver: SolverCache = field(default_factory=SolverCache.empty)
     touching: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    backend_name: str = ""
+    backend: Any = None
 
 
 @dataclass
@@ -64,16 +69,20 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
     cache = world.contact_cache
     if not isinstance(cache, StepCache):
         cache = world.contact_cache = StepCache()
+    if cache.backend_name != config.backend:
+        cache.backend, cache.backend_name = select_backend(config.backend), config.backend
     targets = kinematic_velocities(world, dt)
     apply_couplings(world, dt)
-    contacts = find_contacts(world, dt, config.collision, cache.collision)
+    contacts = find_contacts(world, dt, config.collision, cache.collision, cache.backend)
     if config.sleep.enabled:
         wake_touched(world, contacts.a, contacts.b, config.sleep)
-    result, cache.solver, bodies = solve(world, contacts, dt, config.solver, cache.solver)
+    result, cache.solver, bodies = solve(world, contacts, dt, config.solver, cache.solver,
+                                        cache.backend)
     moving = (world.kind == BodyKind.DYNAMIC) & world.awake
     world.linear_velocity[moving] = bodies.v[moving]
     world.angular_velocity[moving] = bodies.w[moving]
-    integrate_positions(world, dt, result.displacement, result.rotation, targets)
+    integrate_positions(world, dt, result.displacement, result.rotation, targets,
+                        cache.backend)
     touching = result.normal_impulse > 0.0
     update_sleep(world, dt, contacts.a[touching], contacts.b[touching], config.sleep)
     pair = pair_keys(world.id[contacts.a], world.id[contacts.b])
