@@ -280,8 +280,9 @@ class HapticRenderer:
                         tx: float, ty: float, tz: float) -> tuple[float, float, float]:
         """Seed's restoring vector: p_n = p_c+Δt + f_r·(p_c − p_c+Δt), back onto the surface.
 
-        The reset point is re-projected along the ray from the tip through it (two Newton
-        steps on phi along the ray), as the seed prescribes.
+        The reset point is re-projected along the ray from the tip through it, as the seed
+        prescribes; it lies within the friction lag of the surface, so one Newton step on
+        phi along the ray lands on it.
         """
         nx, ny, nz = new
         depth = math.sqrt((nx - tx) ** 2 + (ny - ty) ** 2 + (nz - tz) ** 2)
@@ -292,10 +293,8 @@ class HapticRenderer:
         if s < 1e-12:
             return new
         ux, uy, uz = dx / s, dy / s, dz / s
-        for _ in range(2):
-            phi, gx, gy, gz = field.sample_one(tx + ux * s, ty + uy * s, tz + uz * s)
-            slope = gx * ux + gy * uy + gz * uz
-            if slope < 1e-6:
-                break  # ray grazes the surface: keep the reset point
+        phi, gx, gy, gz = field.sample_one(rx, ry, rz)
+        slope = gx * ux + gy * uy + gz * uz
+        if slope > 1e-6:  # else the ray grazes the surface: keep the reset point
             s -= phi / slope
         return tx + ux * s, ty + uy * s, tz + uz * s
