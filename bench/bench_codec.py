@@ -7,8 +7,11 @@ Measures, in one run and on the same N Entity State PDUs with varied values:
 (b) scalar:  ``dve.protocol.codec.encode`` + ``decode`` of each of the N PDU records;
 (c) opendis: ``serialize`` + ``PduFactory.createPdu`` of each of N pre-built opendis PDUs.
 
-Each figure is PDUs per second for encode + decode, the median of several repeats (the
-garbage collector is paused inside each timed phase, as ``timeit`` does). Before timing,
+Each figure is PDUs per second for encode + decode. The three codecs run in interleaved
+rounds (batch, scalar, opendis, batch, ...), so that load from other processes on this
+shared machine hits all of them alike, and the headline rate is each codec's best round
+(the least disturbed one, as ``timeit`` recommends); the medians are in the JSON too.
+The garbage collector is paused inside each timed phase, as ``timeit`` does. Before timing,
 a sample of rows is checked to give identical bytes from all three codecs (and to decode
 back to the values); the script exits with status 1 if it does not.
 
@@ -221,19 +224,20 @@ def _first_difference(a: bytes, b: bytes) -> int | None:
 # --- timing -------------------------------------------------------------------------------
 
 
-def timed(function: Callable[[], int], repeats: int, label: str) -> list[float]:
-    """Seconds per repeat of ``function`` (which returns how many PDUs it decoded)."""
-    times: list[float] = []
+def timed_rounds(phases: dict[str, Callable[[], int]], repeats: int) -> dict[str, list[float]]:
+    """Seconds per run of each phase, the phases interleaved round by round."""
+    times: dict[str, list[float]] = {name: [] for name in phases}
     for r in range(repeats):
-        gc.collect()
-        gc.disable()
-        try:
-            start = time.perf_counter()
-            count = function()
-            times.append(time.perf_counter() - start)
-        finally:
-            gc.enable()
-        progress(f"  {label} repeat {r + 1}/{repeats}: {times[-1]:.3f} s ({count} PDUs)")
+        for name, function in phases.items():
+            gc.collect()
+            gc.disable()
+            try:
+                start = time.perf_counter()
+                count = function()
+                times[name].append(time.perf_counter() - start)
+            finally:
+                gc.enable()
+            progress(f"  round {r + 1}/{repeats} {name}: {times[name][-1]:.3f} s ({count} PDUs)")
     return times
 
 
@@ -283,7 +287,7 @@ def report(metrics: dict[str, float], times: dict[str, list[float]]) -> dict[str
         return result
     table = Table(title=f"Entity State encode + decode, n = {metrics['n']:,}")
     table.add_column("codec")
-    table.add_column("PDUs/s (median)", justify="right")
+    table.add_column("PDUs/s (best round)", justify="right")
     table.add_column("repeats (s)", justify="right")
     table.add_column("vs opendis", justify="right")
     table.add_column("target", justify="right")
@@ -326,13 +330,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"SANITY FAILURE: {problem}", file=sys.stderr)
         return 1
 
-    times = {
-        "batch": timed(lambda: run_batch(batch), repeats, "batch"),
-        "scalar": timed(lambda: run_scalar(pdus), repeats, "scalar"),
-        "opendis": timed(lambda: run_opendis(theirs), repeats, "opendis"),
-    }
-    rates = {name: n / statistics.median(values) for name, values in times.items()}
+    times = timed_rounds(
+        {
+            "batch": lambda: run_batch(batch),
+            "scalar": lambda: run_scalar(pdus),
+            "opendis": lambda: run_opendis(theirs),
+        },
+        repeats,
+    )
+    rates = {name: n / min(values) for name, values in times.items()}
+    medians = {name: n / statistics.median(values) for name, values in times.items()}
     metrics: dict[str, float] = {
+        "batch_pdus_per_s_median": medians["batch"],
+        "scalar_pdus_per_s_median": medians["scalar"],
+        "opendis_pdus_per_s_median": medians["opendis"],
         "batch_pdus_per_s": rates["batch"],
         "scalar_pdus_per_s": rates["scalar"],
         "opendis_pdus_per_s": rates["opendis"],

@@ -13,11 +13,14 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .errors import BadVersion, EncodeError, LengthMismatch, NonFiniteValue, UnknownPduType
-from .header import DIS_VERSION, READABLE_VERSIONS, PduType, ProtocolFamily
+from .codec import decode
+from .errors import EncodeError, LengthMismatch, UnknownPduType
+from .header import DIS_VERSION, PduType, ProtocolFamily
+from .wordplan import WordPlan
 
 ESPDU_SIZE = 144
 
+#: The Entity Type record (kind, domain, country, category, subcategory, specific, extra).
 _ENTITY_TYPE = [
     ("kind", "u1"),
     ("domain", "u1"),
@@ -49,7 +52,7 @@ ESPDU_DTYPE = np.dtype(
         ("orientation", ">f4", (3,)),
         ("appearance", ">u4"),
         ("dr_algorithm", "u1"),
-        ("dr_other_parameters", "u1", (15,)),
+        ("dr_other_parameters", "V15"),  # opaque to the codec: copied as one element
         ("dr_linear_acceleration", ">f4", (3,)),
         ("dr_angular_velocity", ">f4", (3,)),
         ("marking_character_set", "u1"),
@@ -58,6 +61,7 @@ ESPDU_DTYPE = np.dtype(
     ]
 )
 assert ESPDU_DTYPE.itemsize == ESPDU_SIZE
+_PLAN = WordPlan(ESPDU_DTYPE)
 
 _FLOAT_COLUMNS = (
     "linear_velocity",
@@ -128,93 +132,120 @@ class EntityStateBatch:
         return EntityStateBatch(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
 
 
-def _set_entity_type(column: np.ndarray, values: np.ndarray) -> None:
-    for i, (name, _) in enumerate(_ENTITY_TYPE):
-        column[name] = values[:, i]
+def _check_int_column(name: str, values: np.ndarray, wire: np.dtype) -> None:
+    """Refuse values the wire type cannot hold (numpy's cast would wrap them silently)."""
+    values = np.asarray(values)
+    if np.can_cast(values.dtype, wire.newbyteorder("="), "safe"):
+        return
+    if values.dtype.kind not in "iub":
+        raise EncodeError(f"{name}: {values.dtype} is not an integer column")
+    info = np.iinfo(wire)
+    bad = (values < info.min) | (values > info.max)
+    if bad.any():
+        row = int(np.flatnonzero(bad.reshape(len(values), -1).any(axis=1))[0])
+        raise EncodeError(f"{name} out of range for {wire} in batch row {row}")
 
 
-def _get_entity_type(column: np.ndarray) -> np.ndarray:
-    return np.stack([column[name].astype(np.int32) for name, _ in _ENTITY_TYPE], axis=1)
+def _check_ints(batch: EntityStateBatch) -> None:
+    for name in (
+        "exercise_id",
+        "timestamp",
+        "pdu_status",
+        "entity_id",
+        "force_id",
+        "appearance",
+        "dr_algorithm",
+        "marking_character_set",
+        "capabilities",
+    ):
+        _check_int_column(name, getattr(batch, name), ESPDU_DTYPE[name].base)
+    _check_int_column("dr_other_parameters", batch.dr_other_parameters, np.dtype(np.uint8))
+    for name in ("entity_type", "alternative_entity_type"):
+        column = np.asarray(getattr(batch, name))
+        for i, (part, code) in enumerate(_ENTITY_TYPE):
+            _check_int_column(f"{name}.{part}", column[:, i], np.dtype(code))
+    marking = np.asarray(batch.marking)
+    if marking.dtype.kind != "S":
+        raise EncodeError(f"marking must be a bytes (S11) column, not {marking.dtype}")
+    if marking.dtype.itemsize > 11:
+        long = np.char.str_len(marking) > 11
+        if long.any():
+            row = int(np.flatnonzero(long)[0])
+            raise EncodeError(f"marking longer than 11 bytes in batch row {row}")
 
 
 def encode_entity_states(batch: EntityStateBatch) -> bytes:
     """The wire bytes of every entity's ESPDU, back to back (``len(batch) * 144`` bytes)."""
-    n = len(batch)
+    _check_ints(batch)
+    _check_floats(batch)
+    columns: dict[str, np.ndarray | int] = {f.name: getattr(batch, f.name) for f in fields(batch)}
+    columns["dr_other_parameters"] = _as_void15(batch.dr_other_parameters)
+    columns.update(
+        protocol_version=DIS_VERSION,
+        pdu_type=int(PduType.ENTITY_STATE),
+        protocol_family=int(ProtocolFamily.ENTITY_INFORMATION),
+        length=ESPDU_SIZE,
+        padding=0,
+        number_of_variable_parameters=0,
+    )
+    return _PLAN.encode(columns, len(batch))
+
+
+def _as_void15(values: np.ndarray) -> np.ndarray:
+    data = np.ascontiguousarray(values, np.uint8)
+    if data.ndim != 2 or data.shape[1] != 15:
+        raise EncodeError(f"dr_other_parameters must be (N, 15) bytes, not {data.shape}")
+    return data.view("V15").reshape(len(data))
+
+
+def _check_floats(batch: EntityStateBatch) -> None:
+    """Refuse NaN, infinity and values a float32 field would turn into infinity.
+
+    The whole-column test is the fast path; rows are located only when one fails.
+    """
+    limit = float(np.finfo(np.float32).max)
     for name in _FLOAT_COLUMNS:
-        column = getattr(batch, name)
-        if not np.isfinite(column).all():
-            bad = int(np.flatnonzero(~np.isfinite(column).all(axis=1))[0])
-            raise EncodeError(f"non-finite {name} in batch row {bad}")
-    out = np.zeros(n, ESPDU_DTYPE)
-    out["protocol_version"] = DIS_VERSION
-    out["exercise_id"] = batch.exercise_id
-    out["pdu_type"] = PduType.ENTITY_STATE
-    out["protocol_family"] = ProtocolFamily.ENTITY_INFORMATION
-    out["timestamp"] = batch.timestamp
-    out["length"] = ESPDU_SIZE
-    out["pdu_status"] = batch.pdu_status
-    out["entity_id"] = batch.entity_id
-    out["force_id"] = batch.force_id
-    _set_entity_type(out["entity_type"], batch.entity_type)
-    _set_entity_type(out["alternative_entity_type"], batch.alternative_entity_type)
-    for name in _FLOAT_COLUMNS:
-        out[name] = getattr(batch, name)
-    out["appearance"] = batch.appearance
-    out["dr_algorithm"] = batch.dr_algorithm
-    out["dr_other_parameters"] = batch.dr_other_parameters
-    out["marking_character_set"] = batch.marking_character_set
-    out["marking"] = batch.marking
-    out["capabilities"] = batch.capabilities
-    return out.tobytes()
+        column = np.asarray(getattr(batch, name))
+        narrowing = name != "location" and column.dtype != np.float32
+        if np.isfinite(column).all() and not (narrowing and np.abs(column).max() > limit):
+            continue
+        bad = ~np.isfinite(column).all(axis=1)
+        if narrowing:
+            bad |= (np.abs(np.nan_to_num(column)) > limit).any(axis=1)
+        raise EncodeError(f"non-finite {name} in batch row {int(np.flatnonzero(bad)[0])}")
 
 
 def decode_entity_states(block: bytes | memoryview) -> EntityStateBatch:
     """Struct-of-arrays from back-to-back 144-byte ESPDUs, every PDU checked at once."""
     if len(block) % ESPDU_SIZE:
         raise LengthMismatch(f"{len(block)} bytes is not a whole number of 144-byte ESPDUs")
-    rec = np.frombuffer(block, ESPDU_DTYPE)
-    _check_block(rec)
-    return EntityStateBatch(
-        entity_id=rec["entity_id"].astype(np.uint16),
-        location=rec["location"].astype(np.float64),
-        linear_velocity=rec["linear_velocity"].astype(np.float32),
-        orientation=rec["orientation"].astype(np.float32),
-        dr_algorithm=rec["dr_algorithm"].copy(),
-        dr_linear_acceleration=rec["dr_linear_acceleration"].astype(np.float32),
-        dr_angular_velocity=rec["dr_angular_velocity"].astype(np.float32),
-        entity_type=_get_entity_type(rec["entity_type"]),
-        alternative_entity_type=_get_entity_type(rec["alternative_entity_type"]),
-        force_id=rec["force_id"].copy(),
-        appearance=rec["appearance"].astype(np.uint32),
-        capabilities=rec["capabilities"].astype(np.uint32),
-        marking=rec["marking"].copy(),
-        marking_character_set=rec["marking_character_set"].copy(),
-        dr_other_parameters=rec["dr_other_parameters"].copy(),
-        timestamp=rec["timestamp"].astype(np.uint32),
-        exercise_id=rec["exercise_id"].copy(),
-        pdu_status=rec["pdu_status"].copy(),
-    )
+    cols = _PLAN.decode(block)
+    _check_block(block, cols)
+    for name in (
+        "protocol_version",
+        "pdu_type",
+        "protocol_family",
+        "length",
+        "padding",
+        "number_of_variable_parameters",
+    ):
+        del cols[name]
+    n = len(cols["timestamp"])
+    cols["dr_other_parameters"] = cols["dr_other_parameters"].view(np.uint8).reshape(n, 15)
+    return EntityStateBatch(**cols)
 
 
-def _check_block(rec: np.ndarray) -> None:
+def _check_block(block: bytes | memoryview, cols: dict[str, np.ndarray]) -> None:
     """Raise the same error class the scalar codec would for the first bad PDU."""
-    version_ok = np.isin(rec["protocol_version"], list(READABLE_VERSIONS))
-    if not version_ok.all():
-        row = int(np.flatnonzero(~version_ok)[0])
-        raise BadVersion(f"row {row}: protocol version {rec['protocol_version'][row]}")
-    type_ok = rec["pdu_type"] == PduType.ENTITY_STATE
-    if not type_ok.all():
-        row = int(np.flatnonzero(~type_ok)[0])
-        raise UnknownPduType(f"row {row}: PDU type {rec['pdu_type'][row]} in an ESPDU block")
-    length_ok = (rec["length"] == ESPDU_SIZE) & (rec["number_of_variable_parameters"] == 0)
-    if not length_ok.all():
-        row = int(np.flatnonzero(~length_ok)[0])
-        raise LengthMismatch(
-            f"row {row}: length {rec['length'][row]} with "
-            f"{rec['number_of_variable_parameters'][row]} variable parameters in a 144-byte block"
-        )
+    version = cols["protocol_version"]
+    ok = (version == 7) | (version == 6)
+    ok &= cols["pdu_type"] == PduType.ENTITY_STATE
+    ok &= cols["length"] == ESPDU_SIZE
+    ok &= cols["number_of_variable_parameters"] == 0
     for name in _FLOAT_COLUMNS:
-        finite = np.isfinite(rec[name]).all(axis=1)
-        if not finite.all():
-            row = int(np.flatnonzero(~finite)[0])
-            raise NonFiniteValue(f"row {row}: NaN or infinity in {name}")
+        ok &= np.isfinite(cols[name]).all(axis=1)
+    if ok.all():
+        return
+    row = int(np.flatnonzero(~ok)[0])
+    decode(bytes(block[row * ESPDU_SIZE : (row + 1) * ESPDU_SIZE]))  # raises its error
+    raise UnknownPduType(f"row {row}: PDU type {cols['pdu_type'][row]} in an ESPDU block")

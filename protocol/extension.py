@@ -16,6 +16,7 @@ field's type hint (finite floats, list limits from ``field(metadata={"max_len": 
 from __future__ import annotations
 
 import dataclasses
+import struct
 import typing
 from collections.abc import Callable
 from dataclasses import field
@@ -61,7 +62,12 @@ class ExtensionPdu:
             raise EncodeError(str(exc)) from exc
         for name, value in checked.items():
             object.__setattr__(self, name, value)
-        size = HEADER_SIZE + len(self._pack_body())
+        try:
+            HEADER.pack(*PduHeader._make(self.header))
+            body = self._pack_body()
+        except (struct.error, OverflowError, UnicodeEncodeError, TypeError, ValueError) as exc:
+            raise EncodeError(f"{type(self).__name__}: {exc}") from exc
+        size = HEADER_SIZE + len(body)
         if size > MAX_PDU_SIZE:
             raise OversizeMessage(f"{type(self).__name__} of {size} bytes above the DIS maximum")
         header = PduHeader._make(self.header)._replace(
@@ -112,7 +118,7 @@ class ExtensionPdu:
         if not isinstance(body, dict):
             raise SchemaMismatch(f"{cls.__name__} body is a {type(body).__name__}, not a map")
         version = body.pop("v", None)
-        if version != cls.SCHEMA_VERSION:
+        if type(version) is not int or version != cls.SCHEMA_VERSION:
             raise SchemaMismatch(
                 f"{cls.__name__} body schema version {version!r}, "
                 f"this build reads {cls.SCHEMA_VERSION}"

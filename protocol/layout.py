@@ -111,6 +111,7 @@ class RecordLayout:
         self.size = struct.calcsize(">" + self.code)
         self.width = sum(width(spec) for _, spec in fields)
         self.float_slots = float_slots(fields)
+        self.raw_slots = raw_slots(fields)
         self.plain = all(isinstance(spec, Scalar | Pad) for _, spec in fields)
         RecordLayout.registry[cls] = self
         namespace = codegen_namespace(fields)
@@ -162,6 +163,27 @@ def float_slots(fields: Sequence[tuple[str, Any]], base: int = 0) -> list[int]:
             slots.append(index)
         index += width(spec)
     return slots
+
+
+def raw_slots(fields: Sequence[tuple[str, Any]], base: int = 0) -> list[tuple[int, int]]:
+    """(flat index, size) of every raw byte field, for the too-long check."""
+    slots: list[tuple[int, int]] = []
+    index = base
+    for _, spec in fields:
+        if isinstance(spec, type):
+            slots.extend(raw_slots(layout_of(spec).fields, index))
+        elif isinstance(spec, Scalar) and spec.kind is bytes:
+            slots.append((index, spec.size))
+        index += width(spec)
+    return slots
+
+
+def check_raw_lengths(values: Sequence[Any], slots: Sequence[tuple[int, int]]) -> None:
+    """Refuse a raw byte value longer than its field (struct would cut it silently)."""
+    for index, size in slots:
+        value = values[index]
+        if isinstance(value, bytes | bytearray | memoryview) and len(value) > size:
+            raise EncodeError(f"{len(value)} bytes for a {size}-byte field")
 
 
 def codegen_namespace(fields: Sequence[tuple[str, Any]]) -> dict[str, Any]:

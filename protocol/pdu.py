@@ -19,12 +19,14 @@ from .layout import (
     Count,
     Pad,
     Scalar,
+    check_raw_lengths,
     codegen_namespace,
     compile_lambda,
     field_expr,
     finite_check_source,
     first_non_finite,
     float_slots,
+    raw_slots,
     value_to_flat_expr,
     width,
     wire_code,
@@ -65,6 +67,7 @@ class Pdu(tuple):
         cls.fixed_struct = struct.Struct(">" + "".join(wire_code(spec) for _, spec in fields))
         cls._n_fixed = sum(width(spec) for _, spec in fields)
         cls._float_slots = float_slots(fields)
+        cls._raw_slots = raw_slots(fields)
         namespace = codegen_namespace(fields)
         cls._finite = compile_lambda(f"v: {finite_check_source(cls._float_slots)}", namespace)
         cls.field_specs = {}
@@ -126,9 +129,11 @@ class Pdu(tuple):
             pdu_type=int(cls.PDU_TYPE), protocol_family=int(cls.FAMILY), length=length
         )
         flat = cls._flatten(header, values, counts)
+        check_raw_lengths(flat, cls._raw_slots)
         try:
-            cls.fixed_struct.pack(*flat)
-        except struct.error as exc:
+            # keep the wire values (float32 rounding, padded raw fields) so p == decode(encode(p))
+            flat = cls.fixed_struct.unpack(cls.fixed_struct.pack(*flat))
+        except (struct.error, OverflowError) as exc:
             raise EncodeError(f"{cls.__name__}: value out of range for its field: {exc}") from exc
         if not cls._finite(flat):
             slot = first_non_finite(flat, cls._float_slots)
@@ -154,7 +159,12 @@ class Pdu(tuple):
 
     def replace(self, **changes: Any) -> Pdu:
         """A copy with some fields changed (lengths and counts recomputed)."""
-        return type(self)(**{**self.fields(), **changes})
+        fields = self.fields()
+        for name, _ in self.TAILS:
+            count_name = _count_field_name(type(self), name)
+            if name in changes and count_name not in changes:
+                fields.pop(count_name, None)  # recompute the count from the new tail
+        return type(self)(**{**fields, **changes})
 
     def __eq__(self, other: object) -> bool:
         return type(self) is type(other) and tuple.__eq__(self, other)  # type: ignore[arg-type]

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from .errors import EncodeError, LengthMismatch, TruncatedPdu
-from .layout import layout_of
+from .layout import check_raw_lengths, layout_of
 from .records import RecordSet, VariableDatum
 
 
@@ -46,9 +46,13 @@ class RecordList(_RecordSequence):
         pack = self.struct.pack
         to_flat = self.layout.to_flat
         make = self.record_cls._make
+        slots = self.layout.raw_slots
         try:
-            return b"".join(pack(*to_flat(make(item))) for item in value)
-        except (struct.error, TypeError) as exc:
+            flats = [to_flat(make(item)) for item in value]
+            for flat in flats:
+                check_raw_lengths(flat, slots)
+            return b"".join(pack(*flat) for flat in flats)
+        except (struct.error, TypeError, OverflowError) as exc:
             raise EncodeError(f"bad {self.record_cls.__name__}: {exc}") from exc
 
     def decode(self, view: memoryview | bytes, offset: int, count: int) -> tuple[bytes, int]:
