@@ -13,6 +13,8 @@ Policies, all with the DIS defaults 1 m / 3 degrees / 5 s heartbeat:
 
 * ``every_tick``: every entity sends every 30 Hz tick;
 * ``fpw``: DIS FPW for every entity, publish on threshold crossing or heartbeat;
+* ``fpw_pos_only``: the same without the orientation bound (FPW cannot follow rotation at
+  all, so this is the kinder reference for its position behaviour);
 * ``ours``: start from a per-kind algorithm and let the shadow-model policy of
   ``dve.sim.dr_publisher`` switch per entity to the candidate that would have lasted longest.
 
@@ -255,6 +257,11 @@ def policies(rec: Recording) -> dict[str, DeadReckoningPublisher]:
         # heartbeat 0: "due" at every tick, so every entity sends every tick
         "every_tick": DeadReckoningPublisher(n, DRAlgorithm.FPW, adaptive=False, heartbeat=0.0),
         "fpw": DeadReckoningPublisher(n, DRAlgorithm.FPW, adaptive=False),
+        # FPW cannot follow any rotation, so with the 3 degree bound every spinning or rolling
+        # body sends every tick; this reference drops the orientation bound (ours keeps it)
+        "fpw_pos_only": DeadReckoningPublisher(
+            n, DRAlgorithm.FPW, adaptive=False, orientation_threshold=np.inf
+        ),
         "ours": DeadReckoningPublisher(n, rec.start_algorithm, adaptive=True),
     }
 
@@ -279,7 +286,7 @@ def main() -> int:
 
     metrics: dict[str, float] = {"entities": n, "seconds": seconds}
     print(
-        f"\n{'policy':<11}{'category':<9}{'upd/ent/s':>10}{'p50 m':>8}{'p99 m':>8}"
+        f"\n{'policy':<13}{'category':<9}{'upd/ent/s':>10}{'p50 m':>8}{'p99 m':>8}"
         f"{'max m':>8}{'p99 sm':>8}{'max sm':>8}{'p99 deg':>8}"
     )
     for name, o in outcomes.items():
@@ -301,7 +308,7 @@ def main() -> int:
                 "p99_orientation_error_deg": float(np.percentile(r, 99)),
             }
             print(
-                f"{name:<11}{cat:<9}{rate:>10.3f}{row['p50_error_m']:>8.3f}"
+                f"{name:<13}{cat:<9}{rate:>10.3f}{row['p50_error_m']:>8.3f}"
                 f"{row['p99_error_m']:>8.3f}{row['max_error_m']:>8.3f}"
                 f"{row['p99_smoothed_error_m']:>8.3f}{row['max_smoothed_error_m']:>8.3f}"
                 f"{row['p99_orientation_error_deg']:>8.2f}"
@@ -321,9 +328,12 @@ def main() -> int:
     metrics["fpw_fewer_updates_than_every_tick"] = 1.0 - outcomes["fpw"].updates.sum() / every
     metrics["updates_ratio_ours_over_fpw"] = ratio
     metrics["updates_ratio_ours_over_fpw_without_spinners"] = ratio_no_spin
+    ratio_pos_only = outcomes["ours"].updates.sum() / outcomes["fpw_pos_only"].updates.sum()
+    metrics["updates_ratio_ours_over_fpw_pos_only"] = ratio_pos_only
     print(
         f"\nours: {100 * fewer_vs_every:.1f} % fewer updates than every tick; "
-        f"ours/FPW = {ratio:.3f} (without spinners {ratio_no_spin:.3f}); "
+        f"ours/FPW = {ratio:.3f} (without spinners {ratio_no_spin:.3f}, "
+        f"vs FPW without orientation bound {ratio_pos_only:.3f}); "
         f"p99 error ours {metrics['ours_p99_error_m']:.3f} m, "
         f"FPW {metrics['fpw_p99_error_m']:.3f} m"
     )
