@@ -178,3 +178,27 @@ def test_default_world_settles_without_penetration() -> None:
     assert res is not None
     assert res.contacts.depth.max() < 0.01
     assert np.all(w.position[:, 2] > -0.01)
+
+
+def test_ball_and_crate_on_mesh_ramp() -> None:
+    from importlib import resources
+
+    from dve.sim.mesh import load_mesh
+
+    with resources.as_file(resources.files("dve.sim") / "data" / "ramp.obj") as path:
+        ramp = load_mesh(path)  # wedge rising along +x from 0 to 1.5 m over 6 m
+    w = World()
+    _ground(w)
+    w.add_body(shapes.mesh(ramp), (0, 0, 0), kind=BodyKind.STATIC)
+    ball = w.row(w.add_body(shapes.sphere(0.2), (5.0, 1.0, 1.25 + 0.25), friction=0.8))
+    theta = np.arctan(1.5 / 6.0)
+    tilt = [0.0, np.sin(-theta / 2), 0.0, np.cos(-theta / 2)]  # lie flat on the slope
+    crate = w.row(w.add_body(shapes.box((0.2, 0.2, 0.2)),
+                             (3.0, 3.0, 0.75 + 0.2 / np.cos(theta) + 0.005), tilt, friction=1.0))
+    for _ in range(120):
+        res = step(w, 1 / 120, NO_SLEEP)
+    slope_z = 1.5 * w.position[ball, 0] / 6.0
+    assert w.position[ball, 0] < 4.5  # rolled down
+    assert w.position[ball, 2] > slope_z  # on top of the surface, not through it
+    assert abs(w.position[crate, 0] - 3.0) < 0.02  # friction 1.0 > tan(14 deg): stays put
+    assert res.contacts.depth.max() < 0.01
