@@ -8,7 +8,8 @@ Measures, in one run:
     signed distance on random points near the surface;
 (b) one tool: ``HapticRenderer.step_tool`` per tick on a scripted 1 kHz path that dips in
     and out of the tube while sliding around it (free flight, first contact, sliding with
-    friction, release), µs per evaluation p50/p99;
+    friction, release), µs per evaluation p50/p99, and how far the proxy strays from the
+    surface (|phi(proxy)|, p99 over contact ticks);
 (c) five tools (a hand's fingertips) on phase-shifted paths, µs per ``step`` call;
 (d) the peer: ``trimesh.proximity.signed_distance`` on the same mesh, µs per point in one
     batch call and per single-point call (what a servo loop would pay per query), and
@@ -101,6 +102,7 @@ def run_tools(grid: SignedDistanceGrid, n_tools: int, ticks: int,
                                   n_tools=n_tools)
         renderer.reset(pos[0] + [0.0, 0.0, 0.01])
         touching = np.zeros(ticks, dtype=bool)
+        off_surface = []
         if n_tools == 1:
             plist, vlist = pos[:, 0].tolist(), vel[:, 0].tolist()
 
@@ -116,8 +118,12 @@ def run_tools(grid: SignedDistanceGrid, n_tools: int, ticks: int,
         for k in range(ticks):
             renderer.step(pos[k], vel[k])
             touching[k] = renderer.contact_body[0] >= 0
+            if touching[k]:
+                off_surface.append(abs(grid.potential_one(*renderer.proxies[0])))
         contact = float(touching.mean())
-    return best_round(samples), contact
+    stats = best_round(samples)
+    stats["proxy_off_surface_p99_um"] = float(np.quantile(off_surface, 0.99)) * 1e6
+    return stats, contact
 
 
 def peer_trimesh(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[float, float]:
@@ -180,6 +186,7 @@ def main() -> None:
         "single_tool_wall_p50_us": one["wall_p50"],
         "single_tool_wall_p99_us": one["wall_p99"],
         "single_tool_contact_fraction": contact_one,
+        "proxy_off_surface_p99_um": one["proxy_off_surface_p99_um"],
         "servo_period_free_fraction": 1.0 - one["p99"] / SERVO_PERIOD_US,
         "five_tools_p50_us_per_tick": five["p50"],
         "five_tools_p99_us_per_tick": five["p99"],

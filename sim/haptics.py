@@ -99,7 +99,7 @@ class HapticRenderer:
     """
 
     def __init__(self, bodies: Sequence[HapticBody], device: DeviceProfile, n_tools: int = 1,
-                 min_step: float = 5e-4, max_slide: float = 0.01, slide_iterations: int = 2,
+                 min_step: float = 5e-4, max_slide: float = 0.01, slide_iterations: int = 1,
                  max_march_steps: int = 64) -> None:
         if n_tools < 1:
             raise HapticsError(f"need at least one tool, got {n_tools}")

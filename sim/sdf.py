@@ -67,6 +67,8 @@ class SignedDistanceGrid:
         ny, nz = self.shape[1], self.shape[2]
         self._strides = (4 * ny * nz, 4 * nz, 4)
         self._bounds = (*self.origin.tolist(), *self.upper.tolist())
+        self._last_cell = tuple(int(n) - 2 for n in self.shape)
+        self._inv_spacing = 1.0 / self.spacing
         self.bounding_radius = float(np.linalg.norm(np.maximum(np.abs(self.origin),
                                                                np.abs(self.upper))))
 
@@ -106,10 +108,16 @@ class SignedDistanceGrid:
         x0, y0, z0, x1, y1, z1 = self._bounds
         if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
             return None
-        inv = 1.0 / self.spacing
-        nx, ny, nz = self.shape
+        inv = self._inv_spacing
         fx, fy, fz = (x - x0) * inv, (y - y0) * inv, (z - z0) * inv
-        ix, iy, iz = min(int(fx), nx - 2), min(int(fy), ny - 2), min(int(fz), nz - 2)
+        ix, iy, iz = int(fx), int(fy), int(fz)
+        lx, ly, lz = self._last_cell  # a point on the upper face belongs to the last cell
+        if ix > lx:
+            ix = lx
+        if iy > ly:
+            iy = ly
+        if iz > lz:
+            iz = lz
         sx, sy, sz = self._strides
         return ix * sx + iy * sy + iz * sz, fx - ix, fy - iy, fz - iz  # type: ignore[return-value]
 
