@@ -67,6 +67,11 @@ class SignedDistanceGrid:
         ny, nz = self.shape[1], self.shape[2]
         self._strides = (4 * ny * nz, 4 * nz, 4)
         self._bounds = (*self.origin.tolist(), *self.upper.tolist())
+        self._packed_nodes = packed.reshape(-1, 4)
+        self._node_strides = np.array([ny * nz, nz, 1])
+        self._corner_offsets = np.array([a * ny * nz + b * nz + c for a in (0, 1)
+                                         for b in (0, 1) for c in (0, 1)])
+        self._last_cell_array = np.array(self.shape) - 2
         self._last_cell = tuple(int(n) - 2 for n in self.shape)
         self._inv_spacing = 1.0 / self.spacing
         self.bounding_radius = float(np.linalg.norm(np.maximum(np.abs(self.origin),
@@ -79,16 +84,16 @@ class SignedDistanceGrid:
         outside = p - clamped
         out_dist = np.linalg.norm(outside, axis=1)
         f = (clamped - self.origin) / self.spacing
-        i = np.minimum(f.astype(np.int64), np.array(self.shape) - 2)
+        i = np.minimum(f.astype(np.int64), self._last_cell_array)
         t = f - i
-        phi = np.zeros(p.shape[0])
-        grad = np.zeros((p.shape[0], 3))
-        for corner in range(8):
-            bits = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
-            w = np.prod(np.where(bits, t, 1.0 - t), axis=1)
-            idx = tuple((i + bits).T)
-            phi += w * self.values[idx]
-            grad += w[:, None] * self.gradients[idx]
+        # One gather of the 8 corners' (phi, gx, gy, gz), weights as an outer product.
+        corners = self._packed_nodes[(i @ self._node_strides)[:, None] + self._corner_offsets]
+        wx = np.stack((1.0 - t[:, 0], t[:, 0]), axis=1)
+        wy = np.stack((1.0 - t[:, 1], t[:, 1]), axis=1)
+        wz = np.stack((1.0 - t[:, 2], t[:, 2]), axis=1)
+        w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(-1, 8)
+        mixed = np.einsum("nc,nck->nk", w, corners)
+        phi, grad = mixed[:, 0], mixed[:, 1:]
         far = out_dist > 0.0
         phi = np.where(far, out_dist + self.margin, phi)
         grad = np.where(far[:, None], outside / np.where(far, out_dist, 1.0)[:, None], grad)
