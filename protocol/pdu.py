@@ -58,6 +58,7 @@ class Pdu(tuple):
     _flatten: ClassVar[Any]
     _finite: ClassVar[Any]
     _float_slots: ClassVar[list[int]]
+    _single_slots: ClassVar[list[int]]
     _count_slots: ClassVar[dict[str, int]]
     decode_body: ClassVar[Any]
 
@@ -67,9 +68,12 @@ class Pdu(tuple):
         cls.fixed_struct = struct.Struct(">" + "".join(wire_code(spec) for _, spec in fields))
         cls._n_fixed = sum(width(spec) for _, spec in fields)
         cls._float_slots = float_slots(fields)
+        cls._single_slots = float_slots(fields, single_only=True)
         cls._raw_slots = raw_slots(fields)
         namespace = codegen_namespace(fields)
-        cls._finite = compile_lambda(f"v: {finite_check_source(cls._float_slots)}", namespace)
+        cls._finite = compile_lambda(
+            f"v: {finite_check_source(cls._float_slots, cls._single_slots)}", namespace
+        )
         cls.field_specs = {}
         cls._count_slots = {}
         public: list[str] = []
@@ -235,6 +239,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         "_tn": tuple.__new__,
         "_cls": cls,
         "_slots": cls._float_slots,
+        "_sum": sum,
         "_first": first_non_finite,
         "NonFiniteValue": NonFiniteValue,
         "LengthMismatch": LengthMismatch,
@@ -246,7 +251,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         f"    if n < {size}:",
         f"        raise TruncatedPdu(f'{cls.__name__} needs {size} bytes, PDU has {{n}}')",
         "    v = _unpack(view)",
-        f"    if not ({finite_check_source(cls._float_slots)}):",
+        f"    if not ({finite_check_source(cls._float_slots, cls._single_slots)}):",
         f"        raise NonFiniteValue(f'{cls.__name__}: NaN or infinity in wire slot '"
         "f'{_first(v, _slots)}')",
     ]
