@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+
 from netns import NetNamespace, inside_private_namespace, private_namespace
 
 

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
 from dve.protocol.errors import CaptureError
 from dve.protocol.pcap import (
     LINKTYPE_ETHERNET,
@@ -31,8 +34,6 @@ from dve.protocol.pcap import (
     read_udp_payloads,
     write_pcap,
 )
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 PAYLOAD = b"\x07\x01\x01\x01" + bytes(range(40))
 V6_SRC = bytes.fromhex("fe800000000000000000000000000001")

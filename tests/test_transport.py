@@ -13,6 +13,7 @@ import os
 import socket
 
 import pytest
+
 from dve.protocol.bundle import bundle, unbundle
 from dve.protocol.header import DIS_VERSION, HEADER, HEADER_SIZE, PduType, ProtocolFamily
 from dve.protocol.transport import (
@@ -26,6 +27,7 @@ from dve.protocol.transport import (
     check_group,
     new_event_loop,
 )
+
 from netns import NetNamespace, entered
 
 RECV_TIMEOUT_S = 2.0
