@@ -28,6 +28,7 @@ import numpy as np
 from . import quat
 from .haptics_device import DeviceProfile, HapticsError, Material
 from .haptics_shapes import DistanceField
+from .world import World
 
 _NO_BODY = -1
 Vec3 = tuple[float, float, float]
@@ -81,6 +82,23 @@ class HapticBody:
         cx, cy, cz = self.position
         rx, ry, rz = x - cx, y - cy, z - cz
         return vx + wy * rz - wz * ry, vy + wz * rx - wx * rz, vz + wx * ry - wy * rx
+
+
+def follow_world(bodies: Sequence[HapticBody], world: World, ids: Sequence[int]) -> None:
+    """Copy pose and velocity of world entities ``ids`` onto the matching haptic bodies.
+
+    Called once per physics frame (not per servo tick): between frames the haptic loop
+    renders the last pose, as CHAI3D does with its slower simulation thread.
+    """
+    rows = world.rows(np.asarray(ids, dtype=np.int64))
+    if len(bodies) != rows.shape[0]:
+        raise HapticsError(f"{len(bodies)} haptic bodies but {rows.shape[0]} entity ids")
+    position = world.position[rows].tolist()
+    orientation = world.orientation[rows].tolist()
+    linear = world.linear_velocity[rows].tolist()
+    angular = world.angular_velocity[rows].tolist()
+    for body, p, q, v, w in zip(bodies, position, orientation, linear, angular, strict=True):
+        body.set_pose(p, q, v, w)
 
 
 def _unit(gx: float, gy: float, gz: float) -> tuple[float, float, float]:

@@ -12,11 +12,12 @@ from hypothesis import strategies as st
 
 from dve.sim import quat, shapes
 from dve.sim.errors import ShapeError
-from dve.sim.haptics import HapticBody, HapticRenderer
+from dve.sim.haptics import HapticBody, HapticRenderer, follow_world
 from dve.sim.haptics_device import DEVICES, DeviceProfile, HapticsError, Material
 from dve.sim.haptics_shapes import BoxField, PlaneField, SphereField, field_for_shape
 from dve.sim.mesh import TriangleMesh
 from dve.sim.sdf import build_signed_distance_grid
+from dve.sim.world import World
 
 STIFF = DeviceProfile("test", max_stiffness=1e6, max_force=1e6)
 SPRING = Material(stiffness=500.0, damping=0.0)
@@ -167,6 +168,27 @@ def test_body_moving_onto_a_resting_tool_pushes_it_out() -> None:
     body.set_pose((0.048, 0.0, 0.0), quat.IDENTITY, linear_velocity=(-1.0, 0.0, 0.0))
     f = r.step(ZERO, ZERO)[0]
     assert f[0] < 0.0 and f[0] == pytest.approx(-500.0 * 0.002, rel=0.02)
+
+
+def test_haptic_body_follows_a_world_entity() -> None:
+    world = World()
+    world.add_body(shapes.sphere(1.0), (5.0, 0.0, 0.0))  # another entity, not touched
+    box_id = world.add_body(shapes.box((0.05, 0.05, 0.05)), (0.0, 0.0, 0.0))
+    damped = Material(stiffness=500.0, damping=2.0)
+    body = HapticBody(field_for_shape(shapes.box((0.05, 0.05, 0.05))), damped)
+    row = world.row(box_id)
+    world.position[row] = (0.2, 0.0, 0.0)
+    world.orientation[row] = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), math.pi / 2)
+    world.linear_velocity[row] = (0.0, 0.0, 0.3)
+    follow_world([body], world, [box_id])
+    assert body.position == (0.2, 0.0, 0.0) and body.linear_velocity == (0.0, 0.0, 0.3)
+    r = HapticRenderer([body], STIFF)
+    r.reset(np.array([[0.2, 0.0, 0.08]]))
+    f = r.step(np.array([[0.2, 0.0, 0.049]]), ZERO)[0]
+    # spring 500 N/m * 1 mm plus damping of the surface moving up into the tool at 0.3 m/s
+    np.testing.assert_allclose(f, [0.0, 0.0, 0.5 + 2.0 * 0.3], atol=1e-9)
+    with pytest.raises(HapticsError):
+        follow_world([body, body], world, [box_id])
 
 
 @settings(max_examples=25, deadline=None)
