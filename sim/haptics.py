@@ -187,8 +187,8 @@ class HapticRenderer:
                 j = _NO_BODY  # tip is on the free side: try to follow it
         if j == _NO_BODY:
             hit, j = self._march(start, (px, py, pz))
-            if j == _NO_BODY:
-                return self._release(i, px, py, pz)
+            if j == _NO_BODY:  # free: the proxy joins the tip (or gets as far as it could)
+                return self._release(i, *hit)
             old_contact = previous if self._body[i] == j else None
             contact = self.bodies[j].to_local(*hit)
             normal = None
@@ -198,6 +198,7 @@ class HapticRenderer:
         return self._touch(i, j, contact, normal, old_contact, px, py, pz, vx, vy, vz)
 
     def _release(self, i: int, px: float, py: float, pz: float) -> tuple[float, float, float]:
+        """Free proxy at p, no force; a proxy short of the tip goes on from there next tick."""
         self._proxy[i] = (px, py, pz)
         self._body[i] = _NO_BODY
         self._force[i] = (0.0, 0.0, 0.0)
@@ -218,7 +219,11 @@ class HapticRenderer:
 
     def _march(self, a: tuple[float, float, float],
                b: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:
-        """Farthest free point on segment a→b and the body blocking it (−1 if none)."""
+        """Farthest free point on segment a→b and the body blocking it (−1 if none).
+
+        After ``max_march_steps`` the march stops where it got to, short of b: the proxy
+        then lags the tip for a tick rather than jumping past a surface it has not seen.
+        """
         ax, ay, az = a
         dx, dy, dz = b[0] - ax, b[1] - ay, b[2] - az
         length = math.sqrt(dx * dx + dy * dy + dz * dz)

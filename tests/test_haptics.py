@@ -75,6 +75,15 @@ def test_no_pass_through_a_1cm_wall_on_a_5cm_step(kind: str) -> None:
     assert np.all(f == 0.0) and r.contact_body[0] == -1
 
 
+def test_a_march_cut_short_never_jumps_the_proxy_past_the_wall() -> None:
+    r = _renderer(WALLS["box"], start=(0.02, 0.0, 0.0), max_march_steps=1)
+    tip = np.array([[-0.03, 0.0, 0.0]])
+    assert np.all(r.step(tip, ZERO) == 0.0)  # got only to the entry face this tick
+    assert r.proxies[0, 0] == pytest.approx(0.005, abs=1e-9)
+    f = r.step(tip, ZERO)[0]
+    assert f[0] > 0.0 and r.proxies[0, 0] == pytest.approx(0.005, abs=1e-4)
+
+
 def test_naive_gradient_force_would_push_out_of_the_far_side() -> None:
     # Why the proxy matters: behind the wall the potential is positive (no contact there).
     field = WALLS["grid"]
