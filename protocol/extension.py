@@ -294,3 +294,55 @@ class NackPdu(ExtensionPdu):
 
     channel: int
     ranges: tuple[tuple[int, int], ...] = field(default=(), metadata={"max_len": 256})
+
+
+@extension_pdu(pdu_type=159)
+class EventSequencePdu(ExtensionPdu):
+    """Sequence number of the event PDU that follows it in the same datagram."""
+
+    channel: int
+    sequence: int
+
+
+@extension_pdu(pdu_type=160)
+class GonePdu(ExtensionPdu):
+    """Recovery answer: events before ``first_available`` are no longer kept."""
+
+    channel: int
+    first_available: int
+
+
+@extension_pdu(pdu_type=161)
+class AuthTrailerPdu(ExtensionPdu):
+    """HMAC over the datagram before it, with a per-session counter against replays."""
+
+    session_token: bytes
+    counter: int
+    mac: bytes
+
+
+# --- intents and status ----------------------------------------------------------------
+
+
+@extension_pdu(pdu_type=162)
+class AvatarControlPdu(ExtensionPdu):
+    """A client's wish for its kinematic avatar (the server clamps and applies it)."""
+
+    entity_id: EntityId
+    velocity: Vec3
+    yaw_rate: float = 0.0
+
+
+@extension_pdu(pdu_type=163)
+class StatusRequestPdu(ExtensionPdu):
+    """Asks the server for its live summary (``dve status``)."""
+
+    nonce: int
+
+
+@extension_pdu(pdu_type=164)
+class StatusReportPdu(ExtensionPdu):
+    """The server's live summary: named numbers."""
+
+    nonce: int
+    stats: dict[str, float] = field(default_factory=dict, metadata={"max_len": 256})

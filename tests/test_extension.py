@@ -20,8 +20,12 @@ from dve.protocol.codec import decode, decode_datagram, encode
 from dve.protocol.extension import (
     EXTENSION_FAMILY,
     EXTENSION_PDUS,
+    AuthTrailerPdu,
+    AvatarControlPdu,
+    EventSequencePdu,
     ExtensionPdu,
     ForceFeedbackPdu,
+    GonePdu,
     GroupPlan,
     HapticStatePdu,
     HeartbeatPdu,
@@ -30,6 +34,8 @@ from dve.protocol.extension import (
     LeavePdu,
     MediumInterest,
     NackPdu,
+    StatusReportPdu,
+    StatusRequestPdu,
     TrackerSensor,
     TrackerStatePdu,
     WelcomePdu,
@@ -157,6 +163,25 @@ EXTENSION_STRATEGIES: dict[type, Any] = {
     NackPdu: st.builds(
         NackPdu, header=headers, channel=ints, ranges=tuples_of(st.tuples(ints, ints), 30)
     ),
+    EventSequencePdu: st.builds(EventSequencePdu, header=headers, channel=ints, sequence=ints),
+    GonePdu: st.builds(GonePdu, header=headers, channel=ints, first_available=ints),
+    AuthTrailerPdu: st.builds(
+        AuthTrailerPdu, header=headers, session_token=tokens, counter=ints, mac=tokens
+    ),
+    AvatarControlPdu: st.builds(
+        AvatarControlPdu,
+        header=headers,
+        entity_id=entity_ids,
+        velocity=vec3,
+        yaw_rate=floats,
+    ),
+    StatusRequestPdu: st.builds(StatusRequestPdu, header=headers, nonce=ints),
+    StatusReportPdu: st.builds(
+        StatusReportPdu,
+        header=headers,
+        nonce=ints,
+        stats=st.dictionaries(texts, floats, max_size=10),
+    ),
 }
 
 DVE_TYPES = (
@@ -169,6 +194,12 @@ DVE_TYPES = (
     HapticStatePdu,
     ForceFeedbackPdu,
     NackPdu,
+    EventSequencePdu,
+    GonePdu,
+    AuthTrailerPdu,
+    AvatarControlPdu,
+    StatusRequestPdu,
+    StatusReportPdu,
 )
 extension_pdus = st.one_of(*EXTENSION_STRATEGIES.values())
 
