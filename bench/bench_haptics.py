@@ -10,6 +10,8 @@ Measures, in one run:
     and out of the tube while sliding around it (free flight, first contact, sliding with
     friction, release), µs per evaluation p50/p99, and how far the proxy strays from the
     surface (|phi(proxy)|, p99 over contact ticks);
+    Then, untimed and without friction or damping, |F| against k times the exact depth
+    from trimesh, and the largest force change between two ticks in contact;
 (c) five tools (a hand's fingertips) on phase-shifted paths, µs per ``step`` call;
 (d) the peer: ``trimesh.proximity.signed_distance`` on the same mesh, µs per point in one
     batch call and per single-point call (what a servo loop would pay per query), and
@@ -44,6 +46,7 @@ from dve.sim.sdf import SignedDistanceGrid, build_signed_distance_grid
 
 MAJOR, MINOR = 0.05, 0.015
 SERVO_PERIOD_US = 1000.0
+START_LIFT = np.array([0.0, 0.0, 0.01])  # tools start 1 cm above their path, in free space
 
 
 def _progress(msg: str) -> None:
@@ -100,7 +103,7 @@ def run_tools(grid: SignedDistanceGrid, n_tools: int, ticks: int,
     for _ in range(repeats):
         renderer = HapticRenderer([HapticBody(grid, material)], DEVICES["falcon"],
                                   n_tools=n_tools)
-        renderer.reset(pos[0] + [0.0, 0.0, 0.01])
+        renderer.reset(pos[0] + START_LIFT)
         touching = np.zeros(ticks, dtype=bool)
         off_surface = []
         if n_tools == 1:
@@ -114,7 +117,7 @@ def run_tools(grid: SignedDistanceGrid, n_tools: int, ticks: int,
                 r.step(pos[k], vel[k])
         samples.append(time_ticks(tick, ticks))
         # contact share from an untimed replay (the renderer is deterministic)
-        renderer.reset(pos[0] + [0.0, 0.0, 0.01])
+        renderer.reset(pos[0] + START_LIFT)
         for k in range(ticks):
             renderer.step(pos[k], vel[k])
             touching[k] = renderer.contact_body[0] >= 0
@@ -124,6 +127,28 @@ def run_tools(grid: SignedDistanceGrid, n_tools: int, ticks: int,
     stats = best_round(samples)
     stats["proxy_off_surface_p99_um"] = float(np.quantile(off_surface, 0.99)) * 1e6
     return stats, contact
+
+
+def force_accuracy(mesh: trimesh.Trimesh, grid: SignedDistanceGrid,
+                   ticks: int) -> dict[str, float]:
+    """Frictionless, undamped replay: |F| against k·(exact depth), and the largest tick jump."""
+    k = 1000.0
+    renderer = HapticRenderer([HapticBody(grid, Material(stiffness=k, damping=0.0))],
+                              DEVICES["falcon"])
+    pos, _ = tool_path(ticks, 0.0)
+    renderer.reset(pos[:1] + START_LIFT)
+    forces, touching = np.empty((ticks, 3)), np.zeros(ticks, dtype=bool)
+    for t in range(ticks):
+        forces[t] = renderer.step(pos[t:t + 1], np.zeros((1, 3)))[0]
+        touching[t] = renderer.contact_body[0] >= 0
+    pick = np.flatnonzero(touching)[::10]
+    depth = trimesh.proximity.signed_distance(mesh, pos[pick])  # trimesh: positive inside
+    inside = depth > 0.0
+    err = np.abs(np.linalg.norm(forces[pick], axis=1) - k * depth)[inside]
+    steady = touching[1:] & touching[:-1]
+    jumps = np.linalg.norm(np.diff(forces, axis=0), axis=1)[steady]
+    return {"median_mN": float(np.median(err)) * 1e3, "max_mN": float(err.max()) * 1e3,
+            "max_jump_mN": float(jumps.max()) * 1e3}
 
 
 def peer_trimesh(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[float, float]:
@@ -167,6 +192,8 @@ def main() -> None:
     _progress(f"five tools, {ticks} ticks x {repeats} rounds ...")
     five, contact_five = run_tools(grid, 5, ticks, repeats)
 
+    _progress("force accuracy against trimesh depth ...")
+    accuracy = force_accuracy(mesh, grid, ticks)
     p = near[:1]
     numpy_one = float(np.median(time_ticks(lambda k: grid.sample(p), 2000)[1]))
     x, y, z = p[0].tolist()
@@ -187,6 +214,9 @@ def main() -> None:
         "single_tool_wall_p99_us": one["wall_p99"],
         "single_tool_contact_fraction": contact_one,
         "proxy_off_surface_p99_um": one["proxy_off_surface_p99_um"],
+        "force_vs_exact_depth_error_median_mN": accuracy["median_mN"],
+        "force_vs_exact_depth_error_max_mN": accuracy["max_mN"],
+        "force_max_jump_per_tick_in_contact_mN": accuracy["max_jump_mN"],
         "servo_period_free_fraction": 1.0 - one["p99"] / SERVO_PERIOD_US,
         "five_tools_p50_us_per_tick": five["p50"],
         "five_tools_p99_us_per_tick": five["p99"],
