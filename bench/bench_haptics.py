@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import statistics
 import sys
 import time
@@ -152,10 +153,12 @@ def force_accuracy(mesh: trimesh.Trimesh, grid: SignedDistanceGrid,
 
 
 def peer_trimesh(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[float, float]:
-    """trimesh signed distance: µs per point in one batch call and per single-point call."""
-    t0 = time.perf_counter()
-    trimesh.proximity.signed_distance(mesh, points)
-    batch = (time.perf_counter() - t0) / points.shape[0] * 1e6
+    """trimesh signed distance: µs per point in a batch call (best of 3) and per 1-point call."""
+    batch = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        trimesh.proximity.signed_distance(mesh, points)
+        batch = min(batch, (time.perf_counter() - t0) / points.shape[0] * 1e6)
     _, single = time_ticks(lambda k: trimesh.proximity.signed_distance(mesh, points[k:k + 1]),
                            min(200, points.shape[0]))
     return batch, float(np.median(single))
