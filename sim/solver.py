@@ -122,13 +122,19 @@ class _Bodies:
     def apply(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
               impulse: np.ndarray) -> None:
         """Add contact impulses (on b, minus on a) to the body velocities."""
+        dv, dw = self.response(a, b, ra, rb, impulse)
+        self.v += dv
+        self.w += dw
+
+    def response(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
+                 impulse: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Velocity change of every body from impulses at contacts (summed by bincount)."""
         idx = np.concatenate((a, b))
         lin = np.concatenate((-impulse, impulse))
         ang = np.concatenate((-np.cross(ra, impulse), np.cross(rb, impulse)))
         dp = np.stack([np.bincount(idx, lin[:, k], self.n) for k in range(3)], axis=1)
         dl = np.stack([np.bincount(idx, ang[:, k], self.n) for k in range(3)], axis=1)
-        self.v += dp * self.inv_mass[:, None]
-        self.w += np.einsum("nij,nj->ni", self.inv_inertia, dl)
+        return dp * self.inv_mass[:, None], np.einsum("nij,nj->ni", self.inv_inertia, dl)
 
     def relative_velocity(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
                           rb: np.ndarray) -> np.ndarray:
@@ -309,10 +315,7 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
         t_hit = np.where(contacts.depth[sel] < 0.0,
                          np.clip(contacts.depth[sel] / vn_pre[sel], 0.0, dt), 0.0)
         impulse = n[sel] * (rest[sel, 0] * (dt - t_hit))[:, None]
-        fix = _Bodies.__new__(_Bodies)
-        fix.n, fix.inv_mass, fix.inv_inertia = bodies.n, bodies.inv_mass, bodies.inv_inertia
-        fix.v, fix.w = pos_fix, rot_fix
-        fix.apply(a[sel], b[sel], ra[sel], rb[sel], impulse)
+        pos_fix, rot_fix = bodies.response(a[sel], b[sel], ra[sel], rb[sel], impulse)
 
     result = SolveResult(total, v_pre, disp + pos_fix, turn + rot_fix)
     order = np.argsort(pair, kind="stable")
