@@ -62,6 +62,7 @@ ESPDU_DTYPE = np.dtype(
 )
 assert ESPDU_DTYPE.itemsize == ESPDU_SIZE
 _PLAN = WordPlan(ESPDU_DTYPE)
+_ENTITY_TYPE_MAX = np.array([np.iinfo(np.dtype(code)).max for _, code in _ENTITY_TYPE])
 
 _FLOAT_COLUMNS = (
     "linear_velocity",
@@ -162,8 +163,13 @@ def _check_ints(batch: EntityStateBatch) -> None:
     _check_int_column("dr_other_parameters", batch.dr_other_parameters, np.dtype(np.uint8))
     for name in ("entity_type", "alternative_entity_type"):
         column = np.asarray(getattr(batch, name))
-        for i, (part, code) in enumerate(_ENTITY_TYPE):
-            _check_int_column(f"{name}.{part}", column[:, i], np.dtype(code))
+        bad = (column < 0) | (column > _ENTITY_TYPE_MAX)
+        if bad.any():
+            row, part = (int(i) for i in np.argwhere(bad)[0])
+            raise EncodeError(
+                f"{name}.{_ENTITY_TYPE[part][0]} out of range for {_ENTITY_TYPE[part][1]} "
+                f"in batch row {row}"
+            )
     marking = np.asarray(batch.marking)
     if marking.dtype.kind != "S":
         raise EncodeError(f"marking must be a bytes (S11) column, not {marking.dtype}")

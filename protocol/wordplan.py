@@ -110,9 +110,13 @@ class WordPlan:
                 item = int(value)
                 constants[el.word] |= (item & ((1 << (8 * el.size)) - 1)) << el.shift
                 continue
-            item = value if el.index is None else value[:, el.index]
-            np.left_shift(_as_bits(item, el), np.uint64(el.shift), out=scratch, dtype=np.uint64)
-            np.bitwise_or(planes[el.word], scratch, out=planes[el.word])
+            bits = _as_bits(value if el.index is None else value[:, el.index], el)
+            plane = planes[el.word]
+            if el.shift:
+                np.left_shift(bits, np.uint64(el.shift), out=scratch, dtype=np.uint64)
+                np.bitwise_or(plane, scratch, out=plane)
+            else:
+                np.bitwise_or(plane, bits, out=plane, dtype=np.uint64)
         for word, constant in enumerate(constants):
             if constant:
                 planes[word] |= np.uint64(constant)
@@ -141,9 +145,18 @@ class WordPlan:
             for name, shape in self.shapes.items()
             if self.native[name].kind not in "SV"
         }
+        scratch = np.empty(n, np.uint64)
         for el in self.elements:
             target = out[el.column] if el.index is None else out[el.column][:, el.index]
-            target[...] = _from_bits(planes[el.word], el)
+            bits = planes[el.word]
+            if el.shift:
+                bits = np.right_shift(bits, np.uint64(el.shift), out=scratch)
+            if target.dtype.itemsize == el.size:
+                # same width: reinterpret the target as unsigned, the cast keeps the low bytes
+                np.copyto(target.view(_UNSIGNED[el.size]), bits, casting="unsafe")
+            else:  # a wider integer column: the element's bits alone, sign-extended
+                narrow = bits.astype(_UNSIGNED[el.size])
+                np.copyto(target, narrow.view(_SIGNED[el.size]) if el.kind == "i" else narrow)
         raw = records.view(np.uint8).reshape(n, self.dtype.itemsize)
         for run in self.byte_runs:
             data = np.ascontiguousarray(raw[:, run.offset : run.offset + run.size])
@@ -163,13 +176,3 @@ def _as_bits(values: np.ndarray, el: _Element) -> np.ndarray:
     if el.kind == "i":
         return values.astype(_SIGNED[el.size], copy=False).view(_UNSIGNED[el.size])
     return values.astype(_UNSIGNED[el.size], copy=False)
-
-
-def _from_bits(plane: np.ndarray, el: _Element) -> np.ndarray:
-    bits = plane >> np.uint64(el.shift) if el.shift else plane
-    narrow = bits.astype(_UNSIGNED[el.size]) if el.size < _WORD else bits
-    if el.kind == "f":
-        return narrow.view(_FLOAT[el.size])
-    if el.kind == "i":
-        return narrow.view(_SIGNED[el.size])
-    return narrow
