@@ -1,0 +1,385 @@
+"""The thin client: one session, its sockets, and the tasks that keep it current.
+
+Sequence (docs/SESSION_PROTOCOL.md): Join until Welcome (bounded; the time-out names the
+address tried), join the session group and buffer events, fetch the snapshot, release the
+buffered events after it, join the cell groups around the focus. While running: heartbeat,
+Nack gaps, re-sync on Gone, expire silent entities, follow the focus with the memberships.
+After the server's Stop/Freeze (or its silence past its time-out) the client forgets the
+world and re-sends Join until a restarted server welcomes it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import random
+import time
+from collections.abc import Callable, Sequence
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from dve.protocol.codec import AnyPdu
+from dve.protocol.extension import (
+    AvatarControlPdu,
+    GonePdu,
+    HeartbeatPdu,
+    InterestPdu,
+    LeavePdu,
+    MediumInterest,
+    WelcomePdu,
+)
+from dve.protocol.pdus import StopFreezePdu, TransferOwnershipPdu
+from dve.protocol.records import EntityId
+from dve.protocol.transport import MulticastReceiver, TransportError, UdpEndpoint
+
+from .chat import chat_pdu
+from .config import ClientConfig
+from .errors import ClientError, ServerTimeout
+from .group_sockets import GroupSockets
+from .membership import CellMembership
+from .receiver import DatagramReader
+from .reliability import EventRecovery
+from .remote import Frame, RemoteEntities, entity_key
+from .session import Session
+from .snapshot import fetch_snapshot
+from .stats import ClientStats
+
+TICK = 0.02  # s between maintenance passes
+TRANSFER_REQUEST = 1
+Listener = Callable[[AnyPdu], None]
+
+
+class Client:
+    """A joined session and a live view of the world; use ``async with``."""
+
+    def __init__(self, config: ClientConfig | None = None, *,
+                 clock: Callable[[], float] = time.monotonic,
+                 rng: random.Random | None = None) -> None:
+        self.config = config or ClientConfig()
+        self.clock = clock
+        self.session = Session(self.config.name, self.config.wants_avatar,
+                               self.config.multicast, self.config.secret)
+        self.remote = RemoteEntities(self.config.blend_time, self.config.entity_timeout)
+        self.recovery = EventRecovery(rng)
+        self.reader = DatagramReader()
+        self.stats = ClientStats(drops=self.reader.drops)
+        self.membership: CellMembership | None = None
+        self.focus = np.zeros(3)
+        self.listeners: list[Listener] = []
+        self.failure: BaseException | None = None
+        self._control: UdpEndpoint | None = None
+        self._groups = GroupSockets(self.config.interface, self._listen)
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._welcomed: asyncio.Future[WelcomePdu] | None = None
+        self._busy: asyncio.Task[None] | None = None  # a rejoin or a re-sync in progress
+        self._next_heartbeat = 0.0
+        self._stopped = asyncio.Event()
+        self.last_stop_reason = ""
+
+    # ---------------------------------------------------------------- life cycle
+    async def __aenter__(self) -> Self:
+        await self.start()
+        return self
+
+    async def __aexit__(self, exc_type: type[BaseException] | None,
+                        exc: BaseException | None, tb: TracebackType | None) -> None:
+        await self.close()
+
+    async def start(self) -> WelcomePdu:
+        """Join and late-join; raises :class:`ServerTimeout` when nobody answers."""
+        try:
+            self._control = await UdpEndpoint.open(0, self.config.interface)
+            self._spawn(self._pump(self._control, unicast=True))
+            await self._join(self.config.join_timeout)
+            self._spawn(self._maintain())
+        except BaseException:
+            await self.close()
+            raise
+        assert self.session.welcome is not None
+        return self.session.welcome
+
+    async def close(self, reason: str = "client closed") -> None:
+        """Leave (if joined), stop the tasks, close the sockets; safe to call twice."""
+        if self.session.joined and self._control is not None and not self._control.closed:
+            with contextlib.suppress(OSError, ClientError):
+                await self._send_raw(self.session.leave_datagram(reason))
+            self.session.forget()
+        tasks = [t for t in (*self._tasks, self._busy) if t is not None]
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._tasks.clear()
+        self._busy = None
+        await self._groups.aclose()
+        if self._control is not None:
+            await self._control.aclose()
+            self._control = None
+        self._stopped.set()
+
+    async def run_until_failure(self) -> None:
+        """Wait until the client fails (raised here) or is closed."""
+        await self._stopped.wait()
+        if self.failure is not None:
+            raise self.failure
+
+    # ---------------------------------------------------------------- what it knows
+    @property
+    def welcome(self) -> WelcomePdu | None:
+        return self.session.welcome
+
+    @property
+    def avatar_key(self) -> int | None:
+        welcome = self.session.welcome
+        return None if welcome is None or welcome.avatar is None else entity_key(welcome.avatar)
+
+    def frame(self, now: float | None = None) -> Frame:
+        """Smoothed poses of every remote entity at ``now`` (default: the clock's now)."""
+        return self.remote.frame(self.clock() if now is None else now)
+
+    def summary(self) -> dict[str, float]:
+        now = self.clock()
+        out = self.stats.summary(now, now - self.remote.table.last_update)
+        out["rtt"] = self.session.rtt if self.session.rtt is not None else -1.0
+        out["groups"] = float(len(self.membership.subscribed())) if self.membership else 0.0
+        out["nacks"] = float(self.recovery.nacks_sent())
+        out["duplicates"] = float(self.recovery.duplicates())
+        return out
+
+    def set_focus(self, position: Sequence[float] | np.ndarray) -> None:
+        """Where an observer looks; an avatar client follows its own avatar instead."""
+        self.focus = np.asarray(position, np.float64).reshape(3)
+
+    # ---------------------------------------------------------------- sending
+    async def send(self, pdus: Sequence[AnyPdu]) -> None:
+        """Send PDUs to the server in one datagram, sealed with this session's trailer."""
+        await self._send_raw(self.session.seal([p.encode() for p in pdus]))
+
+    async def control_avatar(self, velocity: Sequence[float], yaw_rate: float = 0.0) -> None:
+        welcome = self._require_avatar()
+        await self.send([AvatarControlPdu(entity_id=welcome.avatar,
+                                          velocity=tuple(map(float, velocity)),
+                                          yaw_rate=float(yaw_rate))])
+
+    async def say(self, text: str) -> None:
+        """A chat line from this client's avatar (the server announces it to everyone)."""
+        welcome = self._require_avatar()
+        await self.send([chat_pdu(welcome.avatar, text)])
+
+    async def request_ownership(self, entity: EntityId) -> None:
+        welcome = self._require_welcome()
+        me = EntityId(welcome.site, welcome.application, 0)
+        await self.send([TransferOwnershipPdu(originating_id=me, receiving_id=me,
+                                              transfer_type=TRANSFER_REQUEST,
+                                              transfer_entity_id=entity)])
+
+    def _require_welcome(self) -> WelcomePdu:
+        if self.session.welcome is None:
+            raise ClientError("not joined to a server")
+        return self.session.welcome
+
+    def _require_avatar(self) -> WelcomePdu:
+        welcome = self._require_welcome()
+        if welcome.avatar is None:
+            raise ClientError("this client has no avatar (join with wants_avatar)")
+        return welcome
+
+    async def _send_raw(self, datagram: bytes) -> None:
+        if self._control is None:
+            raise ClientError("client is closed")
+        await self._control.send([datagram], self.config.control_address)
+        self.stats.count_sent(self.clock(), len(datagram))
+
+    # ---------------------------------------------------------------- joining
+    async def _join(self, timeout: float) -> None:
+        assert self._control is not None
+        started = self.clock()
+        join = self.session.join_datagram()
+        self._welcomed = asyncio.get_running_loop().create_future()
+        deadline = started + timeout
+        while not self._welcomed.done():
+            left = deadline - self.clock()
+            if left <= 0:
+                raise ServerTimeout("Welcome", self.config.control_address, timeout)
+            with contextlib.suppress(TransportError):  # ICMP refusals while the server is away
+                await self._control.send([join], self.config.control_address)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.shield(self._welcomed),
+                                       min(self.config.join_retry, left))
+        welcome = self._welcomed.result()
+        self.stats.join_latency = self.clock() - started
+        await self._late_join(welcome)
+
+    async def _late_join(self, welcome: WelcomePdu) -> None:
+        """Session group first (events buffer), snapshot, then the cell groups."""
+        self.recovery.reset()
+        self.remote.reset()
+        self.membership = CellMembership(welcome.group_plan, self.config.view_radius,
+                                         self.config.margin_cells)
+        if self.config.multicast:
+            await self._groups.join(self.config.session_group, self.config.session_port)
+        self._next_heartbeat = self.clock()
+        await self._resync()
+        await self._follow_focus(force=True)
+
+    async def _resync(self) -> None:
+        welcome = self._require_welcome()
+        self.recovery.begin_resync()
+        started = self.clock()
+        snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
+                                        self.config.snapshot_timeout)
+        now = self.clock()
+        self.stats.snapshot_latency = now - started
+        self.stats.snapshot_entities = snapshot.entities
+        self.remote.reset()
+        if len(snapshot.states):
+            self.remote.apply_states(now, snapshot.states)
+        self.remote.set_owners(snapshot.owners)
+        avatar = self.avatar_key
+        if avatar is not None:
+            row = self.remote.table.rows([avatar])[0]
+            if row >= 0:
+                self.focus = self.remote.table.state.position[row].copy()
+        for _, event in self.recovery.start(snapshot.channels):
+            self._deliver(event)
+
+    def _listen(self, receiver: MulticastReceiver) -> None:
+        self._spawn(self._pump(receiver, unicast=False))
+
+    async def _follow_focus(self, force: bool = False) -> None:
+        """Move the cell-group memberships with the focus; tell the server our interest."""
+        if self.membership is None or self.session.welcome is None:
+            return
+        avatar = self.avatar_key
+        if avatar is not None:
+            row = self.remote.table.rows([avatar])[0]
+            if row >= 0:
+                own = self.remote.table.state.take(np.array([row]))
+                self.focus = own.at(self.clock())[0][0]
+        change = self.membership.update(self.focus)
+        if self.config.multicast:
+            for group, port in change.joins:
+                await self._groups.join(group, port)
+            for group, port in change.leaves:
+                self._groups.leave(group, port)
+        if change or force:
+            await self.send([self._interest(change.subscribed)])
+
+    def _interest(self, groups: tuple[int, ...]) -> InterestPdu:
+        welcome = self._require_welcome()
+        me = welcome.avatar or EntityId(welcome.site, welcome.application, 0)
+        radius = self.config.view_radius
+        return InterestPdu(entity_id=me,
+                           media=(MediumInterest("visual", radius, radius, radius),),
+                           cells=groups[:1024])
+
+    # ---------------------------------------------------------------- receiving
+    def _spawn(self, coroutine) -> None:
+        task = asyncio.get_running_loop().create_task(coroutine)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+
+    def _task_done(self, task: asyncio.Task[None]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None and self.failure is None:
+            self.failure = task.exception()
+            self._stopped.set()
+
+    async def _pump(self, endpoint: UdpEndpoint | MulticastReceiver, unicast: bool) -> None:
+        while True:
+            try:
+                data, sender = await endpoint.recv()
+            except TransportError:
+                if endpoint.closed:
+                    return
+                continue  # an ICMP error from an earlier send; the socket still works
+            if unicast and sender != self.config.control_address:
+                self.reader.drops["foreign_sender"] += 1
+                continue
+            self._on_datagram(data, unicast)
+
+    def _on_datagram(self, data: bytes, unicast: bool) -> None:
+        parsed = self.reader.read(data)
+        if parsed is None:
+            return
+        now = self.clock()
+        self.stats.count_received(now, parsed.pdus, len(data))
+        if unicast:
+            self.session.heard(now)
+        if parsed.states is not None and self.session.joined:
+            self.remote.apply_states(now, parsed.states)
+        for event in parsed.events:
+            if isinstance(event.pdu, StopFreezePdu):
+                self._server_stopped("Stop/Freeze")
+                return
+            if not self.session.joined:
+                continue
+            for pdu in self.recovery.receive(event.channel, event.sequence, event.pdu, now):
+                self._deliver(pdu)
+        for pdu in parsed.others:
+            self._on_control(pdu, now)
+
+    def _on_control(self, pdu: AnyPdu, now: float) -> None:
+        if isinstance(pdu, WelcomePdu):
+            if (self.session.accept_welcome(pdu, now) and self._welcomed is not None
+                    and not self._welcomed.done()):
+                self._welcomed.set_result(pdu)
+        elif isinstance(pdu, HeartbeatPdu):
+            self.session.accept_heartbeat(pdu, now)
+        elif isinstance(pdu, GonePdu):
+            self.recovery.gone(pdu.channel, pdu.first_available)
+        elif isinstance(pdu, StopFreezePdu):
+            self._server_stopped("Stop/Freeze")
+        elif isinstance(pdu, LeavePdu):
+            if self.session.joined and pdu.session_token == self.session.token:
+                self._server_stopped(f"dropped by the server: {pdu.reason}")
+        else:
+            self._deliver(pdu)
+
+    def _deliver(self, pdu: AnyPdu) -> None:
+        self.remote.apply_event(pdu)
+        for listener in self.listeners:
+            listener(pdu)
+
+    # ---------------------------------------------------------------- upkeep
+    def _server_stopped(self, why: str) -> None:
+        """Forget the world and rejoin in the background (the server may be restarting)."""
+        if not self.session.joined:
+            return
+        self.last_stop_reason = why
+        self.session.forget()
+        self.remote.reset()
+        self.recovery.reset()
+        self.stats.rejoins += 1
+        if self._busy is not None:
+            self._busy.cancel()
+        self._busy = asyncio.get_running_loop().create_task(
+            self._join(self.config.rejoin_timeout))
+        self._busy.add_done_callback(self._task_done)
+
+    async def _maintain(self) -> None:
+        while True:
+            await asyncio.sleep(TICK)
+            if not self.session.joined or (self._busy is not None and not self._busy.done()):
+                continue
+            now = self.clock()
+            if now >= self._next_heartbeat:
+                await self._send_raw(self.session.heartbeat_datagram(now))
+                self._next_heartbeat = now + self._require_welcome().heartbeat_interval
+            if self.session.server_lost(now):
+                self._server_stopped("server silent past its time-out")
+                continue
+            nacks = self.recovery.poll(now)
+            if nacks:
+                await self.send(nacks)
+            if self.recovery.resync_needed:
+                self.stats.resyncs += 1
+                self._busy = asyncio.get_running_loop().create_task(self._resync())
+                self._busy.add_done_callback(self._task_done)
+                continue
+            self.remote.expire(now)
+            await self._follow_focus()
+

@@ -1,0 +1,39 @@
+"""Where a client finds its server and how it behaves; one frozen record shared by all parts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dve.protocol.transport import DEFAULT_GROUP, DEFAULT_INTERFACE, DIS_PORT
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """Defaults follow docs/SESSION_PROTOCOL.md (control port 3001, session group port 3000).
+
+    ``view_radius`` is how far around the avatar (or the observer's focus) the client wants
+    Entity State, in metres; it also serves as the aura for chat.
+    """
+
+    server_host: str = DEFAULT_INTERFACE
+    control_port: int = 3001
+    session_group: str = DEFAULT_GROUP
+    session_port: int = DIS_PORT
+    interface: str = DEFAULT_INTERFACE
+    name: str = "client"
+    wants_avatar: bool = False
+    multicast: bool = True
+    secret: bytes | None = None
+    join_timeout: float = 3.0
+    join_retry: float = 0.25
+    snapshot_timeout: float = 5.0
+    entity_timeout: float = 12.0
+    blend_time: float = 0.25
+    view_radius: float = 50.0
+    margin_cells: float = 0.5
+    #: Keep re-sending Join for this long after the server stopped (restart window).
+    rejoin_timeout: float = 60.0
+
+    @property
+    def control_address(self) -> tuple[str, int]:
+        return (self.server_host, self.control_port)

@@ -1,0 +1,115 @@
+"""Turns received datagrams into Entity State batches, sequenced events and other PDUs.
+
+Entity State PDUs (the bulk of the traffic) are collected per datagram and decoded in one
+batch-codec call; everything else goes through the scalar codec. An EventSequence PDU
+tags the event PDU that follows it in the same datagram. A malformed datagram is dropped
+whole and counted by the protocol error's reason, never raised to the caller.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import EventSequencePdu
+from dve.protocol.header import PduType
+from dve.protocol.pdus import EntityStatePdu
+
+from .remote import batch_from_pdus
+
+_ENTITY_STATE = int(PduType.ENTITY_STATE)
+
+
+@dataclass(frozen=True)
+class SequencedEvent:
+    """An event PDU with the channel and sequence its EventSequence gave it."""
+
+    channel: int
+    sequence: int
+    pdu: AnyPdu
+
+
+@dataclass
+class Parsed:
+    """What one datagram held."""
+
+    states: EntityStateBatch | None = None
+    events: list[SequencedEvent] = field(default_factory=list)
+    others: list[AnyPdu] = field(default_factory=list)
+    pdus: int = 0
+
+
+class OrphanSequence(ProtocolError):
+    """An EventSequence PDU with no event PDU after it in its datagram."""
+
+    reason = "orphan_sequence"
+
+
+def parse_datagram(datagram: bytes | memoryview) -> Parsed:
+    """Split and decode one datagram; any bad part raises its :class:`ProtocolError`."""
+    parts = unbundle(datagram)
+    parsed = Parsed(pdus=len(parts))
+    fixed: list[memoryview] = []
+    variable: list[EntityStatePdu] = []
+    tag: EventSequencePdu | None = None
+    for part in parts:
+        if part[2] == _ENTITY_STATE and tag is None:
+            if len(part) == ESPDU_SIZE:
+                fixed.append(part)
+            else:
+                pdu = decode(part)
+                assert isinstance(pdu, EntityStatePdu)
+                variable.append(pdu)
+            continue
+        pdu = decode(part)
+        if isinstance(pdu, EventSequencePdu):
+            if tag is not None:
+                raise OrphanSequence(f"EventSequence {tag.sequence} followed by another one")
+            tag = pdu
+        elif tag is not None:
+            parsed.events.append(SequencedEvent(tag.channel, tag.sequence, pdu))
+            tag = None
+        else:
+            parsed.others.append(pdu)
+    if tag is not None:
+        raise OrphanSequence(f"EventSequence {tag.sequence} ends its datagram")
+    batches = []
+    if fixed:
+        batches.append(decode_entity_states(b"".join(fixed)))
+    if variable:
+        batches.append(batch_from_pdus(variable))
+    if batches:
+        parsed.states = batches[0] if len(batches) == 1 else concat_batches(batches)
+    return parsed
+
+
+def concat_batches(batches: list[EntityStateBatch]) -> EntityStateBatch:
+    """One batch holding the rows of several, in order."""
+    return EntityStateBatch(
+        **{f.name: np.concatenate([getattr(b, f.name) for b in batches])
+           for f in fields(EntityStateBatch)}
+    )
+
+
+class DatagramReader:
+    """:func:`parse_datagram` with drop counting: bad input is tallied, never raised."""
+
+    def __init__(self) -> None:
+        self.drops: Counter[str] = Counter()
+
+    def read(self, datagram: bytes | memoryview) -> Parsed | None:
+        try:
+            return parse_datagram(datagram)
+        except ProtocolError as exc:
+            self.drops[exc.reason] += 1
+            return None
+
+    @property
+    def dropped(self) -> int:
+        return sum(self.drops.values())

@@ -1,0 +1,127 @@
+"""One session with the server: Join/Welcome, Heartbeat, Leave and the AuthTrailer.
+
+Sans-I/O: this object builds the datagrams and digests the answers; :mod:`.client` moves
+them over the control socket. Every client→server datagram after Welcome ends with an
+AuthTrailer whose counter rises strictly (the server drops replays), with an HMAC when a
+shared secret is configured (docs/SESSION_PROTOCOL.md, "Authentication").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+import struct
+from collections.abc import Sequence
+
+from dve.protocol.extension import (
+    AuthTrailerPdu,
+    HeartbeatPdu,
+    JoinPdu,
+    LeavePdu,
+    WelcomePdu,
+)
+
+from .errors import ClientError
+
+_MAC_SIZE = 16
+_COUNTER = struct.Struct(">Q")
+#: The nonce is a msgpack integer; 63 bits keep it a plain signed int everywhere.
+_NONCE_BITS = 63
+
+
+def auth_mac(secret: bytes, token: bytes, counter: int, payload: bytes) -> bytes:
+    """First 16 bytes of HMAC-SHA256(secret, token || counter (u64 BE) || payload)."""
+    digest = hmac.new(secret, token + _COUNTER.pack(counter) + payload, hashlib.sha256)
+    return digest.digest()[:_MAC_SIZE]
+
+
+class NotJoined(ClientError):
+    """A datagram for the server was asked for before a Welcome arrived."""
+
+
+class Session:
+    """Session state: the Join's nonce, the Welcome, the trailer counter, round-trip time."""
+
+    def __init__(self, name: str, wants_avatar: bool, multicast: bool,
+                 secret: bytes | None = None) -> None:
+        self.name = name
+        self.wants_avatar = wants_avatar
+        self.multicast = multicast
+        self.secret = secret
+        self.nonce = 0
+        self.welcome: WelcomePdu | None = None
+        self.counter = 0
+        self.heartbeat_sequence = 0
+        self.rtt: float | None = None
+        self.last_heard = 0.0
+
+    # ---------------------------------------------------------------- join
+    def join_datagram(self) -> bytes:
+        """A Join with a fresh nonce; repeat the *same* bytes on retries (same Welcome back)."""
+        self.nonce = secrets.randbits(_NONCE_BITS)
+        self.welcome = None
+        return JoinPdu(client_name=self.name, nonce=self.nonce,
+                       wants_avatar=self.wants_avatar, multicast=self.multicast).encode()
+
+    def accept_welcome(self, welcome: WelcomePdu, now: float) -> bool:
+        """Take a Welcome that answers our Join; False for another client's or a stale one."""
+        if welcome.nonce != self.nonce or self.welcome is not None:
+            return False
+        self.welcome = welcome
+        self.counter = 0
+        self.heartbeat_sequence = 0
+        self.rtt = None
+        self.last_heard = now
+        return True
+
+    @property
+    def joined(self) -> bool:
+        return self.welcome is not None
+
+    @property
+    def token(self) -> bytes:
+        if self.welcome is None:
+            raise NotJoined("no Welcome yet: join the server first")
+        return self.welcome.session_token
+
+    # ---------------------------------------------------------------- sending
+    def seal(self, pdus: Sequence[bytes]) -> bytes:
+        """One datagram: the encoded PDUs followed by this session's AuthTrailer."""
+        payload = b"".join(pdus)
+        token = self.token
+        self.counter += 1
+        mac = auth_mac(self.secret, token, self.counter, payload) if self.secret else b""
+        return payload + AuthTrailerPdu(session_token=token, counter=self.counter, mac=mac).encode()
+
+    def heartbeat_datagram(self, now: float) -> bytes:
+        self.heartbeat_sequence += 1
+        pdu = HeartbeatPdu(session_token=self.token, sequence=self.heartbeat_sequence,
+                           sent_time=now)
+        return self.seal([pdu.encode()])
+
+    def leave_datagram(self, reason: str = "") -> bytes:
+        return self.seal([LeavePdu(session_token=self.token, reason=reason).encode()])
+
+    # ---------------------------------------------------------------- hearing back
+    def heard(self, now: float) -> None:
+        """Anything unicast from the server proves it is alive."""
+        self.last_heard = now
+
+    def accept_heartbeat(self, echo: HeartbeatPdu, now: float) -> None:
+        """The server's echo of one of our heartbeats: its sent_time gives the round trip."""
+        if self.welcome is None or echo.session_token != self.welcome.session_token:
+            return
+        self.last_heard = now
+        self.rtt = max(0.0, now - echo.sent_time)
+
+    def silent_for(self, now: float) -> float:
+        return now - self.last_heard
+
+    def server_lost(self, now: float) -> bool:
+        """True when the server has been silent for its own time-out."""
+        return self.welcome is not None and self.silent_for(now) > self.welcome.timeout
+
+    def forget(self) -> None:
+        """The server stopped or dropped us: the token is void until the next Welcome."""
+        self.welcome = None

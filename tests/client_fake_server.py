@@ -1,0 +1,302 @@
+"""A small in-test server that speaks docs/SESSION_PROTOCOL.md, for the client tests.
+
+It is not dve's server: no physics, entities move in straight lines at constant velocity.
+It answers Join with Welcome (the same one for a repeated nonce), echoes Heartbeats,
+checks every AuthTrailer, serves the TCP snapshot, sequences its events on the session
+group (and can "lose" chosen ones), answers Nacks from its history or with Gone, relays
+chat as an event and publishes Entity State to each entity's cell group.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import secrets
+import struct
+from collections import Counter
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from dve.interest_mgmt.grid import GridSpec
+from dve.interest_mgmt.groups import GroupPool
+from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
+from dve.protocol.bundle import bundle_fixed, unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.extension import (
+    AuthTrailerPdu,
+    AvatarControlPdu,
+    EventSequencePdu,
+    GonePdu,
+    GroupPlan,
+    HeartbeatPdu,
+    InterestPdu,
+    JoinPdu,
+    LeavePdu,
+    NackPdu,
+    WelcomePdu,
+)
+from dve.protocol.pdus import RemoveEntityPdu, SignalPdu, StopFreezePdu
+from dve.protocol.records import EntityId
+from dve.protocol.transport import MulticastConfig, MulticastSender, UdpEndpoint
+
+SITE = 1
+APP = 1
+CELL = 25.0
+PLAN = GroupPlan(cell_size=CELL, group_base="239.255.1.0", group_count=256, port=3000)
+SESSION_GROUP = "239.255.0.1"
+
+
+@dataclass
+class FakeClient:
+    address: tuple[str, int]
+    token: bytes
+    application: int
+    avatar: EntityId | None
+    welcome: WelcomePdu
+    counter: int = 0
+    interest: InterestPdu | None = None
+
+
+@dataclass
+class FakeWorld:
+    """Entities moving at constant velocity (struct of arrays)."""
+
+    ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint16))
+    position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    markings: list[bytes] = field(default_factory=list)
+
+    def add(self, entity: EntityId, position, velocity=(0.0, 0.0, 0.0), marking=b"") -> None:
+        self.ids = np.vstack((self.ids, np.array([entity], np.uint16)))
+        self.position = np.vstack((self.position, np.array([position], float)))
+        self.velocity = np.vstack((self.velocity, np.array([velocity], float)))
+        self.markings.append(marking)
+
+    def remove(self, entity: EntityId) -> None:
+        keep = ~(self.ids == np.array(entity, np.uint16)).all(axis=1)
+        self.ids, self.position, self.velocity = (
+            self.ids[keep],
+            self.position[keep],
+            self.velocity[keep],
+        )
+        self.markings = [m for m, k in zip(self.markings, keep, strict=True) if k]
+
+    def row(self, entity: EntityId) -> int:
+        rows = np.flatnonzero((self.ids == np.array(entity, np.uint16)).all(axis=1))
+        return int(rows[0]) if rows.size else -1
+
+    def batch(self) -> EntityStateBatch:
+        batch = EntityStateBatch.zeros(len(self.ids))
+        batch.entity_id[:] = self.ids
+        batch.location[:] = self.position
+        batch.linear_velocity[:] = self.velocity
+        batch.marking[:] = self.markings
+        return batch
+
+
+class FakeServer:
+    """Start with ``await FakeServer.start()``; ``await server.close()`` at the end."""
+
+    def __init__(self) -> None:
+        self.world = FakeWorld()
+        self.clients: dict[bytes, FakeClient] = {}
+        self.by_nonce: dict[int, WelcomePdu] = {}
+        self.history: dict[int, bytes] = {}  # sequence -> EventSequence + event bytes
+        self.sequence = 0
+        self.first_available = 1
+        self.rejects: Counter[str] = Counter()
+        self.received: list[AnyPdu] = []
+        self.nacks: list[NackPdu] = []
+        self.hold_snapshot = asyncio.Event()
+        self.hold_snapshot.set()
+        self.snapshot_requests = 0
+        self.pool = GroupPool("239.255.1.0/24", port=PLAN.port)
+        self.grid = GridSpec(CELL)
+        self._next_app = 10
+        self._next_entity = 100
+        self._tasks: list[asyncio.Task] = []
+
+    @classmethod
+    async def start(cls, control_port: int = 0, snapshot_port: int = 0) -> FakeServer:
+        self = cls()
+        self.control = await UdpEndpoint.open(control_port)
+        self.sender = await MulticastSender.open(MulticastConfig(group=SESSION_GROUP))
+        self.snapshot_server = await asyncio.start_server(
+            self._serve_snapshot, "127.0.0.1", snapshot_port
+        )
+        self.snapshot_port = self.snapshot_server.sockets[0].getsockname()[1]
+        self._tasks.append(asyncio.create_task(self._control_loop()))
+        return self
+
+    @property
+    def control_port(self) -> int:
+        return self.control.local_address[1]
+
+    async def close(self, stop_freeze: bool = True) -> None:
+        if stop_freeze:
+            await self.announce(StopFreezePdu(reason=1))
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self.snapshot_server.close()
+        await self.snapshot_server.wait_closed()
+        await self.control.aclose()
+        await self.sender.aclose()
+
+    # ---------------------------------------------------------------- publishing
+    async def publish_states(self, dt: float = 0.0) -> None:
+        """Advance the world by ``dt`` and send every entity to its cell group."""
+        self.world.position += self.world.velocity * dt
+        if not len(self.world.ids):
+            return
+        groups = self.pool.group_of_cells(self.grid.cells_of(self.world.position))
+        block = encode_entity_states(self.world.batch())
+        for group in np.unique(groups):
+            rows = np.flatnonzero(groups == group)
+            part = b"".join(block[r * ESPDU_SIZE : (r + 1) * ESPDU_SIZE] for r in rows)
+            address, _ = self.pool.endpoint(int(group))
+            await self.sender.send(bundle_fixed(part, ESPDU_SIZE), address)
+
+    async def announce(self, pdu: AnyPdu, lose: bool = False) -> int:
+        """Sequence an event and multicast it on the session group (unless ``lose``)."""
+        self.sequence += 1
+        datagram = EventSequencePdu(channel=0, sequence=self.sequence).encode() + pdu.encode()
+        self.history[self.sequence] = datagram
+        if not lose:
+            await self.sender.send([datagram])
+        return self.sequence
+
+    def forget_history_before(self, sequence: int) -> None:
+        self.first_available = sequence
+        for seq in [s for s in self.history if s < sequence]:
+            del self.history[seq]
+
+    def spawn(self, position, velocity=(0.0, 0.0, 0.0), marking=b"") -> EntityId:
+        self._next_entity += 1
+        entity = EntityId(SITE, APP, self._next_entity)
+        self.world.add(entity, position, velocity, marking)
+        return entity
+
+    # ---------------------------------------------------------------- control port
+    async def _control_loop(self) -> None:
+        while True:
+            data, address = await self.control.recv()
+            try:
+                pdus = [decode(part) for part in unbundle(data)]
+            except Exception:
+                self.rejects["malformed"] += 1
+                continue
+            if isinstance(pdus[0], JoinPdu):
+                await self._join(pdus[0], address)
+                continue
+            trailer = pdus[-1]
+            if not isinstance(trailer, AuthTrailerPdu):
+                self.rejects["no_trailer"] += 1
+                continue
+            client = self.clients.get(trailer.session_token)
+            if client is None:
+                self.rejects["unknown_token"] += 1
+                continue
+            if trailer.counter <= client.counter:
+                self.rejects["replay"] += 1
+                continue
+            client.counter = trailer.counter
+            for pdu in pdus[:-1]:
+                self.received.append(pdu)
+                await self._handle(client, pdu)
+
+    async def _join(self, join: JoinPdu, address: tuple[str, int]) -> None:
+        welcome = self.by_nonce.get(join.nonce)
+        if welcome is None:
+            self._next_app += 1
+            avatar = None
+            if join.wants_avatar:
+                avatar = self.spawn((0.0, 0.0, 0.0), marking=join.client_name.encode()[:11])
+            welcome = WelcomePdu(
+                nonce=join.nonce,
+                session_token=secrets.token_bytes(16),
+                site=SITE,
+                application=self._next_app,
+                avatar=avatar,
+                group_plan=PLAN,
+                world_hash="0" * 64,
+                world_url=f"tcp://127.0.0.1:{self.snapshot_port}",
+                simulation_time=0.0,
+                heartbeat_interval=0.2,
+                timeout=2.0,
+            )
+            self.by_nonce[join.nonce] = welcome
+            self.clients[welcome.session_token] = FakeClient(
+                address, welcome.session_token, self._next_app, avatar, welcome
+            )
+        await self.control.send([welcome.encode()], address)
+
+    async def _handle(self, client: FakeClient, pdu: AnyPdu) -> None:
+        if isinstance(pdu, HeartbeatPdu):
+            await self.control.send([pdu.encode()], client.address)
+        elif isinstance(pdu, LeavePdu):
+            del self.clients[client.token]
+            if client.avatar is not None:
+                self.world.remove(client.avatar)
+                await self.announce(RemoveEntityPdu(receiving_id=client.avatar))
+        elif isinstance(pdu, NackPdu):
+            self.nacks.append(pdu)
+            replies = []
+            for lo, hi in pdu.ranges:
+                if lo < self.first_available:
+                    replies.append(
+                        GonePdu(channel=0, first_available=self.first_available).encode()
+                    )
+                replies += [
+                    self.history[s]
+                    for s in range(max(lo, self.first_available), hi + 1)
+                    if s in self.history
+                ]
+            if replies:
+                await self.control.send(replies, client.address)
+        elif isinstance(pdu, AvatarControlPdu) and client.avatar is not None:
+            row = self.world.row(client.avatar)
+            if row >= 0:
+                self.world.velocity[row] = pdu.velocity
+        elif isinstance(pdu, SignalPdu):
+            await self.announce(pdu)
+        elif isinstance(pdu, InterestPdu):
+            client.interest = pdu
+
+    # ---------------------------------------------------------------- snapshot port
+    async def _serve_snapshot(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        try:
+            (length,) = struct.unpack(">I", await reader.readexactly(4))
+            token = await reader.readexactly(length)
+            if token not in self.clients:
+                return
+            self.snapshot_requests += 1
+            await self.hold_snapshot.wait()
+            owners = [
+                [*map(int, c.avatar), SITE, c.application]
+                for c in self.clients.values()
+                if c.avatar is not None
+            ]
+            head = {
+                "v": 1,
+                "simulation_time": 0.0,
+                "world_hash": "0" * 64,
+                "channels": {0: self.sequence},
+                "entities": len(self.world.ids),
+                "owners": owners,
+            }
+            frames = [msgpack.packb(head)]
+            if len(self.world.ids):
+                frames.append(encode_entity_states(self.world.batch()))
+            frames.append(b"")
+            for payload in frames:
+                writer.write(struct.pack(">I", len(payload)) + payload)
+            await writer.drain()
+        finally:
+            writer.close()
