@@ -25,16 +25,25 @@ from .errors import GroupPlanError
 
 
 def pool_of(plan: GroupPlan) -> GroupPool:
-    """The group pool a plan describes; its count must be a power of two (a CIDR block)."""
+    """The group pool a plan describes: ``group_base`` is a CIDR block or its first address.
+
+    ``group_count`` must match the block (a bare address takes the block of that size).
+    """
     count = int(plan.group_count)
-    if count < 1 or count & (count - 1):
-        raise GroupPlanError(f"group_count {count} is not a power of two")
-    prefix = 32 - (count.bit_length() - 1)
     try:
-        network = ipaddress.IPv4Network(f"{plan.group_base}/{prefix}")
-        return GroupPool(str(network), port=int(plan.port))
+        if "/" in plan.group_base:
+            network = ipaddress.IPv4Network(plan.group_base)
+        else:
+            if count < 1 or count & (count - 1):
+                raise GroupPlanError(f"group_count {count} is not a power of two")
+            prefix = 32 - (count.bit_length() - 1)
+            network = ipaddress.IPv4Network(f"{plan.group_base}/{prefix}")
+        pool = GroupPool(str(network), port=int(plan.port))
     except (ValueError, GroupPoolError) as exc:
         raise GroupPlanError(f"group plan {plan}: {exc}") from exc
+    if pool.size != count:
+        raise GroupPlanError(f"group plan says {count} groups, {plan.group_base} holds {pool.size}")
+    return pool
 
 
 @dataclass(frozen=True)
