@@ -141,3 +141,10 @@ def _write_file(path: str, data: bytes) -> None:
 def main() -> None:
     """Console-script entry point."""
     cli()
+from dve.cli_server import server_command, status_command  # noqa: E402
+
+cli.add_command(server_command)
+cli.add_command(status_command)
+from dve.cli_client import client_command  # noqa: E402
+
+cli.add_command(client_command)

@@ -1,0 +1,65 @@
+"""The ``dve server`` and ``dve status`` commands: argument parsing only (see dve.server)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+
+@click.command("server")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False),
+              help="TOML settings file (keys as in dve.server.config.ServerSettings).")
+@click.option("--world", type=click.Path(dir_okay=False), help="World file (default: embedded).")
+@click.option("--tick-hz", type=float, help="Tick rate (default 60).")
+@click.option("--exercise", type=int, help="DIS exercise id.")
+@click.option("--iface", help="Interface address for multicast and the server's ports.")
+@click.option("--ttl", type=int, help="Multicast TTL (0 keeps traffic on the host).")
+@click.option("--group-base", help="Session multicast group.")
+@click.option("--port", type=int, help="Multicast UDP port.")
+@click.option("--control-port", type=int, help="Unicast control port (UDP).")
+@click.option("--snapshot-port", type=int, help="Late-join snapshot port (TCP).")
+@click.option("--metrics-port", type=int, help="Prometheus port (0 = off).")
+@click.option("--timeout", type=float, help="Seconds of silence before a client is dropped.")
+@click.option("--heartbeat-interval", type=float, help="Heartbeat period told to clients.")
+@click.option("--recovery-window", type=int, help="Event PDUs kept for Nack recovery.")
+@click.option("--secret", help="Shared secret: client datagrams must carry a valid HMAC.")
+@click.option("--snapshot-dir", type=click.Path(file_okay=False), help="Disk snapshots here.")
+@click.option("--snapshot-interval", type=float, help="Seconds between disk snapshots.")
+@click.option("--restore", is_flag=True, default=None, help="Start from the newest snapshot.")
+@click.option("--pidfile", type=click.Path(dir_okay=False), help="Write the process id here.")
+@click.option("--log-json", is_flag=True, default=None, help="One JSON object per log line.")
+@click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]))
+def server_command(config_file: str | None, **options: object) -> None:
+    """Run the authoritative server in the foreground (SIGTERM/SIGINT stop it, SIGHUP reloads).
+
+    Exit codes: 0 clean shutdown, 1 runtime failure, 2 configuration error.
+    """
+    from dve.server.daemon import run
+
+    flags = {name: value for name, value in options.items() if value is not None}
+    sys.exit(run(config_file, flags))
+
+
+@click.command("status")
+@click.option("--server", "address", default="127.0.0.1:3001", show_default=True,
+              help="The server's control port ADDR:PORT.")
+@click.option("--timeout", type=float, default=3.0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the stats as one JSON object.")
+def status_command(address: str, timeout: float, as_json: bool) -> None:
+    """Print a running server's live summary (tick rate and times, entities, clients, rates)."""
+    from dve.server.status import StatusUnavailable, format_status, query_status
+
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise click.BadParameter(f"{address!r} is not ADDR:PORT", param_hint="--server")
+    try:
+        stats = query_status((host, int(port)), timeout)
+    except (StatusUnavailable, OSError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    if as_json:
+        click.echo(json.dumps(stats))
+        return
+    for line in format_status(stats):
+        click.echo(line)

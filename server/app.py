@@ -1,0 +1,354 @@
+"""The authoritative server's state and what happens to it: sessions, intents, events, ticks.
+
+Sans-I/O: every method takes ``now`` and returns or queues datagrams in :class:`Outbox`;
+the daemon's tick loop owns the sockets and the clock. That keeps one tick a plain function
+call, which is what the benchmark and the unit tests drive.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dve.interest_mgmt.building import Building, building_from_world
+from dve.protocol.codec import AnyPdu
+from dve.protocol.extension import (
+    GonePdu,
+    HeartbeatPdu,
+    StatusReportPdu,
+    WelcomePdu,
+)
+from dve.protocol.header import PduHeader, dis_timestamp
+from dve.protocol.pdus import (
+    AcknowledgePdu,
+    CollisionPdu,
+    CreateEntityPdu,
+    EntityStatePdu,
+    RemoveEntityPdu,
+    StopFreezePdu,
+    TransferOwnershipPdu,
+)
+from dve.protocol.records import EntityId, EventId, Vector3Float
+from dve.protocol.transport import Address
+from dve.sim import LoadedWorld, StepResult, load_default_world, load_world, step
+from dve.sim.events import CollisionEvents
+from dve.sim.orientation import euler_to_quat
+
+from .auth import RateLimit
+from .avatars import AvatarTable
+from .config import ServerSettings
+from .entities import EntityTable, Identity
+from .metrics import ServerMetrics
+from .ownership import Ownership
+from .publishing import Publisher, group_plan, interest_config
+from .reliability import SESSION_CHANNEL, EventChannel
+from .sessions import Session, SessionTable
+from .snapshot import disk_snapshot, late_join_frames
+
+#: DIS Acknowledge flag for Transfer Ownership, and response flags.
+ACK_TRANSFER = 5
+ABLE_TO_COMPLY, UNABLE_TO_COMPLY = 1, 2
+TRANSFER_REQUEST, TRANSFER_GRANTED, TRANSFER_RELEASE = 1, 2, 3
+STOP_REASON_TERMINATION = 2
+#: Where avatars appear: a row along the yard, one slot per site.
+SPAWN_ORIGIN = np.array([2.0, -6.0, 0.9])
+SPAWN_SPACING = 1.5
+SPAWN_SLOTS = 16
+
+
+@dataclass
+class Outbox:
+    """Datagrams a tick produced: per multicast group, per unicast address, events."""
+
+    multicast: list[tuple[Address, list[bytes], int]] = field(default_factory=list)
+    unicast: list[tuple[Address, list[bytes]]] = field(default_factory=list)
+    events: list[bytes] = field(default_factory=list)
+
+    def reply(self, address: Address, *pdus: AnyPdu) -> None:
+        self.unicast.append((address, [b"".join(p.encode() for p in pdus)]))
+
+
+def load_server_world(path: str | None) -> tuple[LoadedWorld, str, bytes]:
+    """The world, its SHA-256 hash and the file's bytes (the embedded one without a path)."""
+    loaded = load_default_world() if path is None else load_world(path)
+    raw = Path(loaded.source).read_bytes()
+    return loaded, hashlib.sha256(raw).hexdigest(), raw
+
+
+class Server:
+    """Everything the server knows, driven by inbound PDUs and ticks."""
+
+    def __init__(self, settings: ServerSettings, loaded: LoadedWorld, world_hash: str,
+                 metrics: ServerMetrics | None = None, first_sequence: int = 1) -> None:
+        self.settings = settings
+        self.loaded = loaded
+        self.world = loaded.world
+        self.world_hash = world_hash
+        self.metrics = metrics or ServerMetrics()
+        self.identity = Identity(settings.site, settings.application, settings.exercise)
+        self.table = EntityTable(self.world, self.identity)
+        self.ownership = Ownership(self.world)
+        self.avatars = AvatarTable()
+        self.sessions = SessionTable()
+        self.events = EventChannel(SESSION_CHANNEL, settings.recovery_window, settings.exercise,
+                                   first_sequence)
+        building: Building | None = building_from_world(loaded) if loaded.rooms else None
+        self.interest = interest_config(settings.cell_size, settings.grid_pool,
+                                        settings.room_pool, settings.port)
+        self.publisher = Publisher(self.interest, building)
+        self.relay_bodies = np.zeros(0, np.int64)
+        self.relay_sessions: list[Session] = []
+        self.pending = Outbox()
+        self._request_id = 0
+        self._count_entities()
+
+    # ------------------------------------------------------------------ identities
+    @property
+    def server_id(self) -> EntityId:
+        return EntityId(self.identity.site, self.identity.application, 0)
+
+    def client_id(self, session: Session) -> EntityId:
+        return EntityId(session.site, session.application, 0)
+
+    def _next_request(self) -> int:
+        self._request_id = (self._request_id + 1) & 0xFFFFFFFF
+        return self._request_id
+
+    def _header(self) -> PduHeader:
+        return PduHeader(exercise_id=self.identity.exercise,
+                         timestamp=dis_timestamp(self.world.time % 3600.0, absolute=False))
+
+    def emit(self, pdu: AnyPdu) -> None:
+        """Sequence an event PDU and queue it for the session group."""
+        self.pending.events.append(self.events.emit(pdu))
+
+    # ------------------------------------------------------------------ sessions
+    def join(self, nonce: int, name: str, address: Address, wants_avatar: bool, multicast: bool,
+             now: float) -> WelcomePdu:
+        existing = self.sessions.by_nonce(address, nonce)
+        if existing is not None and existing.welcome is not None:
+            return existing.welcome
+        s = self.settings
+        session = self.sessions.create(nonce, name, address, multicast, now,
+                                       RateLimit(s.rate_pdus, s.rate_bytes, now))
+        avatar_entity = None
+        if wants_avatar:
+            slot = (session.site - 2) % SPAWN_SLOTS
+            spawn = SPAWN_ORIGIN + np.array([SPAWN_SPACING * slot, 0.0, 0.0])
+            session.avatar = self.table.add_avatar(spawn, name)
+            self.avatars.add(session.avatar)
+            avatar_entity = self.table.entity_id(session.avatar)
+            self.emit(CreateEntityPdu(header=self._header(), originating_id=self.server_id,
+                                      receiving_id=avatar_entity,
+                                      request_id=self._next_request()))
+        if not multicast and session.avatar is not None:
+            self.relay_sessions.append(session)
+            self._update_relay()
+        session.welcome = WelcomePdu(
+            nonce=nonce, session_token=session.token, site=session.site,
+            application=session.application, avatar=avatar_entity,
+            group_plan=group_plan(self.interest), world_hash=self.world_hash,
+            world_url=f"tcp://{s.iface}:{s.snapshot_port}", simulation_time=self.world.time,
+            heartbeat_interval=s.heartbeat_interval, timeout=s.timeout,
+        )
+        self._count_entities()
+        return session.welcome
+
+    def leave(self, session: Session, reason: str) -> None:
+        """Drop a session: give back its objects, remove and announce its avatar."""
+        self.sessions.drop(session)
+        for body in sorted(session.owned):
+            if self.ownership.release(body, session.site):
+                self._announce_owner(body, self.server_id)
+        session.owned.clear()
+        if session in self.relay_sessions:
+            self.relay_sessions.remove(session)
+            self._update_relay()
+        if session.avatar is not None:
+            entity = self.table.entity_id(session.avatar)
+            self.avatars.remove(session.avatar)
+            self.table.remove([session.avatar])
+            self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
+                                      receiving_id=entity, request_id=self._next_request()))
+        self._count_entities()
+        self.metrics.totals[f"left_{reason}"] += 1
+
+    def expire(self, now: float) -> list[Session]:
+        expired = self.sessions.expired(now, self.settings.timeout)
+        for session in expired:
+            self.leave(session, "timeout")
+        return expired
+
+    def heartbeat(self, session: Session, pdu: HeartbeatPdu) -> HeartbeatPdu:
+        return HeartbeatPdu(session_token=session.token, sequence=pdu.sequence,
+                            sent_time=pdu.sent_time)
+
+    def _update_relay(self) -> None:
+        self.relay_bodies = np.array([s.avatar for s in self.relay_sessions], np.int64)
+
+    def _count_entities(self) -> None:
+        kinds = np.bincount(self.world.kind, minlength=3)
+        for name, value in zip(("static", "dynamic", "kinematic"), kinds.tolist(), strict=True):
+            self.metrics.entities.labels(name).set(value)
+        self.metrics.clients.set(len(self.sessions))
+
+    # ------------------------------------------------------------------ intents
+    def avatar_control(self, session: Session, entity: EntityId,
+                       velocity: tuple[float, float, float], yaw_rate: float) -> bool:
+        body = self.table.body_of(entity)
+        if body is None or body != session.avatar:
+            return False
+        self.avatars.control(body, velocity, yaw_rate)
+        return True
+
+    def tracker_pose(self, session: Session, entity: EntityId,
+                     position: tuple[float, float, float],
+                     orientation: tuple[float, float, float, float]) -> bool:
+        body = self.table.body_of(entity)
+        if body is None or body != session.avatar:
+            return False
+        self.avatars.track(body, position, orientation)
+        return True
+
+    def owned_state(self, session: Session, pdu: EntityStatePdu) -> bool:
+        """Apply an Entity State PDU for an object the client owns; False if it does not."""
+        body = self.table.body_of(pdu.entity_id)
+        if body is None or body not in session.owned:
+            return False
+        row = self.world.row(body)
+        self.world.position[row] = tuple(pdu.location)
+        self.world.linear_velocity[row] = tuple(pdu.linear_velocity)
+        self.world.orientation[row] = euler_to_quat(np.array(tuple(pdu.orientation)))
+        self.world.wake(body)
+        return True
+
+    def transfer(self, session: Session, pdu: TransferOwnershipPdu) -> AcknowledgePdu:
+        """Grant, refuse or take back ownership (the Mu3D lock)."""
+        body = self.table.body_of(pdu.transfer_entity_id)
+        ok = False
+        if body is not None and pdu.transfer_type == TRANSFER_REQUEST:
+            ok = self.ownership.request(body, session.site).granted
+            if ok and body not in session.owned:
+                session.owned.add(body)
+                self._announce_owner(body, self.client_id(session))
+        elif body is not None and pdu.transfer_type == TRANSFER_RELEASE:
+            ok = self.ownership.release(body, session.site)
+            if ok:
+                session.owned.discard(body)
+                self._announce_owner(body, self.server_id)
+        if not ok:
+            self.metrics.reject("ownership_refused")
+        return AcknowledgePdu(header=self._header(), originating_id=self.server_id,
+                              receiving_id=self.client_id(session),
+                              acknowledge_flag=ACK_TRANSFER,
+                              response_flag=ABLE_TO_COMPLY if ok else UNABLE_TO_COMPLY,
+                              request_id=pdu.request_id)
+
+    def _announce_owner(self, body: int, owner: EntityId) -> None:
+        self.emit(TransferOwnershipPdu(
+            header=self._header(), originating_id=self.server_id, receiving_id=owner,
+            request_id=self._next_request(), required_reliability_service=0,
+            transfer_type=TRANSFER_GRANTED, transfer_entity_id=self.table.entity_id(body)))
+
+    def nack(self, channel: int, ranges: tuple[tuple[int, int], ...]
+             ) -> tuple[list[bytes], GonePdu | None]:
+        self.metrics.recovery_requests.inc()
+        if channel != SESSION_CHANNEL:
+            return [], GonePdu(channel=channel, first_available=1)
+        answer = self.events.answer(ranges)
+        self.metrics.recovery_resent.inc(len(answer.datagrams))
+        if answer.gone is not None:
+            self.metrics.recovery_gone.inc()
+        return answer.datagrams, answer.gone
+
+    def status(self, nonce: int) -> StatusReportPdu:
+        p50, p99 = self.metrics.tick_percentiles()
+        m = self.metrics
+        stats = {"tick_hz": self.settings.tick_hz, "tick_rate": m.rates.get("ticks_per_s", 0.0),
+                 "tick_p50_ms": p50 * 1e3, "tick_p99_ms": p99 * 1e3,
+                 "entities": float(self.world.count), "clients": float(len(self.sessions)),
+                 "simulation_time": self.world.time, "overruns": float(m.totals["overruns"]),
+                 "rejects": float(m.totals["rejects"]),
+                 "event_sequence": float(self.events.last_sequence)}
+        for key in ("pdus_in", "pdus_out", "bytes_in", "bytes_out", "rejects"):
+            stats[f"{key}_per_s"] = m.rates.get(f"{key}_per_s", 0.0)
+        return StatusReportPdu(nonce=nonce, stats=stats)
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, physics_steps: int = 1) -> Outbox:
+        """Intents, ``physics_steps`` fixed steps, collisions, publishing; returns the outbox.
+
+        Catch-up steps (``physics_steps > 1``) advance physics but publish once: rendering
+        work is what an overloaded server skips, never simulated time.
+        """
+        dt = self.settings.tick_period
+        events = []
+        for _ in range(physics_steps):
+            self.avatars.apply(self.world, dt, self.settings.max_avatar_speed)
+            result: StepResult = step(self.world, dt)
+            if len(result.events):
+                events.append(result.events)
+        for found in events:
+            self._collisions(found)
+        outbox, self.pending = self.pending, Outbox()
+        decision = self.table.decide()
+        if len(self.relay_sessions):
+            self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
+        interest = self.publisher.interest(self.table)
+        for address, datagrams, n in (
+            (o.address, o.datagrams, o.pdus)
+            for o in self.publisher.multicast(self.table, decision, interest.publish_group)
+        ):
+            outbox.multicast.append((address, datagrams, n))
+        self.metrics.groups.set(len(outbox.multicast))
+        if len(self.relay_sessions):
+            for session, datagrams in zip(self.relay_sessions,
+                                          self.publisher.relay(self.table, decision),
+                                          strict=True):
+                if datagrams:
+                    outbox.unicast.append((session.address, datagrams))
+        return outbox
+
+    def _collisions(self, found: CollisionEvents) -> None:
+        limit = self.settings.max_collision_events
+        n = len(found)
+        if n > limit:
+            self.metrics.reject("collision_events_over_limit", n - limit)
+        rows = self.world.rows(found.id_a[:limit])
+        mass = self.world.mass[rows].tolist()
+        # the PDU's location is in the issuing entity's coordinates (its centre as origin)
+        relative = found.location[:limit] - self.world.position[rows]
+        for a, b, location, velocity, m in zip(found.id_a[:limit].tolist(),
+                                               found.id_b[:limit].tolist(),
+                                               relative.tolist(),
+                                               found.relative_velocity[:limit].tolist(), mass,
+                                               strict=True):
+            self.emit(CollisionPdu(
+                header=self._header(), issuing_entity_id=self.table.entity_id(a),
+                colliding_entity_id=self.table.entity_id(b),
+                event_id=EventId(self.identity.site, self.identity.application,
+                                 self.events.next_sequence & 0xFFFF),
+                collision_type=1, velocity=Vector3Float(*velocity), mass=m,
+                location=Vector3Float(*location)))
+
+    # ------------------------------------------------------------------ snapshots
+    def late_join(self, token: bytes) -> list[bytes] | None:
+        if self.sessions.get(token) is None:
+            return None
+        self.metrics.snapshot_requests.inc()
+        return late_join_frames(self.table, self.world_hash,
+                                {SESSION_CHANNEL: self.events.last_sequence})
+
+    def disk_snapshot(self) -> bytes:
+        return disk_snapshot(self.world, self.world_hash,
+                             {SESSION_CHANNEL: self.events.last_sequence})
+
+    def stop_freeze(self) -> None:
+        """Announce shutdown on the session group (an event: sequenced like the others)."""
+        self.emit(StopFreezePdu(header=self._header(), originating_id=self.server_id,
+                                receiving_id=EntityId(0xFFFF, 0xFFFF, 0xFFFF),
+                                reason=STOP_REASON_TERMINATION, frozen_behavior=0,
+                                request_id=self._next_request()))

@@ -1,0 +1,146 @@
+"""The control port's inbound path: size check, rate limit, authentication, decode, dispatch.
+
+Malformed or hostile input never raises out of here: every rejection is counted by reason
+and logged at most once per reason every few seconds. Before a session exists only Join and
+StatusRequest are accepted, under one shared rate limit, so a flood of strangers cannot
+crowd out joined clients (each has its own bucket).
+"""
+
+from __future__ import annotations
+
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import (
+    AuthTrailerPdu,
+    AvatarControlPdu,
+    HeartbeatPdu,
+    InterestPdu,
+    JoinPdu,
+    LeavePdu,
+    NackPdu,
+    StatusRequestPdu,
+    TrackerStatePdu,
+)
+from dve.protocol.pdus import EntityStatePdu, TransferOwnershipPdu
+from dve.protocol.transport import Address
+
+from .app import Server
+from .auth import AuthRejected, RateLimit, trailer_of, verify
+from .logs import RateLimitedLog
+from .sessions import Session, SessionLimitError
+
+#: Shared budget of datagrams that carry no session (Join, StatusRequest) per second.
+ANONYMOUS_PDUS_PER_S = 200.0
+ANONYMOUS_BYTES_PER_S = 200_000.0
+
+
+class ControlHandler:
+    """Handles one inbound control datagram at a time against a :class:`Server`."""
+
+    def __init__(self, server: Server, log: RateLimitedLog, now: float) -> None:
+        self.server = server
+        self.log = log
+        self.secret = server.settings.secret.encode() if server.settings.secret else None
+        self.anonymous = RateLimit(ANONYMOUS_PDUS_PER_S, ANONYMOUS_BYTES_PER_S, now)
+
+    def reject(self, reason: str, address: Address, now: float, detail: str = "") -> None:
+        self.server.metrics.reject(reason)
+        self.log.warning(f"rejected_{reason}", now, source=f"{address[0]}:{address[1]}",
+                         detail=detail[:200])
+
+    def handle(self, data: bytes, address: Address, now: float) -> None:
+        metrics = self.server.metrics
+        metrics.bytes_in.inc(len(data))
+        metrics.totals["bytes_in"] += len(data)
+        if len(data) > self.server.settings.max_datagram:
+            self.reject("oversize", address, now, f"{len(data)} bytes")
+            return
+        try:
+            parts = unbundle(data)
+            trailer = trailer_of(parts[-1])
+            if trailer is None or trailer.session_token == b"":
+                self._anonymous(parts, trailer, data, address, now)
+                return
+            session = self.server.sessions.get(trailer.session_token)
+            if session is None:
+                raise AuthRejected("unknown_token")
+            if not session.limit.allow(len(parts), len(data), now):
+                raise AuthRejected("rate_limited")
+            verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], session.counter,
+                   self.secret)
+            session.counter = trailer.counter
+            session.last_seen = now
+            session.address = address
+            pdus = [decode(part) for part in parts[:-1]]
+        except AuthRejected as exc:
+            self.reject(exc.reason, address, now)
+            return
+        except ProtocolError as exc:
+            self.reject(f"malformed_{type(exc).__name__}", address, now, str(exc))
+            return
+        metrics.pdus_in.labels("AuthTrailerPdu").inc()
+        for pdu in pdus:
+            self._dispatch(session, pdu, address, now)
+
+    def _anonymous(self, parts: list[memoryview], trailer: AuthTrailerPdu | None, data: bytes,
+                   address: Address, now: float) -> None:
+        if not self.anonymous.allow(len(parts), len(data), now):
+            raise AuthRejected("rate_limited_anonymous")
+        body = parts[:-1] if trailer is not None else parts
+        if len(body) != 1:
+            raise AuthRejected("anonymous_bundle")
+        if self.secret is not None:
+            if trailer is None:
+                raise AuthRejected("missing_trailer")
+            verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], -1, self.secret)
+        pdu = decode(body[0])
+        self._count_in(pdu)
+        if isinstance(pdu, JoinPdu):
+            try:
+                welcome = self.server.join(pdu.nonce, pdu.client_name, address,
+                                           pdu.wants_avatar, pdu.multicast, now)
+            except SessionLimitError:
+                raise AuthRejected("server_full") from None
+            self.server.pending.reply(address, welcome)
+        elif isinstance(pdu, StatusRequestPdu):
+            self.server.pending.reply(address, self.server.status(pdu.nonce))
+        else:
+            raise AuthRejected("needs_session")
+
+    def _count_in(self, pdu: AnyPdu) -> None:
+        self.server.metrics.pdus_in.labels(type(pdu).__name__).inc()
+        self.server.metrics.totals["pdus_in"] += 1
+
+    def _dispatch(self, session: Session, pdu: AnyPdu, address: Address, now: float) -> None:
+        server = self.server
+        self._count_in(pdu)
+        if isinstance(pdu, HeartbeatPdu):
+            server.pending.reply(address, server.heartbeat(session, pdu))
+        elif isinstance(pdu, AvatarControlPdu):
+            if not server.avatar_control(session, pdu.entity_id, pdu.velocity, pdu.yaw_rate):
+                self.reject("not_owner", address, now, "AvatarControl for another entity")
+        elif isinstance(pdu, TrackerStatePdu):
+            head = next((s for s in pdu.sensors if s.sensor == 0 and not s.lost), None)
+            if head is not None and not server.tracker_pose(session, pdu.entity_id,
+                                                            head.position, head.orientation):
+                self.reject("not_owner", address, now, "TrackerState for another entity")
+        elif isinstance(pdu, EntityStatePdu):
+            if not server.owned_state(session, pdu):
+                self.reject("spoofed_entity_state", address, now, str(pdu.entity_id))
+        elif isinstance(pdu, TransferOwnershipPdu):
+            server.pending.reply(address, server.transfer(session, pdu))
+        elif isinstance(pdu, NackPdu):
+            datagrams, gone = server.nack(pdu.channel, pdu.ranges)
+            if datagrams:
+                server.pending.unicast.append((address, datagrams))
+            if gone is not None:
+                server.pending.reply(address, gone)
+        elif isinstance(pdu, LeavePdu):
+            server.leave(session, "leave")
+        elif isinstance(pdu, StatusRequestPdu):
+            server.pending.reply(address, server.status(pdu.nonce))
+        elif isinstance(pdu, InterestPdu):
+            pass  # clients pick their own groups from the group plan; nothing to change here
+        else:
+            self.reject("unexpected_pdu", address, now, type(pdu).__name__)

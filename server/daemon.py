@@ -1,0 +1,197 @@
+"""``dve server``: the process around the tick loop — sockets, signals, pidfile, shutdown.
+
+Exit codes: 0 after a clean shutdown (SIGTERM/SIGINT), 1 on a runtime failure (a port in
+use, a socket error, a disk snapshot that cannot be written), 2 on bad configuration (a
+setting, the world file, a pidfile held by a live process, a snapshot that cannot be
+restored). SIGHUP re-reads the config file and environment and applies the reloadable
+settings (:data:`dve.server.config.RELOADABLE`).
+
+Shutdown (within 2 s): stop ticking, announce Stop/Freeze on the session group after the
+pending event PDUs, write the final snapshot, close every socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from dve.protocol.transport import MulticastConfig, MulticastSender, UdpEndpoint, new_event_loop
+from dve.sim.errors import WorldFileError
+
+from .app import Server, load_server_world
+from .config import ConfigError, ServerSettings, load_settings, reloaded
+from .control import ControlHandler
+from .logs import EventLog, RateLimitedLog, configure
+from .metrics import ServerMetrics
+from .snapshot import LateJoinService, SnapshotError, restore_latest, snapshot_name, write_atomic
+from .tick import TickLoop
+
+EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
+SHUTDOWN_BUDGET_S = 2.0
+
+
+class PidfileError(RuntimeError):
+    """The pidfile names a process that is still running."""
+
+
+def _write_pidfile(path: Path) -> None:
+    try:
+        old = int(path.read_text().strip())
+    except (OSError, ValueError):
+        old = None
+    if old is not None and old != os.getpid():
+        try:
+            os.kill(old, 0)
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            raise PidfileError(f"{path}: process {old} is running") from None
+        else:
+            raise PidfileError(f"{path}: process {old} is running")
+    temp = path.with_name(f".{path.name}.tmp")
+    temp.write_text(f"{os.getpid()}\n")
+    os.replace(temp, path)
+
+
+class Daemon:
+    """One server process: builds the server, opens sockets, runs until a signal."""
+
+    def __init__(self, settings: ServerSettings, log: EventLog, reload_sources: Callable[[],
+                 ServerSettings] | None = None) -> None:
+        self.settings = settings
+        self.log = log
+        self.reload_sources = reload_sources
+        loaded, world_hash, _ = load_server_world(settings.world)
+        first_sequence = 1
+        if settings.restore and settings.snapshot_dir:
+            restored = restore_latest(loaded.world, world_hash, Path(settings.snapshot_dir))
+            first_sequence = restored.sequences.get(0, 0) + 1
+            log.info("restored", path=str(restored.path), simulation_time=restored.time,
+                     bodies=restored.bodies)
+        self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
+        self.loop: TickLoop | None = None
+
+    def write_snapshot(self) -> Path | None:
+        folder = self.settings.snapshot_dir
+        if folder is None:
+            return None
+        path = write_atomic(Path(folder), snapshot_name(self.server.world),
+                            self.server.disk_snapshot(), self.settings.snapshot_keep)
+        self.server.metrics.disk_snapshots.inc()
+        return path
+
+    def _periodic_snapshot(self) -> Callable[[float], None]:
+        last = [time.monotonic()]
+
+        def job(now: float) -> None:
+            if now - last[0] < self.server.settings.snapshot_interval:
+                return
+            last[0] = now
+            try:
+                self.write_snapshot()
+            except OSError as exc:
+                self.server.metrics.reject("snapshot_write_failed")
+                self.log.error("snapshot_write_failed", error=str(exc))
+
+        return job
+
+    def reload(self) -> None:
+        if self.reload_sources is None:
+            return
+        try:
+            fresh = self.reload_sources()
+        except ConfigError as exc:
+            self.log.error("reload_failed", error=str(exc))
+            return
+        settings, changed = reloaded(self.server.settings, fresh)
+        self.server.settings = self.settings = settings
+        self.log.set_level(settings.log_level)
+        for session in self.server.sessions:
+            session.limit.retune(settings.rate_pdus, settings.rate_bytes)
+        self.log.info("reloaded", changed=",".join(changed) or "nothing")
+
+    async def serve(self) -> None:
+        s = self.settings
+        server = self.server
+        control = await UdpEndpoint.open(s.control_port, s.iface)
+        sender = await MulticastSender.open(MulticastConfig(
+            group=s.group_base, port=s.port, interface=s.iface, ttl=s.ttl, allow_ttl=s.ttl > 0))
+        service = LateJoinService(server.late_join, server.metrics.reject)
+        tcp = await asyncio.start_server(service.handle, s.iface, s.snapshot_port)
+        stop_metrics = server.metrics.serve(s.iface, s.metrics_port) if s.metrics_port else None
+        handler = ControlHandler(server, RateLimitedLog(self.log), time.monotonic())
+        self.loop = tick = TickLoop(server, control, sender, self.log, handler)
+        tick.on_housekeeping.append(self._periodic_snapshot())
+        running = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            running.add_signal_handler(signum, tick.stopping.set)
+        running.add_signal_handler(signal.SIGHUP, self.reload)
+        snapshot_port = tcp.sockets[0].getsockname()[1]
+        where = {"control": f"udp://{s.iface}:{control.local_address[1]}",
+                 "session_group": f"{s.group_base}:{s.port}",
+                 "snapshots": f"tcp://{s.iface}:{snapshot_port}",
+                 "metrics": f"http://{s.iface}:{s.metrics_port}/metrics" if s.metrics_port
+                 else "off"}
+        print("dve server listening: " + ", ".join(f"{k} {v}" for k, v in where.items()),
+              flush=True)
+        self.log.info("started", world=server.loaded.name, entities=server.world.count,
+                      tick_hz=s.tick_hz, **where)
+        try:
+            await tick.run()
+        finally:
+            started = time.monotonic()
+            server.stop_freeze()
+            await tick.send(server.pending)
+            try:
+                path = self.write_snapshot()
+            except OSError as exc:
+                self.log.error("final_snapshot_failed", error=str(exc))
+                path = None
+            tcp.close()
+            await control.aclose()
+            await sender.aclose()
+            if stop_metrics is not None:
+                stop_metrics()
+            self.log.info("stopped", snapshot=str(path) if path else "none",
+                          event_sequence=server.events.last_sequence,
+                          shutdown_ms=round((time.monotonic() - started) * 1e3, 1))
+
+
+def run(config_file: str | None, flags: Mapping[str, Any],
+        environ: Mapping[str, str] | None = None) -> int:
+    """Load settings, run the server in the foreground, return the exit code."""
+    environ = os.environ if environ is None else environ
+    try:
+        settings = load_settings(config_file, environ, flags)
+    except ConfigError as exc:
+        print(f"dve server: configuration error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    log = configure(settings.log_json, settings.log_level)
+    pidfile = Path(settings.pidfile) if settings.pidfile else None
+    try:
+        daemon = Daemon(settings, log, lambda: load_settings(config_file, os.environ, flags))
+        if pidfile is not None:
+            _write_pidfile(pidfile)
+    except (WorldFileError, SnapshotError, PidfileError, ConfigError) as exc:
+        log.error("cannot_start", error=str(exc))
+        return EXIT_CONFIG
+    try:
+        with asyncio.Runner(loop_factory=new_event_loop) as runner:
+            runner.run(daemon.serve())
+    except OSError as exc:
+        log.error("failed", error=str(exc))
+        return EXIT_FAILURE
+    except Exception as exc:  # a bug: say so in the log, exit as a runtime failure
+        log.error("crashed", error=repr(exc), traceback=traceback.format_exc())
+        return EXIT_FAILURE
+    finally:
+        if pidfile is not None:
+            pidfile.unlink(missing_ok=True)
+    return EXIT_OK

@@ -1,0 +1,151 @@
+"""The server's entity table: the simulation world and the dead-reckoning publisher, row-aligned.
+
+Both keep one row per entity and both fill holes the same way on removal, so every add and
+remove goes through here. DIS entity numbers are world ids + 1 (0 is DIS's "no entity"),
+under the server's site and application: the server simulates every entity, avatars too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dve.protocol.batch import EntityStateBatch
+from dve.protocol.header import TIMESTAMP_UNIT_S
+from dve.protocol.records import EntityId
+from dve.sim import BodyKind, World, capsule
+from dve.sim.dead_reckoning import DRState, dr_parameters
+from dve.sim.dr_publisher import DeadReckoningPublisher, PublishDecision, algorithm_for_body_kind
+from dve.sim.orientation import quat_to_euler
+
+#: DIS entity kinds (SISO-REF-010): platform, lifeform, cultural feature.
+KIND_PLATFORM, KIND_LIFEFORM, KIND_CULTURAL = 1, 3, 9
+AVATAR_RADIUS = 0.3
+AVATAR_HALF_LENGTH = 0.6
+MAX_ENTITY_NUMBER = 65534
+
+
+class EntityLimitError(RuntimeError):
+    """The world ran out of 16-bit DIS entity numbers."""
+
+
+def dis_timestamps(seconds: np.ndarray) -> np.ndarray:
+    """Relative DIS timestamps (low bit 0) of simulation times, vectorized."""
+    units = (np.mod(seconds, 3600.0) / TIMESTAMP_UNIT_S).astype(np.uint64) % (1 << 31)
+    return (units << np.uint64(1)).astype(np.uint32)
+
+
+@dataclass(frozen=True)
+class Identity:
+    """The server's DIS identity: site, application, exercise."""
+
+    site: int
+    application: int
+    exercise: int
+
+
+class EntityTable:
+    """World rows plus publisher rows plus the DIS metadata the world does not keep."""
+
+    def __init__(self, world: World, identity: Identity) -> None:
+        self.world = world
+        self.identity = identity
+        kind = world.kind
+        self.publisher = DeadReckoningPublisher(
+            world.count, algorithm_for_body_kind(kind), adaptive=kind != BodyKind.STATIC
+        )
+        self.entity_kind = np.where(kind == BodyKind.STATIC, KIND_CULTURAL, KIND_PLATFORM)
+        self.marking = np.zeros(world.count, "S11")
+        names = {v: k for k, v in world.names.items()}
+        for body_id, name in names.items():
+            self.marking[world.row(body_id)] = name.encode("ascii", "replace")[:11]
+        self.discontinuous = np.zeros(world.count, bool)
+
+    @property
+    def count(self) -> int:
+        return self.world.count
+
+    def entity_id(self, body_id: int) -> EntityId:
+        return EntityId(self.identity.site, self.identity.application, body_id + 1)
+
+    def body_of(self, entity: EntityId) -> int | None:
+        """World id of a DIS entity id, None when it is not one of ours or gone."""
+        body = entity.entity - 1
+        if (entity.site, entity.application) != (self.identity.site, self.identity.application):
+            return None
+        return body if body in self.world else None
+
+    # ------------------------------------------------------------------ rows
+    def add_avatar(self, position: np.ndarray, name: str) -> int:
+        """A kinematic capsule standing at ``position``; returns its world id."""
+        body = self.world.add_body(
+            capsule(AVATAR_RADIUS, AVATAR_HALF_LENGTH), position, kind=BodyKind.KINEMATIC
+        )
+        if body + 1 > MAX_ENTITY_NUMBER:
+            self.world.remove(body)
+            raise EntityLimitError("no DIS entity numbers left")
+        self.publisher.add(1, algorithm_for_body_kind(np.array([BodyKind.KINEMATIC])))
+        self.entity_kind = np.append(self.entity_kind, KIND_LIFEFORM)
+        self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
+                                                        "S11"))
+        self.discontinuous = np.append(self.discontinuous, True)
+        return body
+
+    def remove(self, bodies: list[int]) -> None:
+        """Remove bodies from the world and the publisher alike."""
+        if not bodies:
+            return
+        rows = self.world.rows(bodies)
+        count = self.world.count
+        self.publisher.remove(rows)
+        keep = np.ones(count, bool)
+        keep[rows] = False
+        new_count = count - len(np.unique(rows))
+        holes = np.sort(rows[rows < new_count])
+        movers = np.flatnonzero(keep[new_count:]) + new_count
+        for name in ("entity_kind", "marking", "discontinuous"):
+            column = getattr(self, name)
+            column[holes] = column[movers]
+            setattr(self, name, column[:new_count])
+        self.world.remove(bodies)
+
+    # ------------------------------------------------------------------ state
+    def decide(self) -> PublishDecision:
+        """Which rows publish now (dead reckoning thresholds, heartbeats, discontinuities)."""
+        w = self.world
+        decision = self.publisher.decide(
+            w.time, w.position, w.orientation, w.linear_velocity, w.angular_velocity,
+            discontinuous=self.discontinuous,
+        )
+        self.discontinuous[:] = False
+        return decision
+
+    def batch(self, rows: np.ndarray, state: DRState) -> EntityStateBatch:
+        """Entity State of ``rows`` carrying the given dead-reckoning states."""
+        n = len(rows)
+        batch = EntityStateBatch.zeros(n)
+        batch.entity_id[:, 0] = self.identity.site
+        batch.entity_id[:, 1] = self.identity.application
+        batch.entity_id[:, 2] = self.world.id[rows] + 1
+        batch.location[:] = state.position
+        batch.linear_velocity[:] = state.velocity
+        batch.orientation[:] = quat_to_euler(state.orientation)
+        batch.dr_algorithm[:] = state.algorithm
+        batch.dr_linear_acceleration[:] = state.acceleration
+        batch.dr_angular_velocity[:] = state.angular_velocity
+        batch.entity_type[:, 0] = self.entity_kind[rows]
+        batch.marking[:] = self.marking[rows]
+        batch.timestamp[:] = dis_timestamps(state.time)
+        batch.exercise_id[:] = self.identity.exercise
+        return batch
+
+    def current_state(self, rows: np.ndarray) -> DRState:
+        """The true state of ``rows`` now, in the publisher's algorithms (for snapshots)."""
+        w = self.world
+        algorithm = self.publisher.algorithm[rows]
+        q = w.orientation[rows]
+        v, a, w_body = dr_parameters(algorithm, q, w.linear_velocity[rows],
+                                     np.zeros((len(rows), 3)), w.angular_velocity[rows])
+        return DRState(algorithm, np.full(len(rows), w.time), w.position[rows].copy(), q.copy(),
+                       v, a, w_body)

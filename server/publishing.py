@@ -1,0 +1,126 @@
+"""Entity State publishing: interest management picks each entity's group, the batch codec
+encodes all published rows at once, and each group's slice of the block is bundled.
+
+The only loops are over multicast groups in use (at most the pool size) and over relay
+clients when sending; rows are never visited one by one.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from dve.interest_mgmt.awareness import AwarenessProfile
+from dve.interest_mgmt.building import Building
+from dve.interest_mgmt.grid import GridSpec
+from dve.interest_mgmt.groups import GroupPool
+from dve.interest_mgmt.manager import InterestConfig, InterestManager, TickResult
+from dve.protocol.batch import ESPDU_SIZE, encode_entity_states
+from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle_fixed
+from dve.protocol.extension import GroupPlan
+from dve.sim.dr_publisher import PublishDecision
+
+from .entities import EntityTable
+
+#: Spatial model of every entity (visual, audio, text, haptic radii in metres): what a
+#: client perceives, used to filter what is relayed to clients without multicast.
+AURA = (2.0, 5.0, 5.0, 0.5)
+FOCUS = (48.0, 30.0, 20.0, 2.0)
+NIMBUS = (48.0, 30.0, 20.0, 2.0)
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """Datagrams for one multicast group (address, port)."""
+
+    address: tuple[str, int]
+    datagrams: list[bytes]
+    pdus: int
+
+
+def interest_config(cell_size: float, grid_pool: str, room_pool: str, port: int
+                    ) -> InterestConfig:
+    return InterestConfig(grid=GridSpec(cell_size), grid_pool=GroupPool(grid_pool, port),
+                          room_pool=GroupPool(room_pool, port))
+
+
+def group_plan(config: InterestConfig) -> GroupPlan:
+    """What Welcome tells clients about the grid groups."""
+    pool = config.grid_pool
+    return GroupPlan(config.grid.cell_size, pool.network, pool.size, pool.port)
+
+
+class Publisher:
+    """Turns a publish decision into per-group datagrams (and per-relay-client ones)."""
+
+    def __init__(self, config: InterestConfig, building: Building | None,
+                 bundle_size: int = DEFAULT_BUNDLE_SIZE) -> None:
+        self.config = config
+        self.building = building
+        self.bundle_size = bundle_size
+        self.subscribers = np.zeros(0, np.int64)
+        self.manager = InterestManager(config, building, self.subscribers)
+        self._profile: AwarenessProfile | None = None
+        self.last: TickResult | None = None
+
+    def set_subscribers(self, rows: np.ndarray) -> None:
+        """Avatar rows of the clients that need relaying (rebuilt when the set changes)."""
+        rows = np.asarray(rows, np.int64)
+        if not np.array_equal(rows, self.subscribers):
+            self.subscribers = rows
+            self.manager = InterestManager(self.config, self.building, rows)
+
+    def _profile_for(self, n: int) -> AwarenessProfile:
+        if self._profile is None or self._profile.n != n:
+            self._profile = AwarenessProfile.uniform(n, AURA, FOCUS, NIMBUS)
+        return self._profile
+
+    def interest(self, table: EntityTable) -> TickResult:
+        w = table.world
+        self.last = self.manager.update(w.position, w.orientation, self._profile_for(w.count))
+        return self.last
+
+    def multicast(self, table: EntityTable, decision: PublishDecision,
+                  publish_group: np.ndarray) -> list[Outgoing]:
+        """Datagrams per group for the rows that publish this tick."""
+        if not len(decision.rows):
+            return []
+        groups = publish_group[decision.rows]
+        order = np.argsort(groups, kind="stable")
+        block = encode_entity_states(table.batch(decision.rows[order],
+                                                 decision.state.take(order)))
+        sorted_groups = groups[order]
+        starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+        ends = np.r_[starts[1:], len(sorted_groups)]
+        out = []
+        for group, start, end in zip(sorted_groups[starts].tolist(), starts.tolist(),
+                                     ends.tolist(), strict=True):
+            part = block[start * ESPDU_SIZE:end * ESPDU_SIZE]
+            out.append(Outgoing(self.manager.endpoint(group),
+                                bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start))
+        return out
+
+    def relay(self, table: EntityTable, decision: PublishDecision) -> list[list[bytes]]:
+        """Per subscriber (in ``set_subscribers`` order): the published rows it perceives,
+        plus its own avatar, bundled."""
+        n_sub = len(self.subscribers)
+        if not n_sub or self.last is None or not len(decision.rows):
+            return [[] for _ in range(n_sub)]
+        relevant = self.last.relevant
+        owner = np.repeat(np.arange(n_sub), np.diff(relevant.offsets))
+        sub = np.concatenate((owner, np.arange(n_sub)))
+        ent = np.concatenate((relevant.indices, self.subscribers))
+        slot = np.full(table.count, -1, np.int64)
+        slot[decision.rows] = np.arange(len(decision.rows))
+        keep = slot[ent] >= 0
+        sub, pick = sub[keep], slot[ent[keep]]
+        order = np.lexsort((pick, sub))
+        sub, pick = sub[order], pick[order]
+        if not len(pick):
+            return [[] for _ in range(n_sub)]
+        block = encode_entity_states(table.batch(decision.rows[pick], decision.state.take(pick)))
+        bounds = np.searchsorted(sub, np.arange(n_sub + 1))
+        return [bundle_fixed(block[lo * ESPDU_SIZE:hi * ESPDU_SIZE], ESPDU_SIZE, self.bundle_size)
+                if hi > lo else [] for lo, hi in itertools.pairwise(bounds)]

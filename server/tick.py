@@ -1,0 +1,158 @@
+"""The fixed-rate tick on asyncio: drain the control inbox (bounded), tick, send.
+
+Overruns cannot spiral: a late tick runs the missed physics steps (up to ``MAX_CATCHUP``)
+inside one tick that publishes once, so the expensive part per wall-clock tick stays one
+publication. If the server is further behind than that, the missing wall time is let go
+(counted): simulated time then runs slower than the wall clock but never jumps, and dt
+never grows.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from dve.protocol.transport import MulticastSender, TransportError, UdpEndpoint
+
+from .app import Outbox, Server
+from .control import ControlHandler
+from .logs import EventLog
+
+MAX_CATCHUP = 4
+#: Datagrams held between ticks before the oldest is dropped (counted).
+INBOX_LIMIT = 16384
+HOUSEKEEPING_S = 1.0
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """What to do at wall time ``now`` given the next deadline: how many physics steps,
+    the next deadline, and the ticks let go."""
+
+    steps: int
+    next_deadline: float
+    dropped: int
+
+
+def plan(now: float, deadline: float, period: float, max_catchup: int = MAX_CATCHUP
+         ) -> Schedule:
+    """The overrun policy as a pure function (tested on its own)."""
+    behind = int((now - deadline) // period) if now > deadline else 0
+    catchup = min(behind, max_catchup)
+    dropped = behind - catchup
+    next_deadline = deadline + (1 + catchup) * period
+    if dropped:
+        next_deadline = now + period
+    return Schedule(1 + catchup, next_deadline, dropped)
+
+
+class TickLoop:
+    """Owns the server's sockets during operation and runs the tick until stopped."""
+
+    def __init__(self, server: Server, control: UdpEndpoint, sender: MulticastSender,
+                 log: EventLog, handler: ControlHandler) -> None:
+        self.server = server
+        self.control = control
+        self.sender = sender
+        self.log = log
+        self.handler = handler
+        self.inbox: collections.deque[tuple[bytes, tuple[str, int]]] = collections.deque(
+            maxlen=INBOX_LIMIT)
+        self.stopping = asyncio.Event()
+        self._reader: asyncio.Task[None] | None = None
+        self._last_housekeeping = time.monotonic()
+        self._socket_dropped = 0
+        self.on_housekeeping: list[Callable[[float], None]] = []
+
+    async def _read(self) -> None:
+        metrics = self.server.metrics
+        while True:
+            try:
+                item = await self.control.recv()
+            except TransportError as exc:
+                if self.control.closed:
+                    return
+                metrics.reject("socket_error")
+                self.log.warning("control_socket_error", error=str(exc))
+                continue
+            if len(self.inbox) == self.inbox.maxlen:
+                metrics.inbound_dropped.inc()
+            self.inbox.append(item)
+
+    def drain(self, now: float) -> int:
+        """Handle at most ``max_inbound_per_tick`` queued datagrams."""
+        limit = self.server.settings.max_inbound_per_tick
+        handled = 0
+        inbox = self.inbox
+        while inbox and handled < limit:
+            data, address = inbox.popleft()
+            self.handler.handle(data, address, now)
+            handled += 1
+        return handled
+
+    async def send(self, outbox: Outbox) -> None:
+        metrics = self.server.metrics
+        try:
+            session_group = self.sender.config.group
+            if outbox.events:
+                await self.sender.send(outbox.events, session_group)
+                metrics.sent("event", len(outbox.events), sum(map(len, outbox.events)))
+            for (address, _port), datagrams, n in outbox.multicast:
+                await self.sender.send(datagrams, address)
+                metrics.sent("EntityStatePdu", n, sum(map(len, datagrams)))
+            for address, datagrams in outbox.unicast:
+                await self.control.send(datagrams, address)
+                metrics.sent("unicast", len(datagrams), sum(map(len, datagrams)))
+        except TransportError as exc:
+            metrics.reject("send_error")
+            self.log.warning("send_failed", error=str(exc))
+
+    async def run(self) -> None:
+        """Tick until :attr:`stopping` is set."""
+        server = self.server
+        metrics = server.metrics
+        period = server.settings.tick_period
+        self._reader = asyncio.create_task(self._read())
+        deadline = time.monotonic()
+        try:
+            while not self.stopping.is_set():
+                now = time.monotonic()
+                if now < deadline:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self.stopping.wait(), deadline - now)
+                    continue
+                schedule = plan(now, deadline, period)
+                started = time.perf_counter()
+                self.drain(now)
+                outbox = server.tick(schedule.steps)
+                await self.send(outbox)
+                spent = time.perf_counter() - started
+                metrics.tick(spent)
+                if schedule.steps > 1:
+                    metrics.catchup_steps.inc(schedule.steps - 1)
+                if spent > period:
+                    metrics.overruns.inc()
+                    metrics.totals["overruns"] += 1
+                if schedule.dropped:
+                    metrics.lagged_seconds.inc(schedule.dropped * period)
+                deadline = schedule.next_deadline
+                if now - self._last_housekeeping >= HOUSEKEEPING_S:
+                    self._last_housekeeping = now
+                    self.housekeeping(now)
+        finally:
+            self._reader.cancel()
+
+    def housekeeping(self, now: float) -> None:
+        """Once a second: time-outs, rates, periodic jobs."""
+        for session in self.server.expire(now):
+            self.log.info("client_timed_out", site=session.site, name=session.name)
+        self.server.metrics.update_rates(now)
+        dropped = self.control.dropped
+        self.server.metrics.inbound_dropped.inc(dropped - self._socket_dropped)
+        self._socket_dropped = dropped
+        for job in self.on_housekeeping:
+            job(now)

@@ -1,0 +1,305 @@
+"""A real `dve server` process in a network namespace and a minimal raw-socket test client.
+
+Not a client library (that is dve.client): just enough of SESSION_PROTOCOL.md to drive the
+server from tests — Join/Welcome, signed datagrams, heartbeats, the event stream with its
+sequence numbers, Entity State per entity, Nack and the late-join snapshot. Every wait is
+bounded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import secrets
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from dve.protocol.batch import decode_entity_states
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import (
+    EventSequencePdu,
+    GonePdu,
+    HeartbeatPdu,
+    JoinPdu,
+    NackPdu,
+    WelcomePdu,
+)
+from dve.protocol.pdus import EntityStatePdu
+from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
+from dve.server.auth import sign
+
+from netns import NetNamespace
+
+CONTROL = ("127.0.0.1", 3001)
+SNAPSHOT = ("127.0.0.1", 3002)
+SESSION_GROUP = "239.255.0.1"
+#: The default world's rooms publish to these groups (yard, hall, kitchen, study).
+ROOM_GROUPS = ("239.255.2.0", "239.255.2.1", "239.255.2.2", "239.255.2.3")
+START_TIMEOUT_S = 20.0
+
+
+@dataclass
+class ServerProcess:
+    """A running `dve server` inside a namespace; ``stderr`` is its log file."""
+
+    process: subprocess.Popen[str]
+    log_path: Path
+    listening: str
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> tuple[int, float]:
+        """Send ``sig``; return the exit code and how long the exit took."""
+        started = time.monotonic()
+        self.process.send_signal(sig)
+        code = self.process.wait(timeout)
+        return code, time.monotonic() - started
+
+
+@contextlib.contextmanager
+def run_server(ns: NetNamespace, *args: str, env: dict[str, str] | None = None
+               ) -> Iterator[ServerProcess]:
+    """Start `dve server ARGS` in ``ns`` and wait (bounded) until it prints where it listens."""
+    log = Path(tempfile.mkstemp(prefix="dve-server-", suffix=".log")[1])
+    argv = [sys.executable, "-m", "dve", "server", "--metrics-port", "0", *args]
+    environment = {**os.environ, **(env or {})}
+    with open(log, "w") as stderr:
+        process = ns.popen(argv, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                           env=environment)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.append(process.stdout.readline()),
+                              daemon=True)
+    reader.start()
+    reader.join(START_TIMEOUT_S)
+    try:
+        if not lines or "listening" not in lines[0]:
+            raise AssertionError(f"server did not start: {log.read_text()}")
+        yield ServerProcess(process, log, lines[0])
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(5)
+        log.unlink(missing_ok=True)
+
+
+@dataclass
+class EventLog:
+    """Event PDUs received on the session group, by sequence number."""
+
+    by_sequence: dict[int, AnyPdu] = field(default_factory=dict)
+    duplicates: int = 0
+
+    def add(self, sequence: int, pdu: AnyPdu) -> None:
+        if sequence in self.by_sequence:
+            self.duplicates += 1
+        self.by_sequence[sequence] = pdu
+
+    def missing(self, up_to: int) -> list[int]:
+        return [s for s in range(1, up_to + 1) if s not in self.by_sequence]
+
+    def of_type(self, cls: type) -> list[AnyPdu]:
+        return [p for _, p in sorted(self.by_sequence.items()) if isinstance(p, cls)]
+
+
+def parse_event(data: bytes) -> tuple[int, AnyPdu] | None:
+    """(sequence, event PDU) of a session-group datagram, None if it is not one."""
+    try:
+        parts = unbundle(data)
+        if len(parts) != 2:
+            return None
+        head, event = decode(parts[0]), decode(parts[1])
+    except ProtocolError:
+        return None
+    if not isinstance(head, EventSequencePdu):
+        return None
+    return head.sequence, event
+
+
+class TestClient:
+    """One client session over real sockets (control endpoint + one multicast receiver)."""
+
+    __test__ = False  # not a pytest class
+
+    def __init__(self, name: str, control: UdpEndpoint, receiver: MulticastReceiver | None,
+                 secret: bytes | None) -> None:
+        self.name = name
+        self.control = control
+        self.receiver = receiver
+        self.secret = secret
+        self.welcome: WelcomePdu | None = None
+        self.counter = 0
+        self.events = EventLog()
+        self.states: dict[tuple[int, int, int], EntityStatePdu] = {}
+        self.replies: asyncio.Queue[AnyPdu] = asyncio.Queue()
+        self.multicast_datagrams = 0
+        self._tasks: list[asyncio.Task[None]] = []
+
+    @classmethod
+    @contextlib.asynccontextmanager
+    async def connect(cls, name: str, *, multicast: bool = True, secret: bytes | None = None,
+                      groups: tuple[str, ...] = (SESSION_GROUP, *ROOM_GROUPS)
+                      ) -> AsyncIterator[TestClient]:
+        control = await UdpEndpoint.open(0)
+        receiver = (await MulticastReceiver.open(MulticastConfig(port=3000), groups)
+                    if multicast else None)
+        client = cls(name, control, receiver, secret)
+        client._tasks.append(asyncio.create_task(client._read_control()))
+        if receiver is not None:
+            client._tasks.append(asyncio.create_task(client._read_multicast()))
+        try:
+            yield client
+        finally:
+            for task in client._tasks:
+                task.cancel()
+            await control.aclose()
+            if receiver is not None:
+                await receiver.aclose()
+
+    # ------------------------------------------------------------------ receiving
+    def _take(self, data: bytes) -> None:
+        event = parse_event(data)
+        if event is not None:
+            self.events.add(*event)
+            return
+        try:
+            parts = unbundle(data)
+        except ProtocolError:
+            return
+        if parts and all(len(p) == 144 and p[2] == 1 for p in parts):
+            batch = decode_entity_states(data)
+            for i, pdu in enumerate(decode(p) for p in parts):
+                self.states[tuple(int(x) for x in batch.entity_id[i])] = pdu
+            return
+        for part in parts:
+            with contextlib.suppress(ProtocolError):
+                self.replies.put_nowait(decode(part))
+
+    async def _read_control(self) -> None:
+        while True:
+            data, _ = await self.control.recv()
+            self._take(data)
+
+    async def _read_multicast(self) -> None:
+        assert self.receiver is not None
+        while True:
+            data, _ = await self.receiver.recv()
+            self.multicast_datagrams += 1
+            self._take(data)
+
+    async def reply(self, cls: type, timeout: float = 3.0) -> Any:
+        """The next control reply of type ``cls`` (others are dropped)."""
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            pdu = await asyncio.wait_for(self.replies.get(), left)
+            if isinstance(pdu, cls):
+                return pdu
+        raise TimeoutError(f"no {cls.__name__} within {timeout} s")
+
+    # ------------------------------------------------------------------ sending
+    async def send_raw(self, data: bytes) -> None:
+        await self.control.send([data], CONTROL)
+
+    async def send(self, *pdus: AnyPdu, counter: int | None = None,
+                   token: bytes | None = None) -> None:
+        """Send PDUs in one datagram with an AuthTrailer (the session's next counter)."""
+        assert self.welcome is not None
+        if counter is None:
+            self.counter += 1
+            counter = self.counter
+        body = b"".join(p.encode() for p in pdus)
+        await self.send_raw(sign(body, token or self.welcome.session_token, counter,
+                                 self.secret))
+
+    async def join(self, wants_avatar: bool = True, multicast: bool = True,
+                   timeout: float = 5.0, nonce: int | None = None) -> WelcomePdu:
+        nonce = secrets.randbits(32) if nonce is None else nonce
+        join = JoinPdu(client_name=self.name, nonce=nonce, wants_avatar=wants_avatar,
+                       multicast=multicast)
+        body = join.encode()
+        data = sign(body, b"", 1, self.secret) if self.secret else body
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            await self.send_raw(data)
+            try:
+                welcome = await self.reply(WelcomePdu, 1.0)
+            except TimeoutError:
+                continue
+            if welcome.nonce == nonce:
+                self.welcome = welcome
+                return welcome
+        raise TimeoutError("no Welcome")
+
+    async def heartbeat(self, sequence: int = 1) -> HeartbeatPdu:
+        assert self.welcome is not None
+        await self.send(HeartbeatPdu(session_token=self.welcome.session_token,
+                                     sequence=sequence, sent_time=time.monotonic()))
+        return await self.reply(HeartbeatPdu)
+
+    async def nack(self, ranges: tuple[tuple[int, int], ...]) -> None:
+        await self.send(NackPdu(channel=0, ranges=ranges))
+
+    async def recover(self, up_to: int, timeout: float = 10.0) -> None:
+        """Nack the gaps below ``up_to`` until none is left (bounded); Gone raises."""
+        deadline = time.monotonic() + timeout
+        while (missing := self.events.missing(up_to)) and time.monotonic() < deadline:
+            await self.nack(tuple((s, s) for s in missing[:200]))
+            await asyncio.sleep(0.2)
+            while not self.replies.empty():
+                reply = self.replies.get_nowait()
+                if isinstance(reply, GonePdu):
+                    raise AssertionError(f"events gone before {reply.first_available}")
+
+    async def wait_for(self, predicate: Any, timeout: float = 5.0, what: str = "") -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what or predicate}")
+            await asyncio.sleep(0.05)
+
+    async def heartbeat_for(self, seconds: float) -> None:
+        """Keep the session alive while the test waits."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            await self.send(HeartbeatPdu(session_token=self.welcome.session_token, sequence=0,
+                                         sent_time=0.0))
+            await asyncio.sleep(0.5)
+
+
+async def late_join_snapshot(token: bytes, timeout: float = 5.0
+                             ) -> tuple[dict, list[EntityStatePdu]]:
+    """Fetch the TCP snapshot: the header map and every entity's Entity State."""
+    reader, writer = await asyncio.wait_for(asyncio.open_connection(*SNAPSHOT), timeout)
+    try:
+        writer.write(struct.pack(">I", len(token)) + token)
+        await writer.drain()
+        frames = []
+        while True:
+            (length,) = struct.unpack(">I", await asyncio.wait_for(reader.readexactly(4), timeout))
+            if length == 0:
+                break
+            frames.append(await asyncio.wait_for(reader.readexactly(length), timeout))
+    finally:
+        writer.close()
+    header = msgpack.unpackb(frames[0], strict_map_key=False)
+    block = b"".join(frames[1:])
+    states = [decode(block[i:i + 144]) for i in range(0, len(block), 144)]
+    return header, states
