@@ -295,8 +295,7 @@ class Server:
             self._collisions(found)
         outbox, self.pending = self.pending, Outbox()
         decision = self.table.decide()
-        if len(self.relay_sessions):
-            self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
+        self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
         interest = self.publisher.interest(self.table)
         for address, datagrams, n in (
             (o.address, o.datagrams, o.pdus)

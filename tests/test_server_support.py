@@ -148,6 +148,7 @@ class TestClient:
         self.welcome: WelcomePdu | None = None
         self.counter = 0
         self.events = EventLog()
+        self.resent: dict[int, AnyPdu] = {}  # events that came back by unicast (recovery)
         self.states: dict[tuple[int, int, int], EntityStatePdu] = {}
         self.replies: asyncio.Queue[AnyPdu] = asyncio.Queue()
         self.multicast_datagrams = 0
@@ -175,9 +176,11 @@ class TestClient:
                 await receiver.aclose()
 
     # ------------------------------------------------------------------ receiving
-    def _take(self, data: bytes) -> None:
+    def _take(self, data: bytes, unicast: bool) -> None:
         event = parse_event(data)
         if event is not None:
+            if unicast:
+                self.resent[event[0]] = event[1]
             self.events.add(*event)
             return
         try:
@@ -196,14 +199,14 @@ class TestClient:
     async def _read_control(self) -> None:
         while True:
             data, _ = await self.control.recv()
-            self._take(data)
+            self._take(data, unicast=True)
 
     async def _read_multicast(self) -> None:
         assert self.receiver is not None
         while True:
             data, _ = await self.receiver.recv()
             self.multicast_datagrams += 1
-            self._take(data)
+            self._take(data, unicast=False)
 
     async def reply(self, cls: type, timeout: float = 3.0) -> Any:
         """The next control reply of type ``cls`` (others are dropped)."""
