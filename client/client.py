@@ -45,6 +45,7 @@ from .remote import Frame, RemoteEntities, entity_key
 from .session import Session
 from .snapshot import fetch_snapshot
 from .stats import ClientStats
+from .world import LocalWorld, match_world
 
 TICK = 0.02  # s between maintenance passes
 TRANSFER_REQUEST = 1
@@ -77,6 +78,8 @@ class Client:
         self._next_heartbeat = 0.0
         self._stopped = asyncio.Event()
         self.last_stop_reason = ""
+        self.world: LocalWorld | None = None
+        self._world_hash = ""
 
     # ---------------------------------------------------------------- life cycle
     async def __aenter__(self) -> Self:
@@ -217,8 +220,13 @@ class Client:
         """Session group first (events buffer), snapshot, then the cell groups."""
         self.recovery.reset()
         self.remote.reset()
+        if self.world is None or self._world_hash != welcome.world_hash:
+            self.world = await asyncio.to_thread(match_world, welcome.world_hash,
+                                                 self.config.world)
+            self._world_hash = welcome.world_hash
         self.membership = CellMembership(welcome.group_plan, self.config.view_radius,
-                                         self.config.margin_cells)
+                                         self.config.margin_cells, self.world.building,
+                                         self.config.room_pool)
         if self.config.multicast:
             await self._groups.join(self.config.session_group, self.config.session_port)
         self._next_heartbeat = self.clock()

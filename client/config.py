@@ -33,6 +33,9 @@ class ClientConfig:
     margin_cells: float = 0.5
     #: Keep re-sending Join for this long after the server stopped (restart window).
     rejoin_timeout: float = 60.0
+    #: The world file (for its building's room groups); None = the packaged default world.
+    world: str | None = None
+    room_pool: str = "239.255.2.0/24"
 
     @property
     def control_address(self) -> tuple[str, int]:

@@ -1,10 +1,12 @@
-"""Which cell groups to be in: interest management's grid groups with hysteresis.
+"""Which multicast groups to be in: interest management's grid and room groups.
 
 The Welcome's group plan says how the server maps grid cells to multicast groups
-(``cell_size``, a pool of ``group_count`` addresses from ``group_base`` on ``port``). The
-client rebuilds the same :class:`GroupPool` and asks :class:`GridGroups` which groups the
-cells within its view radius use: joined at that radius, left only past radius + margin,
-so an avatar pacing along a cell border does not flap its memberships.
+(``cell_size``, a pool of ``group_count`` groups at ``group_base`` on ``port``); rooms of
+the world's building use the room pool (docs/SESSION_PROTOCOL.md: 239.255.2.0/24). The
+client rebuilds the server's :class:`InterestManager` for one subscriber, itself, and
+follows its joins and leaves: grid groups joined at the view radius and left only past
+radius + margin, room groups by what the room can see and hear, with the room margin, so
+an avatar pacing along a border or a doorway does not flap its memberships.
 """
 
 from __future__ import annotations
@@ -15,13 +17,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dve.interest_mgmt.awareness import AwarenessProfile
+from dve.interest_mgmt.building import Building
 from dve.interest_mgmt.errors import GroupPoolError
 from dve.interest_mgmt.grid import GridSpec
-from dve.interest_mgmt.grid_groups import GridGroups
 from dve.interest_mgmt.groups import GroupPool
+from dve.interest_mgmt.manager import InterestConfig, InterestManager
 from dve.protocol.extension import GroupPlan
 
 from .errors import GroupPlanError
+
+DEFAULT_ROOM_POOL = "239.255.2.0/24"
+_IDENTITY = np.array([[0.0, 0.0, 0.0, 1.0]])
 
 
 def pool_of(plan: GroupPlan) -> GroupPool:
@@ -48,7 +55,7 @@ def pool_of(plan: GroupPlan) -> GroupPool:
 
 @dataclass(frozen=True)
 class MembershipChange:
-    """Groups (address, port) to join and to leave, and the group indices now subscribed."""
+    """Groups (address, port) to join and to leave, and the global group ids now joined."""
 
     joins: list[tuple[str, int]]
     leaves: list[tuple[str, int]]
@@ -59,21 +66,31 @@ class MembershipChange:
 
 
 class CellMembership:
-    """One subscriber's grid groups around a moving position."""
+    """One subscriber's grid (and, given the building, room) groups around a position."""
 
-    def __init__(self, plan: GroupPlan, view_radius: float, margin_cells: float = 0.5) -> None:
-        self.pool = pool_of(plan)
-        radius_cells = max(1.0, math.ceil(view_radius / plan.cell_size))
-        self.groups = GridGroups(GridSpec(plan.cell_size), self.pool, 1,
-                                 radius_cells=radius_cells, margin_cells=margin_cells)
+    def __init__(self, plan: GroupPlan, view_radius: float, margin_cells: float = 0.5,
+                 building: Building | None = None, room_pool: str = DEFAULT_ROOM_POOL) -> None:
+        grid_pool = pool_of(plan)
+        try:
+            rooms = GroupPool(room_pool, port=int(plan.port))
+        except GroupPoolError as exc:
+            raise GroupPlanError(f"room pool {room_pool}: {exc}") from exc
+        radius_cells = max(1, math.ceil(view_radius / plan.cell_size))
+        self.config = InterestConfig(grid=GridSpec(plan.cell_size), grid_pool=grid_pool,
+                                     room_pool=rooms, radius_cells=radius_cells,
+                                     margin_cells=margin_cells)
+        self.manager = InterestManager(self.config, building, np.array([0]))
+        reach = min(view_radius, radius_cells * plan.cell_size)
+        self.profile = AwarenessProfile.uniform(1, (reach,) * 4, (reach,) * 4, (reach,) * 4)
 
     def update(self, position: np.ndarray | tuple[float, float, float]) -> MembershipChange:
         """Joins and leaves for the subscriber now at ``position``."""
-        changes = self.groups.update(np.asarray(position, np.float64).reshape(1, 3))
-        joins = [self.pool.endpoint(int(g)) for g in changes.joins.row(0)]
-        leaves = [self.pool.endpoint(int(g)) for g in changes.leaves.row(0)]
-        return MembershipChange(joins, leaves, tuple(int(k) for k in self.subscribed()))
+        where = np.asarray(position, np.float64).reshape(1, 3)
+        changes = self.manager.update(where, _IDENTITY, self.profile).changes
+        joins = [self.manager.endpoint(int(g)) for g in changes.joins.row(0)]
+        leaves = [self.manager.endpoint(int(g)) for g in changes.leaves.row(0)]
+        return MembershipChange(joins, leaves, tuple(int(g) for g in self.subscribed()))
 
     def subscribed(self) -> np.ndarray:
-        """Group indices currently joined."""
-        return self.groups.membership.groups_of(0)
+        """Global group ids currently joined (grid groups first, then room groups)."""
+        return self.manager.membership.groups_of(0)

@@ -273,3 +273,17 @@ def test_chat_heard_only_where_auras_overlap() -> None:
     assert log.hear(far, frame, None) is not None  # an observer hears everything
     assert [entry.text for entry in log.lines] == ["hi there", "far away"]
     assert log.lines[0].name == "e1"
+
+
+def test_room_groups_from_the_matched_world() -> None:
+    from dve.client.world import file_hash, match_world
+    from dve.sim.worldfile import load_default_world
+
+    source = load_default_world().source
+    local = match_world(file_hash(source))
+    assert local.building is not None, local.note
+    assert match_world("f" * 64).building is None
+    membership = CellMembership(PLAN, view_radius=25.0, building=local.building)
+    indoors = membership.update((5.0, 4.0, 0.5))  # inside a room of the default house
+    assert any(address.startswith("239.255.2.") for address, _ in indoors.joins)
+    assert not any(address.startswith("239.255.1.") for address, _ in indoors.joins)

@@ -1,0 +1,156 @@
+"""The client library and ``dve client`` against the real ``dve server``, in a namespace.
+
+The server runs as a subprocess inside the test's private network namespace; every wait
+is bounded and every process is stopped by the test.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dve.client.client import Client
+from dve.client.config import ClientConfig
+from dve.client.remote import entity_key
+from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
+
+from netns import NetNamespace
+
+pytestmark = pytest.mark.netns
+START_S = 20.0  # a cold server imports numpy, trimesh, the sim: seconds on this machine
+WAIT_S = 8.0
+
+
+async def eventually(condition: Callable[[], bool], timeout: float = WAIT_S,
+                     what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+def start_server(ns: NetNamespace, log: Path) -> subprocess.Popen:
+    handle = log.open("ab")
+    return ns.popen([sys.executable, "-m", "dve", "server", "--metrics-port", "0"],
+                    stdout=handle, stderr=subprocess.STDOUT)
+
+
+def stop(process: subprocess.Popen) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            return process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
+    return process.returncode
+
+
+@pytest.fixture
+def server(netns: NetNamespace, tmp_path: Path) -> Iterator[subprocess.Popen]:
+    process = start_server(netns, tmp_path / "server.log")
+    yield process
+    stop(process)
+
+
+def config(**changes) -> ClientConfig:
+    return ClientConfig(join_timeout=START_S, **changes)
+
+
+async def test_observer_sees_avatar_join_move_and_leave(server: subprocess.Popen) -> None:
+    async with Client(config(name="observer")) as observer:
+        assert len(observer.frame()) == observer.stats.snapshot_entities > 0
+        events: list[object] = []
+        observer.listeners.append(events.append)
+        walker = Client(config(name="walker", wants_avatar=True))
+        await walker.start()
+        try:
+            avatar = walker.welcome.avatar
+            key = entity_key(avatar)
+            await eventually(lambda: observer.frame().find(key) >= 0, what="avatar seen")
+            assert any(isinstance(e, CreateEntityPdu) and e.receiving_id == avatar
+                       for e in events)
+            start = observer.frame().position[observer.frame().find(key)].copy()
+            for _ in range(20):
+                await walker.control_avatar((2.0, 0.0, 0.0))
+                await asyncio.sleep(0.05)
+            await walker.control_avatar((0.0, 0.0, 0.0))
+            await asyncio.sleep(0.5)
+            frame, own = observer.frame(), walker.frame()
+            seen = frame.position[frame.find(key)]
+            assert seen[0] - start[0] > 1.0  # about 2 m/s for 1 s
+            # both clients agree on where the avatar is, within the dead-reckoning threshold
+            assert np.linalg.norm(seen - own.position[own.find(key)]) < 0.2
+        finally:
+            await walker.close()
+        await eventually(lambda: observer.frame().find(key) < 0, what="avatar removed")
+        assert any(isinstance(e, RemoveEntityPdu) and e.receiving_id == avatar for e in events)
+        assert observer.reader.dropped == 0 and observer.recovery.duplicates() == 0
+
+
+async def test_rejoin_after_server_restart(netns: NetNamespace, tmp_path: Path) -> None:
+    log = tmp_path / "server.log"
+    first = start_server(netns, log)
+    client = Client(config(name="stayer", wants_avatar=True, rejoin_timeout=START_S))
+    second = None
+    try:
+        await client.start()
+        old = client.welcome.session_token
+        assert stop(first) == 0
+        await eventually(lambda: not client.session.joined, what="Stop/Freeze seen")
+        second = start_server(netns, log)
+        await eventually(lambda: client.session.joined, timeout=START_S, what="rejoin")
+        assert client.welcome.session_token != old
+        await eventually(lambda: client.frame().find(client.avatar_key) >= 0, what="new avatar")
+        assert client.stats.rejoins == 1 and client.failure is None
+    finally:
+        await client.close()
+        stop(first)
+        if second is not None:
+            stop(second)
+
+
+async def test_relay_mode_receives_by_unicast(server: subprocess.Popen) -> None:
+    async with Client(config(name="relayed", wants_avatar=True, multicast=False)) as client:
+        assert not client._groups.joined  # no multicast membership at all
+        for _ in range(10):
+            await client.control_avatar((1.0, 0.0, 0.0))
+            await asyncio.sleep(0.05)
+        key = client.avatar_key
+        await eventually(lambda: client.frame().find(key) >= 0
+                         and client.frame().age[client.frame().find(key)] < 0.5,
+                         what="relayed updates of the own avatar")
+
+
+def test_cli_client_headless_bot_and_log(server: subprocess.Popen, netns: NetNamespace,
+                                         tmp_path: Path) -> None:
+    log = tmp_path / "seen.jsonl"
+    done = netns.run([sys.executable, "-m", "dve", "client", "--quiet", "--duration", "2",
+                      "--bot", "circle", "--name", "circler", "--join-timeout", str(START_S),
+                      "--log", str(log)], timeout=START_S + 20)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert any(line.startswith("entities=") for line in lines)
+    assert lines[-1].startswith("final ") and "dropped=0" in lines[-1]
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    frames = [r for r in records if r["kind"] == "frame"]
+    assert len(frames) >= 2
+    mine = [e for e in frames[-1]["entities"] if e["marking"] == "circler"]
+    assert mine, "the client's own avatar is in what it logged"
+
+
+def test_cli_client_no_server_names_the_address(netns: NetNamespace) -> None:
+    done = netns.run([sys.executable, "-m", "dve", "client", "--quiet", "--control-port",
+                      "3999", "--join-timeout", "0.5"], timeout=20)
+    assert done.returncode == 1
+    assert "no Welcome from 127.0.0.1:3999 within 0.5 s" in done.stderr
