@@ -148,6 +148,3 @@ cli.add_command(status_command)
 from dve.cli_client import client_command  # noqa: E402
 
 cli.add_command(client_command)
-from dve.cli_client import client_command  # noqa: E402
-
-cli.add_command(client_command)
