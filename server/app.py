@@ -8,6 +8,7 @@ call, which is what the benchmark and the unit tests drive.
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,7 +41,7 @@ from dve.sim.orientation import euler_to_quat
 from .auth import RateLimit
 from .avatars import AvatarTable
 from .config import ServerSettings
-from .entities import EntityTable, Identity
+from .entities import EntityTable, Identity, Thresholds
 from .metrics import ServerMetrics
 from .ownership import Ownership
 from .publishing import Publisher, group_plan, interest_config
@@ -89,7 +90,9 @@ class Server:
         self.world_hash = world_hash
         self.metrics = metrics or ServerMetrics()
         self.identity = Identity(settings.site, settings.application, settings.exercise)
-        self.table = EntityTable(self.world, self.identity)
+        self.table = EntityTable(self.world, self.identity, Thresholds(
+            settings.dr_position_threshold, math.radians(settings.dr_orientation_threshold),
+            settings.dr_heartbeat))
         self.ownership = Ownership(self.world)
         self.avatars = AvatarTable()
         self.sessions = SessionTable()

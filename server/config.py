@@ -46,12 +46,14 @@ class ServerSettings:
     room_pool: str = "239.255.2.0/24"
     heartbeat_interval: float = 1.0
     timeout: float = 12.0
-    ownership_timeout: float = 30.0  # an owner silent this long loses its objects
     recovery_window: int = 4096
     max_inbound_per_tick: int = 4096
     max_datagram: int = 8192
     max_collision_events: int = 256  # Collision PDUs per tick; the rest are counted
     max_avatar_speed: float = 6.0
+    dr_position_threshold: float = 1.0  # m (DIS default)
+    dr_orientation_threshold: float = 3.0  # degrees (DIS default)
+    dr_heartbeat: float = 5.0  # s between Entity State updates of an unchanged entity
     rate_pdus: float = 600.0  # per client, per second
     rate_bytes: float = 512_000.0
     secret: str | None = None
@@ -76,7 +78,6 @@ RELOADABLE = frozenset(
     {
         "log_level",
         "timeout",
-        "ownership_timeout",
         "max_avatar_speed",
         "rate_pdus",
         "rate_bytes",
@@ -122,8 +123,9 @@ def _validate(s: ServerSettings) -> None:
             raise ConfigError(f"{name}: {exc}") from exc
         _check(net.subnet_of(scope), name, f"{net} is not inside {scope}")
         _check(group not in net, name, f"{net} contains the session group {group}")
-    for name in ("cell_size", "heartbeat_interval", "timeout", "ownership_timeout",
-                 "max_avatar_speed", "rate_pdus", "rate_bytes", "snapshot_interval"):
+    for name in ("cell_size", "heartbeat_interval", "timeout", "max_avatar_speed",
+                 "dr_position_threshold", "dr_orientation_threshold", "dr_heartbeat",
+                 "rate_pdus", "rate_bytes", "snapshot_interval"):
         value = getattr(s, name)
         _check(value > 0, name, f"must be positive, got {value}")
     _check(s.timeout > s.heartbeat_interval, "timeout",

@@ -7,6 +7,7 @@ under the server's site and application: the server simulates every entity, avat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,15 +46,27 @@ class Identity:
     exercise: int
 
 
+@dataclass(frozen=True)
+class Thresholds:
+    """Dead-reckoning publication thresholds for every entity."""
+
+    position: float = 1.0  # m
+    orientation: float = math.radians(3.0)  # rad
+    heartbeat: float = 5.0  # s
+
+
 class EntityTable:
     """World rows plus publisher rows plus the DIS metadata the world does not keep."""
 
-    def __init__(self, world: World, identity: Identity) -> None:
+    def __init__(self, world: World, identity: Identity,
+                 thresholds: Thresholds | None = None) -> None:
         self.world = world
         self.identity = identity
+        self.thresholds = thresholds or Thresholds()
         kind = world.kind
         self.publisher = DeadReckoningPublisher(
-            world.count, algorithm_for_body_kind(kind), adaptive=kind != BodyKind.STATIC
+            world.count, algorithm_for_body_kind(kind), adaptive=kind != BodyKind.STATIC,
+            **self._threshold_args(),
         )
         self.entity_kind = np.where(kind == BodyKind.STATIC, KIND_CULTURAL, KIND_PLATFORM)
         self.marking = np.zeros(world.count, "S11")
@@ -61,6 +74,11 @@ class EntityTable:
         for body_id, name in names.items():
             self.marking[world.row(body_id)] = name.encode("ascii", "replace")[:11]
         self.discontinuous = np.zeros(world.count, bool)
+
+    def _threshold_args(self) -> dict[str, float]:
+        t = self.thresholds
+        return {"position_threshold": t.position, "orientation_threshold": t.orientation,
+                "heartbeat": t.heartbeat}
 
     @property
     def count(self) -> int:
@@ -85,7 +103,8 @@ class EntityTable:
         if body + 1 > MAX_ENTITY_NUMBER:
             self.world.remove(body)
             raise EntityLimitError("no DIS entity numbers left")
-        self.publisher.add(1, algorithm_for_body_kind(np.array([BodyKind.KINEMATIC])))
+        self.publisher.add(1, algorithm_for_body_kind(np.array([BodyKind.KINEMATIC])),
+                           **self._threshold_args())
         self.entity_kind = np.append(self.entity_kind, KIND_LIFEFORM)
         self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
                                                         "S11"))

@@ -140,8 +140,9 @@ class TestClient:
     __test__ = False  # not a pytest class
 
     def __init__(self, name: str, control: UdpEndpoint, receiver: MulticastReceiver | None,
-                 secret: bytes | None) -> None:
+                 secret: bytes | None, server: tuple[str, int] = CONTROL) -> None:
         self.name = name
+        self.server = server
         self.control = control
         self.receiver = receiver
         self.secret = secret
@@ -157,12 +158,13 @@ class TestClient:
     @classmethod
     @contextlib.asynccontextmanager
     async def connect(cls, name: str, *, multicast: bool = True, secret: bytes | None = None,
-                      groups: tuple[str, ...] = (SESSION_GROUP, *ROOM_GROUPS)
+                      groups: tuple[str, ...] = (SESSION_GROUP, *ROOM_GROUPS),
+                      server: tuple[str, int] = CONTROL, port: int = 3000
                       ) -> AsyncIterator[TestClient]:
         control = await UdpEndpoint.open(0)
-        receiver = (await MulticastReceiver.open(MulticastConfig(port=3000), groups)
+        receiver = (await MulticastReceiver.open(MulticastConfig(port=port), groups)
                     if multicast else None)
-        client = cls(name, control, receiver, secret)
+        client = cls(name, control, receiver, secret, server)
         client._tasks.append(asyncio.create_task(client._read_control()))
         if receiver is not None:
             client._tasks.append(asyncio.create_task(client._read_multicast()))
@@ -219,7 +221,7 @@ class TestClient:
 
     # ------------------------------------------------------------------ sending
     async def send_raw(self, data: bytes) -> None:
-        await self.control.send([data], CONTROL)
+        await self.control.send([data], self.server)
 
     async def send(self, *pdus: AnyPdu, counter: int | None = None,
                    token: bytes | None = None) -> None:
