@@ -398,7 +398,21 @@ class _Endpoint:
         await self.aclose()
 
 
-class MulticastReceiver(_Endpoint):
+class _MulticastEndpoint(_Endpoint):
+    """An endpoint that knows its multicast configuration (port, interface, group)."""
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        transport: asyncio.DatagramTransport,
+        inbox: _Inbox,
+        config: MulticastConfig,
+    ) -> None:
+        super().__init__(sock, transport, inbox)
+        self.config = config
+
+
+class MulticastReceiver(_MulticastEndpoint):
     """Receives datagrams for the groups it has joined, on ``config.port``.
 
     Memberships are tracked per (group, interface): joining twice and leaving a group
@@ -412,8 +426,7 @@ class MulticastReceiver(_Endpoint):
         inbox: _Inbox,
         config: MulticastConfig,
     ) -> None:
-        super().__init__(sock, transport, inbox)
-        self.config = config
+        super().__init__(sock, transport, inbox, config)
         self._memberships: set[tuple[str, str]] = set()
 
     @classmethod
@@ -479,18 +492,8 @@ class MulticastReceiver(_Endpoint):
         super().close()
 
 
-class MulticastSender(_Endpoint):
+class MulticastSender(_MulticastEndpoint):
     """Sends datagrams to multicast groups on ``config.port``, via ``config.interface``."""
-
-    def __init__(
-        self,
-        sock: socket.socket,
-        transport: asyncio.DatagramTransport,
-        inbox: _Inbox,
-        config: MulticastConfig,
-    ) -> None:
-        super().__init__(sock, transport, inbox)
-        self.config = config
 
     @classmethod
     async def open(
