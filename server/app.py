@@ -274,7 +274,7 @@ class Server:
                  "tick_p50_ms": p50 * 1e3, "tick_p99_ms": p99 * 1e3,
                  "entities": float(self.world.count), "clients": float(len(self.sessions)),
                  "simulation_time": self.world.time, "overruns": float(m.totals["overruns"]),
-                 "rejects": float(m.totals["rejects"]),
+                 "rejects": float(m.totals["rejects"]), "ticks": float(m.totals["ticks"]),
                  "event_sequence": float(self.events.last_sequence)}
         for key in ("pdus_in", "pdus_out", "bytes_in", "bytes_out", "rejects"):
             stats[f"{key}_per_s"] = m.rates.get(f"{key}_per_s", 0.0)

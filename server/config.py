@@ -47,7 +47,7 @@ class ServerSettings:
     heartbeat_interval: float = 1.0
     timeout: float = 12.0
     recovery_window: int = 4096
-    max_inbound_per_tick: int = 4096
+    max_inbound_per_tick: int = 1024
     max_datagram: int = 8192
     max_collision_events: int = 256  # Collision PDUs per tick; the rest are counted
     max_avatar_speed: float = 6.0

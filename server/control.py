@@ -30,9 +30,11 @@ from .auth import AuthRejected, RateLimit, trailer_of, verify
 from .logs import RateLimitedLog
 from .sessions import Session, SessionLimitError
 
-#: Shared budget of datagrams that carry no session (Join, StatusRequest) per second.
+#: Shared budgets of datagrams that carry no session, per second: Joins, and StatusRequests
+#: apart from them so that `dve status` still answers while strangers flood Joins.
 ANONYMOUS_PDUS_PER_S = 200.0
 ANONYMOUS_BYTES_PER_S = 200_000.0
+STATUS_PER_S = 50.0
 
 
 class ControlHandler:
@@ -43,6 +45,7 @@ class ControlHandler:
         self.log = log
         self.secret = server.settings.secret.encode() if server.settings.secret else None
         self.anonymous = RateLimit(ANONYMOUS_PDUS_PER_S, ANONYMOUS_BYTES_PER_S, now)
+        self.status_limit = RateLimit(STATUS_PER_S, STATUS_PER_S * 64, now)
 
     def reject(self, reason: str, address: Address, now: float, detail: str = "") -> None:
         self.server.metrics.reject(reason)
@@ -85,9 +88,10 @@ class ControlHandler:
 
     def _anonymous(self, parts: list[memoryview], trailer: AuthTrailerPdu | None, data: bytes,
                    address: Address, now: float) -> None:
-        if not self.anonymous.allow(len(parts), len(data), now):
-            raise AuthRejected("rate_limited_anonymous")
         body = parts[:-1] if trailer is not None else parts
+        limit = self.status_limit if _is_status_request(body) else self.anonymous
+        if not limit.allow(len(parts), len(data), now):
+            raise AuthRejected("rate_limited_anonymous")
         if len(body) != 1:
             raise AuthRejected("anonymous_bundle")
         if self.secret is not None:
@@ -144,3 +148,7 @@ class ControlHandler:
             pass  # clients pick their own groups from the group plan; nothing to change here
         else:
             self.reject("unexpected_pdu", address, now, type(pdu).__name__)
+
+
+def _is_status_request(parts: list[memoryview]) -> bool:
+    return len(parts) == 1 and parts[0][2] == StatusRequestPdu.PDU_TYPE and parts[0][3] == 150

@@ -22,19 +22,24 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from dve.protocol.transport import MulticastConfig, MulticastSender, UdpEndpoint, new_event_loop
+from dve.protocol.transport import MulticastConfig, MulticastSender, new_event_loop
 from dve.sim.errors import WorldFileError
 
 from .app import Server, load_server_world
 from .config import ConfigError, ServerSettings, load_settings, reloaded
 from .control import ControlHandler
+from .control_port import ControlPort
 from .logs import EventLog, RateLimitedLog, configure
 from .metrics import ServerMetrics
 from .snapshot import LateJoinService, SnapshotError, restore_latest, snapshot_name, write_atomic
 from .tick import TickLoop
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
-SHUTDOWN_BUDGET_S = 2.0
+#: Kernel receive buffer for the control port: absorbs bursts while a tick computes
+#: (the kernel caps it at net.core.rmem_max).
+CONTROL_RECV_BUFFER = 4 << 20
+#: Datagrams held between ticks before the oldest is dropped (counted).
+CONTROL_QUEUE_LIMIT = 16384
 
 
 class PidfileError(RuntimeError):
@@ -120,7 +125,8 @@ class Daemon:
     async def serve(self) -> None:
         s = self.settings
         server = self.server
-        control = await UdpEndpoint.open(s.control_port, s.iface)
+        control = await ControlPort.open(s.control_port, s.iface, CONTROL_RECV_BUFFER,
+                                         CONTROL_QUEUE_LIMIT)
         sender = await MulticastSender.open(MulticastConfig(
             group=s.group_base, port=s.port, interface=s.iface, ttl=s.ttl, allow_ttl=s.ttl > 0))
         service = LateJoinService(server.late_join, server.metrics.reject)

@@ -10,22 +10,22 @@ never grows.
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from dve.protocol.transport import MulticastSender, TransportError, UdpEndpoint
+from dve.protocol.transport import MulticastSender, TransportError
 
 from .app import Outbox, Server
 from .control import ControlHandler
+from .control_port import ControlPort
 from .logs import EventLog
 
 MAX_CATCHUP = 4
-#: Datagrams held between ticks before the oldest is dropped (counted).
-INBOX_LIMIT = 16384
 HOUSEKEEPING_S = 1.0
+#: Share of the tick period that inbound handling may use.
+INBOUND_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -53,45 +53,31 @@ def plan(now: float, deadline: float, period: float, max_catchup: int = MAX_CATC
 class TickLoop:
     """Owns the server's sockets during operation and runs the tick until stopped."""
 
-    def __init__(self, server: Server, control: UdpEndpoint, sender: MulticastSender,
+    def __init__(self, server: Server, control: ControlPort, sender: MulticastSender,
                  log: EventLog, handler: ControlHandler) -> None:
         self.server = server
         self.control = control
         self.sender = sender
         self.log = log
         self.handler = handler
-        self.inbox: collections.deque[tuple[bytes, tuple[str, int]]] = collections.deque(
-            maxlen=INBOX_LIMIT)
         self.stopping = asyncio.Event()
-        self._reader: asyncio.Task[None] | None = None
         self._last_housekeeping = time.monotonic()
         self._socket_dropped = 0
         self.on_housekeeping: list[Callable[[float], None]] = []
 
-    async def _read(self) -> None:
-        metrics = self.server.metrics
-        while True:
-            try:
-                item = await self.control.recv()
-            except TransportError as exc:
-                if self.control.closed:
-                    return
-                metrics.reject("socket_error")
-                self.log.warning("control_socket_error", error=str(exc))
-                continue
-            if len(self.inbox) == self.inbox.maxlen:
-                metrics.inbound_dropped.inc()
-            self.inbox.append(item)
-
     def drain(self, now: float) -> int:
-        """Handle at most ``max_inbound_per_tick`` queued datagrams."""
+        """Handle queued datagrams: at most ``max_inbound_per_tick`` and at most
+        ``INBOUND_SHARE`` of the tick period, so a flood delays input, never the tick."""
         limit = self.server.settings.max_inbound_per_tick
+        stop_at = time.perf_counter() + INBOUND_SHARE * self.server.settings.tick_period
         handled = 0
-        inbox = self.inbox
+        inbox = self.control.items
         while inbox and handled < limit:
             data, address = inbox.popleft()
             self.handler.handle(data, address, now)
             handled += 1
+            if not handled % 32 and time.perf_counter() > stop_at:
+                break
         return handled
 
     async def send(self, outbox: Outbox) -> None:
@@ -105,7 +91,7 @@ class TickLoop:
                 await self.sender.send(datagrams, address)
                 metrics.sent("EntityStatePdu", n, sum(map(len, datagrams)))
             for address, datagrams in outbox.unicast:
-                await self.control.send(datagrams, address)
+                self.control.send(datagrams, address)
                 metrics.sent("unicast", len(datagrams), sum(map(len, datagrams)))
         except TransportError as exc:
             metrics.reject("send_error")
@@ -116,35 +102,31 @@ class TickLoop:
         server = self.server
         metrics = server.metrics
         period = server.settings.tick_period
-        self._reader = asyncio.create_task(self._read())
         deadline = time.monotonic()
-        try:
-            while not self.stopping.is_set():
-                now = time.monotonic()
-                if now < deadline:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self.stopping.wait(), deadline - now)
-                    continue
-                schedule = plan(now, deadline, period)
-                started = time.perf_counter()
-                self.drain(now)
-                outbox = server.tick(schedule.steps)
-                await self.send(outbox)
-                spent = time.perf_counter() - started
-                metrics.tick(spent)
-                if schedule.steps > 1:
-                    metrics.catchup_steps.inc(schedule.steps - 1)
-                if spent > period:
-                    metrics.overruns.inc()
-                    metrics.totals["overruns"] += 1
-                if schedule.dropped:
-                    metrics.lagged_seconds.inc(schedule.dropped * period)
-                deadline = schedule.next_deadline
-                if now - self._last_housekeeping >= HOUSEKEEPING_S:
-                    self._last_housekeeping = now
-                    self.housekeeping(now)
-        finally:
-            self._reader.cancel()
+        while not self.stopping.is_set():
+            now = time.monotonic()
+            if now < deadline:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self.stopping.wait(), deadline - now)
+                continue
+            schedule = plan(now, deadline, period)
+            started = time.perf_counter()
+            self.drain(now)
+            outbox = server.tick(schedule.steps)
+            await self.send(outbox)
+            spent = time.perf_counter() - started
+            metrics.tick(spent)
+            if schedule.steps > 1:
+                metrics.catchup_steps.inc(schedule.steps - 1)
+            if spent > period:
+                metrics.overruns.inc()
+                metrics.totals["overruns"] += 1
+            if schedule.dropped:
+                metrics.lagged_seconds.inc(schedule.dropped * period)
+            deadline = schedule.next_deadline
+            if now - self._last_housekeeping >= HOUSEKEEPING_S:
+                self._last_housekeeping = now
+                self.housekeeping(now)
 
     def housekeeping(self, now: float) -> None:
         """Once a second: time-outs, rates, periodic jobs."""

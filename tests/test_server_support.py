@@ -257,7 +257,11 @@ class TestClient:
         assert self.welcome is not None
         await self.send(HeartbeatPdu(session_token=self.welcome.session_token,
                                      sequence=sequence, sent_time=time.monotonic()))
-        return await self.reply(HeartbeatPdu)
+        deadline = time.monotonic() + 3.0
+        while True:
+            echo = await self.reply(HeartbeatPdu, max(0.01, deadline - time.monotonic()))
+            if echo.sequence == sequence:
+                return echo
 
     async def nack(self, ranges: tuple[tuple[int, int], ...]) -> None:
         await self.send(NackPdu(channel=0, ranges=ranges))
