@@ -35,6 +35,7 @@ from dve.protocol.extension import (
     JoinPdu,
     LeavePdu,
     NackPdu,
+    TrackerStatePdu,
     WelcomePdu,
 )
 from dve.protocol.pdus import RemoveEntityPdu, SignalPdu, StopFreezePdu
@@ -170,6 +171,16 @@ class FakeServer:
             await self.sender.send([datagram])
         return self.sequence
 
+    def tick_every(self, period: float) -> None:
+        """Publish every entity every ``period`` seconds in the background."""
+
+        async def ticking() -> None:
+            while True:
+                await asyncio.sleep(period)
+                await self.publish_states(period)
+
+        self._tasks.append(asyncio.create_task(ticking()))
+
     def forget_history_before(self, sequence: int) -> None:
         self.first_available = sequence
         for seq in [s for s in self.history if s < sequence]:
@@ -262,6 +273,12 @@ class FakeServer:
             row = self.world.row(client.avatar)
             if row >= 0:
                 self.world.velocity[row] = pdu.velocity
+        elif isinstance(pdu, TrackerStatePdu) and client.avatar is not None:
+            head = next((s for s in pdu.sensors if s.sensor == 0 and not s.lost), None)
+            row = self.world.row(client.avatar)
+            if head is not None and row >= 0:
+                self.world.position[row] = head.position
+                self.world.velocity[row] = head.linear_velocity or (0.0, 0.0, 0.0)
         elif isinstance(pdu, SignalPdu):
             await self.announce(pdu)
         elif isinstance(pdu, InterestPdu):

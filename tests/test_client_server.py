@@ -26,7 +26,7 @@ from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
 from netns import NetNamespace
 
 pytestmark = pytest.mark.netns
-START_S = 20.0  # a cold server imports numpy, trimesh, the sim: seconds on this machine
+START_S = 40.0  # a cold server imports numpy, trimesh, the sim: seconds, more on a loaded machine
 WAIT_S = 8.0
 
 
