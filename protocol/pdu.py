@@ -262,11 +262,21 @@ def _make_decoder(cls: type[Pdu]) -> Any:
             "    return _tn(_cls, v)",
         ]
     else:
-        lines.append(f"    off = {size}")
+        # Fast path: every count zero and nothing after the fixed part. Unpacking with one
+        # trailing "0s" per tail yields the empty tails too, so the tuple needs no copy.
+        n_tails = len(cls.TAILS)
+        with_empty = struct.Struct(cls.fixed_struct.format + "0s" * n_tails)
+        namespace["_unpack"] = with_empty.unpack_from
+        counts = [f"v[{cls._count_slots[name]}]" for name, _ in cls.TAILS]
+        lines += [
+            f"    if n == {size} and not ({' or '.join(counts)}):",
+            "        return _tn(_cls, v)",
+            f"    v = v[:{cls._n_fixed}]",
+            f"    off = {size}",
+        ]
         names = []
-        for i, (name, tail) in enumerate(cls.TAILS):
+        for i, ((_, tail), count) in enumerate(zip(cls.TAILS, counts, strict=True)):
             namespace[f"_tail{i}"] = tail.decode
-            count = f"v[{cls._count_slots[name]}]"
             lines.append(f"    t{i}, off = _tail{i}(view, off, {count}) if {count} else (b'', off)")
             names.append(f"t{i}")
         lines += [
