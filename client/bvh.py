@@ -13,7 +13,7 @@ are scaled (mocap files are usually in centimetres).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +43,17 @@ class BvhJoint:
 
 @dataclass(frozen=True)
 class BvhMotion:
-    """The skeleton and its per-frame world poses (``(F, J, 3)`` and ``(F, J, 4)``)."""
+    """A skeleton's joint names and its per-frame world poses (``(F, J, 3)``, ``(F, J, 4)``).
 
-    joints: tuple[BvhJoint, ...]
+    Any clip that forward kinematics turned into world poses (BVH, DeepMimic) is one.
+    """
+
+    joints: tuple[str, ...]
     frame_time: float
     positions: np.ndarray
     orientations: np.ndarray
+    #: How far a walking clip's root moves per loop: each replay starts where the last ended.
+    cycle_shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def frames(self) -> int:
@@ -59,18 +64,18 @@ class BvhMotion:
         return self.frames * self.frame_time
 
     def index(self, name: str) -> int:
-        for i, joint in enumerate(self.joints):
-            if joint.name == name:
-                return i
-        raise BvhError(f"no joint {name!r}; joints are {', '.join(j.name for j in self.joints)}")
+        if name not in self.joints:
+            raise BvhError(f"no joint {name!r}; joints are {', '.join(self.joints)}")
+        return self.joints.index(name)
 
     def pose(self, t: float, joints: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Poses of ``joints`` at time ``t`` (looping), blended between neighbouring frames."""
-        f = (t / self.frame_time) % self.frames
+        cycle, f = divmod(t / self.frame_time, self.frames)
         lo = int(f)
         hi = (lo + 1) % self.frames
         w = f - lo
-        p = (1.0 - w) * self.positions[lo, joints] + w * self.positions[hi, joints]
+        after = self.positions[hi, joints] + (self.cycle_shift if hi < lo else 0.0)
+        p = (1.0 - w) * self.positions[lo, joints] + w * after + cycle * self.cycle_shift
         a, b = self.orientations[lo, joints], self.orientations[hi, joints]
         b = np.where((np.sum(a * b, axis=1) < 0)[:, None], -b, b)
         return p, quat.normalize((1.0 - w) * a + w * b)
@@ -156,39 +161,57 @@ def parse_bvh(text: str, scale: float = 1.0, y_up: bool = True) -> BvhMotion:
     if tokens.at != len(tokens.items):
         raise BvhError(f"{len(tokens.items) - tokens.at} values after the last frame")
     data = np.array(values).reshape(frames, count[0])
-    positions, orientations = _forward_kinematics(joints, data, scale)
+    local_p, local_q = _local_poses(joints, data, scale)
+    positions, orientations = forward_kinematics([j.parent for j in joints], local_p, local_q)
     if y_up:
-        turn = np.broadcast_to(_Y_UP_TO_Z_UP, orientations.shape)
-        positions = quat.rotate(turn, positions)
-        # a change of basis: a joint at rest stays at rest (identity) in the new frame
-        orientations = quat.multiply(quat.multiply(turn, orientations), quat.conjugate(turn))
-    return BvhMotion(tuple(joints), frame_time, positions, orientations)
+        positions, orientations = y_up_to_z_up(positions, orientations)
+    return BvhMotion(tuple(j.name for j in joints), frame_time, positions, orientations)
 
 
-def _forward_kinematics(joints: list[BvhJoint], data: np.ndarray, scale: float
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def _local_poses(joints: list[BvhJoint], data: np.ndarray, scale: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's pose in its parent's frame, per frame, from the channel values."""
     frames = len(data)
-    positions = np.zeros((frames, len(joints), 3))
-    orientations = np.zeros((frames, len(joints), 4))
+    local_p = np.tile(np.array([j.offset for j in joints]) * scale, (frames, 1, 1))
+    local_q = np.tile(quat.IDENTITY, (frames, len(joints), 1))
     for j, joint in enumerate(joints):  # the skeleton's joints, each vectorized over frames
-        local_p = np.tile(joint.offset * scale, (frames, 1))
-        local_q = np.tile(quat.IDENTITY, (frames, 1))
         for k, channel in enumerate(joint.channels):
             column = data[:, joint.first_channel + k]
             axis = _AXES[channel[0].upper()]
             if channel[1:].lower() == "position":
-                local_p = local_p + np.outer(column * scale, axis)  # offset + channel
+                local_p[:, j] += np.outer(column * scale, axis)  # offset + channel
             else:
                 turn = quat.from_axis_angle(np.tile(axis, (frames, 1)), np.radians(column))
-                local_q = quat.multiply(local_q, turn)
-        if joint.parent < 0:
-            positions[:, j] = local_p
-            orientations[:, j] = local_q
+                local_q[:, j] = quat.multiply(local_q[:, j], turn)
+    return local_p, local_q
+
+
+def forward_kinematics(parents: list[int], local_p: np.ndarray, local_q: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """World poses ``(F, J, 3)``/``(F, J, 4)`` from poses in the parents' frames.
+
+    Parents come before their children; the loop is over the skeleton's joints, each step
+    vectorized over every frame.
+    """
+    positions = np.zeros_like(local_p)
+    orientations = np.zeros_like(local_q)
+    for j, parent in enumerate(parents):
+        if parent < 0:
+            positions[:, j] = local_p[:, j]
+            orientations[:, j] = local_q[:, j]
         else:
-            parent_q = orientations[:, joint.parent]
-            positions[:, j] = positions[:, joint.parent] + quat.rotate(parent_q, local_p)
-            orientations[:, j] = quat.multiply(parent_q, local_q)
+            parent_q = orientations[:, parent]
+            positions[:, j] = positions[:, parent] + quat.rotate(parent_q, local_p[:, j])
+            orientations[:, j] = quat.multiply(parent_q, local_q[:, j])
     return positions, orientations
+
+
+def y_up_to_z_up(positions: np.ndarray, orientations: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Turn Y-up poses into dve's Z-up frame (a joint at rest stays at rest)."""
+    turn = np.broadcast_to(_Y_UP_TO_Z_UP, orientations.shape)
+    return (quat.rotate(turn, positions),
+            quat.multiply(quat.multiply(turn, orientations), quat.conjugate(turn)))
 
 
 def load_bvh(path: str | Path, scale: float = 1.0, y_up: bool = True) -> BvhMotion:

@@ -1,8 +1,14 @@
-"""``dve client``: argument parsing only; the work is in :mod:`dve.client.runner`."""
+"""``dve client`` and ``dve tracker``: argument parsing only; the work is in ``dve.client``.
+
+``dve client`` is registered by dve/cli.py; the tracking command is added to the same
+group from here, so the client's commands live in one file.
+"""
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import click
 
@@ -19,16 +25,66 @@ def _vec(text: str | None) -> tuple[float, float, float] | None:
     return (values[0], values[1], values[2] if len(values) == 3 else 0.0)
 
 
+def session_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Where the server is and how to talk to it (shared by the client commands)."""
+    for option in reversed((
+        click.option("--server", "server_host", default="127.0.0.1", show_default=True,
+                     help="The server's address (its control port answers Join)."),
+        click.option("--control-port", type=click.IntRange(1, 65535), default=3001,
+                     show_default=True),
+        click.option("--group", "session_group", default="239.255.0.1", show_default=True,
+                     help="Session multicast group."),
+        click.option("--port", "session_port", type=click.IntRange(1, 65535), default=3000,
+                     show_default=True, help="Session group port."),
+        click.option("--iface", "interface", default="127.0.0.1", show_default=True,
+                     help="Multicast interface address."),
+        click.option("--relay", is_flag=True,
+                     help="No multicast: ask the server to relay by unicast."),
+        click.option("--secret", envvar="DVE_SECRET",
+                     help="Shared secret for the AuthTrailer HMAC."),
+        click.option("--join-timeout", type=click.FloatRange(min=0.1), default=3.0,
+                     show_default=True, help="Seconds to wait for the server's Welcome."),
+        click.option("--world", "world_file", type=click.Path(dir_okay=False, exists=True),
+                     help="The server's world file (its rooms pick room groups; default: "
+                          "the packaged world if the hash matches)."),
+        click.option("--duration", type=click.FloatRange(min=0.0, min_open=True),
+                     help="Run this many seconds, then leave (default: until Ctrl-C)."),
+    )):
+        command = option(command)
+    return command
+
+
+def _config(name: str, wants_avatar: bool, view_radius: float, kw: dict[str, Any]):
+    from dve.client.config import ClientConfig
+
+    secret = kw.pop("secret")
+    try:
+        return ClientConfig(server_host=kw.pop("server_host"), control_port=kw.pop("control_port"),
+                            session_group=kw.pop("session_group"),
+                            session_port=kw.pop("session_port"), interface=kw.pop("interface"),
+                            name=name, wants_avatar=wants_avatar, multicast=not kw.pop("relay"),
+                            secret=secret.encode() if secret else None,
+                            join_timeout=kw.pop("join_timeout"), view_radius=view_radius,
+                            world=kw.pop("world_file"))
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
+
+
+def _run(work: Callable[[], Any]) -> Any:
+    """Run a client main; its failures become one-line errors (exit 1)."""
+    from dve.client.errors import ClientError
+    from dve.protocol.transport import TransportError
+
+    try:
+        return work()
+    except KeyboardInterrupt:
+        return None
+    except (ClientError, TransportError, OSError) as exc:
+        raise click.ClickException(str(exc)) from exc
+
+
 @click.command("client")
-@click.option("--server", "server_host", default="127.0.0.1", show_default=True,
-              help="The server's address (its control port answers Join).")
-@click.option("--control-port", type=click.IntRange(1, 65535), default=3001, show_default=True)
-@click.option("--group", "session_group", default="239.255.0.1", show_default=True,
-              help="Session multicast group.")
-@click.option("--port", "session_port", type=click.IntRange(1, 65535), default=3000,
-              show_default=True, help="Session group port.")
-@click.option("--iface", "interface", default="127.0.0.1", show_default=True,
-              help="Multicast interface address.")
+@session_options
 @click.option("--name", default="client", show_default=True, help="Client and avatar name.")
 @click.option("--avatar", is_flag=True, help="Spawn a controllable avatar (keyboard or --bot).")
 @click.option("--bot", metavar="SPEC",
@@ -37,30 +93,25 @@ def _vec(text: str | None) -> tuple[float, float, float] | None:
 @click.option("--quiet", is_flag=True, help="No live view: one stats line per --stats-interval.")
 @click.option("--log", "log_path", type=click.Path(dir_okay=False, writable=True),
               help="Write what the client saw (JSON lines).")
-@click.option("--duration", type=click.FloatRange(min=0.0, min_open=True),
-              help="Run this many seconds, then leave (default: until Ctrl-C or q).")
 @click.option("--stats-interval", type=click.FloatRange(min=0.05), default=1.0,
               show_default=True)
 @click.option("--view-radius", type=click.FloatRange(min=1.0), default=50.0, show_default=True,
               help="Metres around the avatar/focus to receive (also the chat aura).")
 @click.option("--focus", metavar="X,Y[,Z]", help="Where an observer looks (default: origin).")
-@click.option("--relay", is_flag=True, help="No multicast: ask the server to relay by unicast.")
-@click.option("--secret", envvar="DVE_SECRET", help="Shared secret for the AuthTrailer HMAC.")
-@click.option("--join-timeout", type=click.FloatRange(min=0.1), default=3.0, show_default=True)
 @click.option("--say", multiple=True, help="Chat line to send after joining (repeatable).")
 @click.option("--scale", type=click.FloatRange(min=0.01), default=2.0, show_default=True,
               help="Map scale: metres per character column.")
-def client_command(server_host: str, control_port: int, session_group: str, session_port: int,
-                   interface: str, name: str, avatar: bool, bot: str | None, quiet: bool,
-                   log_path: str | None, duration: float | None, stats_interval: float,
-                   view_radius: float, focus: str | None, relay: bool, secret: str | None,
-                   join_timeout: float, say: tuple[str, ...], scale: float) -> None:
-    """Join a dve server as an observer or with an avatar, and show the world live."""
-    from dve.client.bots import BotSpecError, make_bot
-    from dve.client.config import ClientConfig
+def client_command(name: str, avatar: bool, bot: str | None, quiet: bool, log_path: str | None,
+                   stats_interval: float, view_radius: float, focus: str | None,
+                   say: tuple[str, ...], scale: float, duration: float | None,
+                   **session: Any) -> None:
+    """Join a dve server as an observer or with an avatar, and show the world live.
+
+    With an avatar and no --bot, arrows/WASD steer it, space stops, q quits.
+    """
+    from dve.client.bots import make_bot
     from dve.client.errors import ClientError
     from dve.client.runner import RunOptions, run_client
-    from dve.protocol.transport import TransportError
 
     if bot is not None:
         try:
@@ -70,25 +121,69 @@ def client_command(server_host: str, control_port: int, session_group: str, sess
     wants_avatar = avatar or bot is not None
     if say and not wants_avatar:
         raise click.UsageError("--say needs an avatar to speak (--avatar or --bot)")
-    try:
-        config = ClientConfig(server_host=server_host, control_port=control_port,
-                              session_group=session_group, session_port=session_port,
-                              interface=interface, name=name, wants_avatar=wants_avatar,
-                              multicast=not relay,
-                              secret=secret.encode() if secret else None,
-                              join_timeout=join_timeout, view_radius=view_radius)
-    except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+    config = _config(name, wants_avatar, view_radius, session)
     options = RunOptions(config=config, bot=bot, keyboard=wants_avatar and bot is None,
                          quiet=quiet or not sys.stdout.isatty(), log_path=log_path,
                          duration=duration, stats_interval=stats_interval, map_scale=scale,
                          say=list(say))
     focus_point = _vec(focus)
-    try:
-        summary = run_client(options, out=click.echo, focus=focus_point)
-    except KeyboardInterrupt:
-        return
-    except (ClientError, BotSpecError, TransportError, OSError) as exc:
-        raise click.ClickException(str(exc)) from exc
-    if options.quiet:
+    summary = _run(lambda: run_client(options, out=click.echo, focus=focus_point))
+    if summary is not None and options.quiet:
         click.echo("final " + " ".join(f"{k}={v:g}" for k, v in summary.items()))
+
+
+@click.command("tracker")
+@session_options
+@click.option("--source", type=click.Choice(["synthetic", "bvh", "deepmimic", "udp", "stdin"]),
+              default="synthetic", show_default=True,
+              help="synthetic | bvh FILE | deepmimic CLIP | udp PORT | stdin.")
+@click.argument("source_arg", required=False, metavar="[FILE|CLIP|PORT]")
+@click.option("--name", default="tracker", show_default=True)
+@click.option("--rate", type=click.FloatRange(min=1.0, max=1000.0), default=120.0,
+              show_default=True, help="Device rate: TrackerState PDUs per second.")
+@click.option("--joints", help="Tracked joints, comma-separated, in sensor order (head first; "
+                               "default Head,LeftHand,RightHand or the clip's head and wrists).")
+@click.option("--bvh-scale", type=click.FloatRange(min=0.0, min_open=True), default=0.01,
+              show_default=True, help="Metres per BVH unit (mocap files are usually in cm).")
+@click.option("--z-up", is_flag=True, help="The BVH file is Z-up already.")
+@click.option("--sensors", type=click.IntRange(1, 64), default=3, show_default=True,
+              help="Sensors of a udp/stdin device.")
+@click.option("--no-kalman", is_flag=True, help="Publish raw samples (hold and loss still apply).")
+@click.option("--latency", type=click.FloatRange(min=0.0, max=0.5), default=0.0,
+              show_default=True, help="Seconds of prediction ahead (latency compensation).")
+@click.option("--process-noise", type=click.FloatRange(min=0.0, min_open=True), default=10.0,
+              show_default=True, help="Kalman white-acceleration density, m²/s³.")
+@click.option("--measurement-noise", type=click.FloatRange(min=0.0, min_open=True),
+              default=1e-6, show_default=True, help="Kalman position variance, m².")
+@click.option("--hold", type=click.FloatRange(min=0.0), default=0.25, show_default=True,
+              help="Seconds a silent sensor holds its pose before it is reported lost.")
+def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
+                    joints: str | None, bvh_scale: float, z_up: bool, sensors: int,
+                    no_kalman: bool, latency: float, process_noise: float,
+                    measurement_noise: float, hold: float, duration: float | None,
+                    **session: Any) -> None:
+    """Publish TrackerState (head and hands) that drives this client's avatar.
+
+    Line protocol for udp/stdin, one report per line (VRPN layout, world coordinates):
+    `T sensor x y z qx qy qz qw [time]`, `B button 0|1`, `A channel value`.
+    """
+    from dve.client.tracker import FilterSettings
+    from dve.client.tracker_app import TrackerOptions, run_tracker_app
+
+    options = TrackerOptions(
+        config=_config(name, True, 50.0, session), source=source, argument=source_arg,
+        joints=joints.split(",") if joints else None, bvh_scale=bvh_scale, y_up=not z_up,
+        sensors=sensors, rate=rate, duration=duration,
+        filters=FilterSettings(kalman=not no_kalman, latency=latency,
+                               process_noise=process_noise,
+                               measurement_noise=measurement_noise, hold=hold))
+    _run(lambda: run_tracker_app(options, out=click.echo))
+
+
+def _register() -> None:
+    from dve.cli import cli
+
+    cli.add_command(tracker_command)
+
+
+_register()

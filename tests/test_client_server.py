@@ -154,3 +154,22 @@ def test_cli_client_no_server_names_the_address(netns: NetNamespace) -> None:
                       "3999", "--join-timeout", "0.5"], timeout=20)
     assert done.returncode == 1
     assert "no Welcome from 127.0.0.1:3999 within 0.5 s" in done.stderr
+
+
+def test_cli_tracker_plays_bvh_and_reads_stdin(server: subprocess.Popen, netns: NetNamespace
+                                               ) -> None:
+    bvh = Path(__file__).parent / "data" / "client_walk.bvh"
+    common = ["--duration", "1.5", "--join-timeout", str(START_S)]
+    done = netns.run([sys.executable, "-m", "dve", "tracker", "--source", "bvh", str(bvh),
+                      *common], timeout=START_S + 20)
+    assert done.returncode == 0, done.stderr
+    fields = dict(item.split("=") for item in done.stdout.split())
+    assert float(fields["published"]) > 20 and float(fields["lost_reports"]) == 0
+    lines = "".join(f"T 0 {2 + 0.01 * k} -6 0.9 0 0 0 1\n" for k in range(50)) + "T 0 x\n"
+    done = netns.run([sys.executable, "-m", "dve", "tracker", "--source", "stdin", *common],
+                     input=lines, timeout=START_S + 20)
+    assert done.returncode == 0, done.stderr
+    fields = dict(item.split("=") for item in done.stdout.split())
+    assert float(fields["rejected_lines"]) == 1 and float(fields["published"]) > 20
+    # the hands never report and the head's last line is long past: all are lost by the end
+    assert float(fields["lost_reports"]) > 0

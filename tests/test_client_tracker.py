@@ -16,6 +16,7 @@ from client_fake_server import FakeServer
 from dve.client.bvh import BvhError, load_bvh, parse_bvh
 from dve.client.client import Client
 from dve.client.config import ClientConfig
+from dve.client.deepmimic import DEFAULT_JOINTS, load_deepmimic
 from dve.client.tracker import FilterSettings, TrackerFilter, run_tracker
 from dve.client.tracker_sources import BvhSource, LineSource, SyntheticSource, TrackerSample
 from dve.sim import quat
@@ -165,3 +166,23 @@ async def test_tracked_avatar_moves_on_the_real_server(netns: NetNamespace,
     finally:
         server.terminate()
         server.wait(10)
+
+
+def test_deepmimic_walk_clip_or_a_clear_error() -> None:
+    try:
+        import pybullet_data  # noqa: F401
+    except ImportError:
+        with pytest.raises(BvhError, match="pybullet, which is not installed"):
+            load_deepmimic("walk")
+        return
+    motion = load_deepmimic("walk")
+    source = BvhSource.of(motion, DEFAULT_JOINTS)
+    times = np.arange(0.0, 3 * motion.duration, 1 / 120)
+    head = np.array([source.sample(t).position[0] for t in times])
+    assert head[:, 2].min() > 1.3 and head[:, 2].max() < 1.7  # a standing adult's head
+    speed = np.linalg.norm(np.diff(head, axis=0), axis=1) * 120
+    assert 0.7 < speed.mean() < 1.5 and speed.max() < 2.0  # a walk, no jump at the loops
+    hands = source.sample(0.3).position[1:]
+    assert np.all(hands[:, 2] < head[0, 2] - 0.3)
+    with pytest.raises(BvhError, match="no DeepMimic clip"):
+        load_deepmimic("moonwalk")

@@ -1,0 +1,123 @@
+"""``dve tracker``'s main: pick the source, join with an avatar, publish until done.
+
+Line sources are fed by the event loop: stdin lines as they come, or UDP datagrams of
+lines on a local port (a VRPN-to-UDP bridge, say).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from dve.protocol.transport import TransportError, UdpEndpoint, new_event_loop
+
+from .bvh import load_bvh
+from .client import Client
+from .config import ClientConfig
+from .deepmimic import DEFAULT_JOINTS, load_deepmimic
+from .errors import ClientError
+from .tracker import FilterSettings, Source, run_tracker
+from .tracker_sources import BvhSource, LineSource, SyntheticSource
+
+SOURCES = ("synthetic", "bvh", "deepmimic", "udp", "stdin")
+BVH_JOINTS = ["Head", "LeftHand", "RightHand"]
+
+
+class SourceSpecError(ClientError):
+    """A ``--source`` that needs an argument it was not given, or names no source."""
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    config: ClientConfig
+    source: str
+    argument: str | None = None
+    joints: list[str] | None = None
+    bvh_scale: float = 0.01
+    y_up: bool = True
+    sensors: int = 3
+    rate: float = 120.0
+    duration: float | None = None
+    filters: FilterSettings = field(default_factory=FilterSettings)
+
+
+def make_source(options: TrackerOptions) -> Source:
+    """The source object; line sources come back unfed (the caller attaches a reader)."""
+    kind, argument = options.source, options.argument
+    if kind not in SOURCES:
+        raise SourceSpecError(f"unknown source {kind!r}: one of {', '.join(SOURCES)}")
+    if kind in ("bvh", "deepmimic", "udp") and not argument:
+        what = {"bvh": "FILE", "deepmimic": "CLIP", "udp": "PORT"}[kind]
+        raise SourceSpecError(f"--source {kind} needs {what}")
+    if kind == "synthetic":
+        return SyntheticSource()
+    if kind == "bvh":
+        motion = load_bvh(argument, scale=options.bvh_scale, y_up=options.y_up)
+        return BvhSource.of(motion, options.joints or BVH_JOINTS)
+    if kind == "deepmimic":
+        return BvhSource.of(load_deepmimic(argument), options.joints or DEFAULT_JOINTS)
+    return LineSource(sensors=options.sensors)
+
+
+async def _feed_udp(source: LineSource, port: int, host: str, clock: Callable[[], float]
+                    ) -> None:
+    async with await UdpEndpoint.open(port, host) as endpoint:
+        while True:
+            try:
+                data, _ = await endpoint.recv()
+            except TransportError:
+                if endpoint.closed:
+                    return
+                continue
+            source.feed(data.decode("utf-8", "replace"), clock())
+
+
+async def _feed_stdin(source: LineSource, clock: Callable[[], float]) -> None:
+    loop = asyncio.get_running_loop()
+    reader = asyncio.StreamReader()
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+    while line := await reader.readline():
+        source.feed(line.decode("utf-8", "replace"), clock())
+
+
+async def _main(options: TrackerOptions, out: Callable[[str], None]) -> dict[str, float]:
+    source = make_source(options)
+    async with Client(options.config) as client:
+        feeder = None
+        if isinstance(source, LineSource):
+            if options.source == "udp":
+                port = _port(options.argument)
+                feeder = asyncio.create_task(_feed_udp(source, port, options.config.interface,
+                                                       client.clock))
+            else:
+                feeder = asyncio.create_task(_feed_stdin(source, client.clock))
+        try:
+            stats = await run_tracker(client, source, rate=options.rate,
+                                      duration=options.duration, settings=options.filters,
+                                      anchor=not isinstance(source, LineSource))
+        finally:
+            if feeder is not None:
+                feeder.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await feeder
+        summary = {"published": float(stats.published), "rate_hz": stats.rate(),
+                   "lost_reports": float(stats.lost_reports)}
+        if isinstance(source, LineSource):
+            summary["rejected_lines"] = float(source.rejected)
+        out(" ".join(f"{k}={v:g}" for k, v in summary.items()))
+        return summary
+
+
+def _port(text: str | None) -> int:
+    if text is None or not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise SourceSpecError(f"UDP port {text!r} is not 1..65535")
+    return int(text)
+
+
+def run_tracker_app(options: TrackerOptions, out: Callable[[str], None] = print
+                    ) -> dict[str, float]:
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        return runner.run(_main(options, out))
