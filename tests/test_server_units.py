@@ -1,0 +1,233 @@
+"""Unit tests of the server's pure parts: settings, overrun policy, event channel, auth,
+disk snapshots, and whole ticks of an in-process server."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dve.protocol.batch import decode_entity_states
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import decode, decode_datagram
+from dve.protocol.extension import EventSequencePdu
+from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu
+from dve.server.app import Server, load_server_world
+from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
+from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
+from dve.server.reliability import EventChannel
+from dve.server.snapshot import (
+    SnapshotError,
+    restore_latest,
+    snapshot_files,
+    snapshot_name,
+    write_atomic,
+)
+from dve.server.tick import plan
+
+# --------------------------------------------------------------------------- settings
+
+
+def test_layers_flags_over_env_over_file_over_defaults(tmp_path) -> None:
+    path = tmp_path / "dve.toml"
+    path.write_text('[server]\ntick_hz = 30\nport = 4000\ncontrol_port = 4001\n')
+    s = load_settings(path, {"DVE_PORT": "5000", "DVE_TIMEOUT": "20"}, {"port": 6000})
+    assert (s.tick_hz, s.port, s.timeout, s.control_port, s.snapshot_port) == (
+        30.0, 6000, 20.0, 4001, 3002)
+
+
+@pytest.mark.parametrize(("env", "flags", "named"), [
+    ({"DVE_TICK_HZ": "fast"}, {}, "DVE_TICK_HZ"),
+    ({"DVE_NOPE": "1"}, {}, "DVE_NOPE"),
+    ({}, {"tick_hz": 0.0}, "tick_hz"),
+    ({}, {"group_base": "224.0.0.1"}, "group_base"),
+    ({}, {"grid_pool": "239.255.0.0/24"}, "grid_pool"),  # holds the session group
+    ({}, {"timeout": 0.5}, "timeout"),
+    ({}, {"restore": True}, "restore"),
+    ({}, {"secret": "short"}, "secret"),
+])
+def test_bad_settings_name_their_source(env, flags, named) -> None:
+    with pytest.raises(ConfigError, match=named):
+        load_settings(None, env, flags)
+
+
+def test_unknown_key_in_file_is_refused(tmp_path) -> None:
+    path = tmp_path / "dve.toml"
+    path.write_text("tick_hzz = 3\n")
+    with pytest.raises(ConfigError, match="tick_hzz"):
+        load_settings(path, {}, {})
+
+
+def test_reload_changes_only_reloadable_settings() -> None:
+    now = ServerSettings()
+    fresh = dataclasses.replace(now, rate_pdus=5.0, port=9999, log_level="debug")
+    merged, changed = reloaded(now, fresh)
+    assert (merged.rate_pdus, merged.port, merged.log_level) == (5.0, 3000, "debug")
+    assert changed == ["log_level", "rate_pdus"]
+
+
+# --------------------------------------------------------------------------- overruns
+
+
+def test_on_time_tick_runs_one_step() -> None:
+    s = plan(now=1.0, deadline=1.0, period=0.1)
+    assert (s.steps, s.dropped) == (1, 0) and s.next_deadline == pytest.approx(1.1)
+
+
+def test_late_tick_catches_up_physics_without_publishing_twice() -> None:
+    s = plan(now=1.25, deadline=1.0, period=0.1)
+    assert (s.steps, s.dropped) == (3, 0) and s.next_deadline == pytest.approx(1.3)
+
+
+@given(st.floats(0.0, 100.0), st.floats(1e-3, 0.1))
+def test_far_behind_lets_time_go_instead_of_spiralling(lag, period) -> None:
+    s = plan(now=10.0 + lag, deadline=10.0, period=period, max_catchup=4)
+    assert 1 <= s.steps <= 5
+    assert s.next_deadline > 10.0 + lag - period  # never a backlog beyond one tick
+    assert s.steps - 1 + s.dropped == int(((10.0 + lag) - 10.0) // period)
+
+
+# --------------------------------------------------------------------------- events
+
+
+def test_channel_sequences_resends_and_gone() -> None:
+    channel = EventChannel(0, window=4, exercise=3)
+    sent = [channel.emit(RemoveEntityPdu(request_id=i)) for i in range(6)]
+    head, event = (decode(p) for p in unbundle(sent[5]))
+    assert isinstance(head, EventSequencePdu) and head.sequence == 6
+    assert head.header.exercise_id == 3 and event.request_id == 5
+    answer = channel.answer(((4, 5),))
+    assert answer.datagrams == sent[3:5] and answer.gone is None
+    old = channel.answer(((1, 6),))
+    assert old.datagrams == sent[2:6] and old.gone.first_available == 3
+    assert channel.answer(((7, 9),)).datagrams == []  # nothing from the future
+
+
+# --------------------------------------------------------------------------- auth
+
+
+def test_trailer_mac_counter_and_forgery() -> None:
+    token = b"k" * 16
+    datagram = sign(b"body-bytes", token, 5, b"secret-secret")
+    part = unbundle(datagram[len(b"body-bytes"):])[0]
+    trailer = trailer_of(part)
+    body = memoryview(datagram)[:len(b"body-bytes")]
+    verify(trailer, body, 4, b"secret-secret")
+    with pytest.raises(AuthRejected, match="replay"):
+        verify(trailer, body, 5, b"secret-secret")
+    with pytest.raises(AuthRejected, match="bad_mac"):
+        verify(trailer, body, 4, b"another-secret")
+    with pytest.raises(AuthRejected, match="bad_mac"):
+        verify(trailer, memoryview(b"body-bytez"), 4, b"secret-secret")
+
+
+def test_token_bucket_allows_its_rate() -> None:
+    bucket = TokenBucket(10.0, now=0.0)
+    assert sum(bucket.take(1, 0.0) for _ in range(20)) == 10
+    assert sum(bucket.take(1, 0.5) for _ in range(20)) == 5
+    limit = RateLimit(100.0, 1000.0, 0.0)
+    assert limit.allow(1, 900, 0.0) and not limit.allow(1, 200, 0.0)
+
+
+# --------------------------------------------------------------------------- server ticks
+
+
+@pytest.fixture(scope="module")
+def world_source():
+    return load_server_world(None)
+
+
+def _server(world_source, **changes) -> Server:
+    _, world_hash, _ = world_source
+    loaded, _, _ = load_server_world(None)
+    return Server(ServerSettings(**changes), loaded, world_hash)
+
+
+def _published(outbox) -> np.ndarray:
+    ids = [decode_entity_states(d).entity_id[:, 2] for _, ds, _ in outbox.multicast for d in ds]
+    return np.concatenate(ids) if ids else np.zeros(0)
+
+
+def test_first_tick_publishes_every_entity_once_then_dead_reckoning_thins_it(world_source
+                                                                           ) -> None:
+    server = _server(world_source)
+    first = server.tick()
+    ids = _published(first)
+    assert sorted(ids.tolist()) == sorted((server.world.id + 1).tolist())
+    counts = [len(_published(server.tick())) for _ in range(30)]
+    assert max(counts[10:]) < len(ids) / 2  # resting bodies stay silent until a heartbeat
+    assert all(len(d) <= 1400 for _, ds, _ in first.multicast for d in ds)
+
+
+def test_join_leave_announce_and_keep_rows_aligned(world_source) -> None:
+    server = _server(world_source)
+    a = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    b = server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.5) is a
+    session_a = server.sessions.get(a.session_token)
+    server.tick()
+    server.leave(session_a, "leave")
+    outbox = server.tick()
+    kinds = [type(decode_datagram(e)[1]) for e in outbox.events]
+    assert kinds[-1] is RemoveEntityPdu
+    assert server.table.publisher.count == server.world.count == len(server.table.marking)
+    row = server.world.row(b.avatar.entity - 1)
+    assert server.table.marking[row] == b"b"
+    assert server.table.entity_kind[row] == 3  # lifeform
+
+
+def test_expired_session_is_removed(world_source) -> None:
+    server = _server(world_source, timeout=2.0)
+    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    assert server.expire(1.0) == [] and len(server.sessions) == 1
+    assert len(server.expire(2.5)) == 1 and len(server.sessions) == 0
+
+
+def test_collisions_become_sequenced_collision_pdus(world_source) -> None:
+    server = _server(world_source)
+    events = []
+    for _ in range(90):  # crates settle, balls roll down the ramp and hit things
+        events += server.tick().events
+    pdus = [decode_datagram(e) for e in events]
+    collisions = [p[1] for p in pdus if isinstance(p[1], CollisionPdu)]
+    assert collisions
+    assert [p[0].sequence for p in pdus] == list(range(1, len(pdus) + 1))
+    assert all(c.issuing_entity_id.site == 1 for c in collisions)
+
+
+def test_avatar_creation_is_an_event(world_source) -> None:
+    server = _server(world_source)
+    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    (event,) = server.tick().events[:1]
+    assert isinstance(decode_datagram(event)[1], CreateEntityPdu)
+
+
+# --------------------------------------------------------------------------- disk snapshots
+
+
+def test_disk_snapshot_round_trip_and_atomic_files(world_source, tmp_path) -> None:
+    server = _server(world_source)
+    for _ in range(30):
+        server.tick()
+    moved = server.world.position.copy()
+    for _ in range(5):
+        server.world.time += 1.0
+        write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
+    assert len(snapshot_files(tmp_path)) == 3 and not list(tmp_path.glob(".*tmp"))
+    fresh, world_hash, _ = load_server_world(None)
+    restored = restore_latest(fresh.world, world_hash, tmp_path)
+    assert restored.time == server.world.time
+    assert np.allclose(fresh.world.position, moved)
+    with pytest.raises(SnapshotError, match="another world"):
+        restore_latest(load_server_world(None)[0].world, "0" * 64, tmp_path)
+
+
+def test_unreadable_newest_snapshot_falls_back_to_an_older_one(world_source, tmp_path) -> None:
+    server = _server(world_source)
+    write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
+    (tmp_path / "snapshot-999999999999999.dvesnap").write_bytes(b"\x00garbage")
+    fresh, world_hash, _ = load_server_world(None)
+    assert restore_latest(fresh.world, world_hash, tmp_path).time == 0.0
