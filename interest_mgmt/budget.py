@@ -1,8 +1,10 @@
 """Update-rate levels of detail and a per-subscriber byte budget filled by priority.
 
-Relevance (the strongest awareness level of a pair) sets the pair's update interval: every
-tick at ``level >= full_level`` (near and in view), every ``reduced_interval`` ticks below it (at
-the edge of focus or nimbus, or only aura contact), never when the pair is not relevant.
+The awareness levels set a pair's update interval: every tick when *near and in view* — the
+level in a full-rate medium (vision and touch by default) is at least ``full_level`` — and every
+``reduced_interval`` ticks otherwise (at the edge of focus or nimbus, only heard or in text
+range, or only aura contact); never when the pair is not relevant. Hearing or chatting with an
+entity does not need its position 30 times a second; seeing it move or touching it does.
 
 With a budget, each subscriber gets at most ``budget_bytes`` per tick. Due pairs compete by
 priority = relevance × ticks since last sent (Unreal / Unity Netcode); a pair that has waited
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .awareness import N_MEDIA, Medium
 from .csr import Csr
 from .errors import InterestError
 
@@ -26,17 +29,22 @@ _NEVER = np.iinfo(np.int64).min // 2
 
 @dataclass(frozen=True)
 class RateLod:
-    """Relevance → update interval in ticks."""
+    """Awareness levels → update interval in ticks."""
 
     full_level: float = 0.5
     reduced_interval: int = 4
+    full_media: tuple[Medium, ...] = (Medium.VISUAL, Medium.HAPTIC)
 
     def __post_init__(self) -> None:
-        if not (0 < self.full_level <= 1 and self.reduced_interval >= 1):
+        if not (0 < self.full_level <= 1 and self.reduced_interval >= 1 and self.full_media):
             raise InterestError(f"bad rate LOD {self}")
 
-    def interval(self, relevance: np.ndarray) -> np.ndarray:
-        return np.where(relevance >= self.full_level, 1, self.reduced_interval).astype(np.int64)
+    def interval(self, levels: np.ndarray) -> np.ndarray:
+        """Interval of each pair from its (k, 4) levels."""
+        full = np.zeros(len(levels), bool)
+        for medium in self.full_media:
+            full |= levels[:, medium] >= self.full_level
+        return np.where(full, 1, self.reduced_interval).astype(np.int64)
 
 
 class UpdateScheduler:
@@ -68,9 +76,10 @@ class UpdateScheduler:
         """Mask over ``relevant.indices``: which pairs are sent at ``tick``."""
         rows = relevant.row_ids()
         ents = relevant.indices
-        relevance = (relevant.values.max(axis=1) if relevant.values is not None
-                     else np.ones(len(ents), np.float32))
-        interval = self.lod.interval(relevance)
+        levels = (relevant.values if relevant.values is not None
+                  else np.ones((len(ents), N_MEDIA), np.float32))
+        relevance = levels.max(axis=1)
+        interval = self.lod.interval(levels)
         keys = rows.astype(np.int64) * self.n_entities + ents
         last = self.last_sent_of(rows, ents)
         last = np.where(last == _NEVER, tick - interval, last)

@@ -33,14 +33,31 @@ class HysteresisMembership:
     def encode(self, subscribers: np.ndarray, groups: np.ndarray) -> np.ndarray:
         return np.unique(subscribers.astype(np.int64) * self.n_groups + groups)
 
-    def update(self, want: np.ndarray, keep: np.ndarray) -> MembershipChanges:
-        """``want`` and ``keep`` are unique sorted key arrays; ``want`` must lie inside ``keep``."""
-        kept = np.intersect1d(self.keys, keep, assume_unique=True)
+    def update(self, want: np.ndarray, keep: np.ndarray,
+               rows: np.ndarray | None = None) -> MembershipChanges:
+        """``want`` and ``keep`` are unique sorted key arrays; ``want`` must lie inside ``keep``.
+
+        With ``rows`` (sorted subscriber rows), only those subscribers are updated and ``want``
+        and ``keep`` hold only their keys; everyone else keeps exactly what it has.
+        """
+        if rows is None:
+            current, others = self.keys, self.keys[:0]
+        else:
+            mask = np.zeros(self.n_subscribers, bool)
+            mask[rows] = True
+            touched = mask[self.keys // self.n_groups]
+            current, others = self.keys[touched], self.keys[~touched]
+        kept = np.intersect1d(current, keep, assume_unique=True)
         new = np.union1d(want, kept)
-        joins = np.setdiff1d(new, self.keys, assume_unique=True)
-        leaves = np.setdiff1d(self.keys, new, assume_unique=True)
-        self.keys = new
+        joins = np.setdiff1d(new, current, assume_unique=True)
+        leaves = np.setdiff1d(current, new, assume_unique=True)
+        self.keys = np.insert(others, np.searchsorted(others, new), new)
         return MembershipChanges(self._csr(joins), self._csr(leaves))
+
+    def unchanged(self) -> MembershipChanges:
+        """No joins and no leaves this tick."""
+        empty = self._csr(self.keys[:0])
+        return MembershipChanges(empty, empty)
 
     def groups_of(self, subscriber: int) -> np.ndarray:
         lo, hi = np.searchsorted(self.keys, [subscriber * self.n_groups,

@@ -18,8 +18,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .awareness import AwarenessProfile, apply_gates, forward_vectors, pair_awareness
+from .awareness import (
+    AwarenessProfile,
+    Medium,
+    apply_gates,
+    awareness_levels,
+    forward_vectors,
+    gate_radii,
+    ground_cone,
+    squared_length,
+)
 from .building import Building
+from .cell_table import CellTable, build_cell_table, expand
 from .csr import Csr, csr_from_sorted_rows, expand_ranges
 from .errors import GridConfigError, ShapeMismatchError
 from .grid import GridSpec
@@ -27,9 +37,9 @@ from .grid_groups import region_group_keys
 from .groups import GroupPool
 from .keysets import HysteresisMembership, MembershipChanges
 from .pvs import compute_pvs, hop_reach
+from .sightlines import RoomPortals, Wedges, trace_wedges
 
-_ROOM_KEY_BASE = np.int64(1) << np.int64(63 - 1)  # above every packed grid key
-_SEE, _HEAR = 1, 2
+_SEE, _HEAR = np.uint8(1), np.uint8(2)
 
 
 @dataclass(frozen=True)
@@ -43,28 +53,29 @@ class InterestConfig:
     margin_cells: float = 0.5
     room_margin: float = 1.0
     audio_hops: int = 1
+    match_cell: float | None = None  # matching cell width (m); None = widest focus / 16
+    match_row_aspect: float = 4.0  # matching row height / cell width
 
 
 @dataclass(frozen=True)
 class Visibility:
-    """Room-to-room gates: bit 0 = potentially visible (PVS), bit 1 = audible (hop reach).
+    """Room-to-room facts: ``pvs`` (potentially visible from somewhere in the room), ``hear``
+    (audible: within ``audio_hops`` doorways) and per room the rooms whose multicast groups a
+    subscriber there joins (PVS ∪ hear: what it may need anywhere in its room)."""
 
-    Row and column ``n_rooms`` stand for outdoors, which sees and hears only outdoors.
-    """
-
-    gate: np.ndarray  # (r + 1, r + 1) uint8
-    receive: Csr  # per room: rooms whose entities may matter (PVS ∪ hop reach)
+    pvs: np.ndarray  # (r, r) bool
+    hear: np.ndarray  # (r, r) bool
+    receive: Csr
 
     @classmethod
     def of(cls, building: Building | None, audio_hops: int) -> Visibility:
-        n = building.n_rooms if building is not None else 0
-        gate = np.zeros((n + 1, n + 1), np.uint8)
-        gate[n, n] = _SEE | _HEAR
-        if building is not None:
-            gate[:n, :n] = (compute_pvs(building) * _SEE
-                            | hop_reach(building, audio_hops) * _HEAR).astype(np.uint8)
-        rows, cols = np.nonzero(gate[:n, :n])
-        return cls(gate, csr_from_sorted_rows(rows, cols, n))
+        if building is None:
+            empty = np.zeros((0, 0), bool)
+            return cls(empty, empty, csr_from_sorted_rows(np.zeros(0, np.int64),
+                                                          np.zeros(0, np.int64), 0))
+        pvs, hear = compute_pvs(building), hop_reach(building, audio_hops)
+        rows, cols = np.nonzero(pvs | hear)
+        return cls(pvs, hear, csr_from_sorted_rows(rows, cols, building.n_rooms))
 
 
 @dataclass(frozen=True)
@@ -88,8 +99,10 @@ class InterestManager:
         self.subscribers = np.asarray(subscribers, np.int64)
         self.n_rooms = building.n_rooms if building is not None else 0
         self.visibility = Visibility.of(building, config.audio_hops)
+        self.portals = RoomPortals.of(building) if building is not None else None
         self.membership = HysteresisMembership(
             len(self.subscribers), config.grid_pool.size + config.room_pool.size)
+        self._signature: np.ndarray | None = None  # per subscriber: what its groups depend on
 
     def endpoint(self, group: int) -> tuple[str, int]:
         """(address, port) of a global group id."""
@@ -115,95 +128,142 @@ class InterestManager:
                                   "use larger cells or a larger radius")
         grid = self.config.grid
         rooms = self.locate(positions)
-        cells = grid.cells_of(positions)
-        slot = np.where(rooms >= 0, _ROOM_KEY_BASE + rooms, grid.keys(cells))
         publish = np.where(rooms >= 0, self.config.grid_pool.size
                            + rooms % self.config.room_pool.size,
-                           self.config.grid_pool.group_of_cells(cells))
-        sub_pos = positions[self.subscribers]
-        sub_room = rooms[self.subscribers]
-        relevant, aura = self._match(positions, orientations, profile, slot, rooms, sub_room)
-        changes = self._groups(sub_pos, sub_room)
+                           self.config.grid_pool.group_of_cells(grid.cells_of(positions)))
+        relevant, aura = self._match(positions, orientations, profile, rooms)
+        changes = self._groups(positions[self.subscribers], rooms[self.subscribers])
         return TickResult(relevant, aura, changes, publish, rooms)
 
-    def _subscriber_slots(self, sub_pos: np.ndarray, sub_room: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
-        """Flat slot keys grouped by subscriber: 5×5 cells outdoors, receive rooms indoors."""
-        grid = self.config.grid
-        outdoor = sub_room < 0
-        cells, valid = grid.region(grid.to_cell_units(sub_pos[outdoor]), self.config.radius_cells)
-        receive = self.visibility.receive
-        indoor_rooms = sub_room[~outdoor]
-        room_pos, room_owner = expand_ranges(receive.offsets[indoor_rooms],
-                                             np.diff(receive.offsets)[indoor_rooms])
-        counts = np.zeros(len(sub_room), np.int64)
-        counts[outdoor] = valid.sum(axis=1)
-        counts[~outdoor] = np.diff(receive.offsets)[indoor_rooms]
-        start = np.zeros(len(sub_room) + 1, np.int64)
-        np.cumsum(counts, out=start[1:])
-        keys = np.empty(start[-1], np.int64)
-        out_rows = np.flatnonzero(outdoor)
-        rank = np.cumsum(valid, axis=1) - 1
-        keys[(start[out_rows][:, None] + rank)[valid]] = grid.keys(cells[valid])
-        in_rows = np.flatnonzero(~outdoor)
-        within = room_pos - receive.offsets[indoor_rooms][room_owner]
-        keys[start[in_rows][room_owner] + within] = _ROOM_KEY_BASE + receive.indices[room_pos]
-        return keys, np.repeat(np.arange(len(sub_room)), counts)
+    def _ranges(self, positions: np.ndarray, rooms: np.ndarray, table: CellTable,
+                sphere: np.ndarray, visual: np.ndarray, forward: np.ndarray,
+                cone_cos: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Wedges | None]:
+        """Candidate ranges grouped by ascending subscriber row: discs and view sectors
+        outdoors, rooms seen or heard indoors (and the indoor subscribers' wedges of sight)."""
+        sub_room = rooms[self.subscribers]
+        out_rows = np.flatnonzero(sub_room < 0)
+        heading, half = ground_cone(forward[out_rows], cone_cos[out_rows])
+        owner, first, count = table.interest_ranges(
+            positions[self.subscribers[out_rows], :2], sphere[out_rows], visual[out_rows],
+            heading, half)
+        owner = out_rows[owner]
+        in_rows = np.flatnonzero(sub_room >= 0)
+        if len(in_rows) == 0 or self.portals is None:
+            return owner, first, count, None
+        # rooms an indoor subscriber may see (its own wedges of sight) or hear, and its own
+        wedges = trace_wedges(self.portals, self.visibility.pvs, in_rows,
+                              positions[self.subscribers[in_rows], :2], sub_room[in_rows])
+        seen_rows, seen_rooms = wedges.rooms()
+        hear = self.visibility.hear
+        heard_at, heard_owner = np.nonzero(hear[sub_room[in_rows]])
+        keys = np.unique(np.concatenate([
+            seen_rows * self.n_rooms + seen_rooms,
+            in_rows[heard_at] * self.n_rooms + heard_owner,
+            in_rows * self.n_rooms + sub_room[in_rows]]))
+        in_first, in_count = table.room_ranges(keys % self.n_rooms)
+        owner = np.concatenate([owner, keys // self.n_rooms])
+        order = np.argsort(owner, kind="stable")
+        return (owner[order], np.concatenate([first, in_first])[order],
+                np.concatenate([count, in_count])[order], wedges)
+
+    @staticmethod
+    def _columns(positions: np.ndarray) -> list[np.ndarray]:
+        return [np.ascontiguousarray(positions[:, k]) for k in range(3)]
 
     def _match(self, positions: np.ndarray, orientations: np.ndarray, profile: AwarenessProfile,
-               slot: np.ndarray, rooms: np.ndarray, sub_room: np.ndarray) -> tuple[Csr, np.ndarray]:
-        order = np.argsort(slot, kind="stable")
-        sorted_slot = slot[order]
-        keys, key_sub = self._subscriber_slots(positions[self.subscribers], sub_room)
-        lo = np.searchsorted(sorted_slot, keys, side="left")
-        hi = np.searchsorted(sorted_slot, keys, side="right")
-        flat, owner = expand_ranges(lo, hi - lo)
-        ent = order[flat]
-        row = key_sub[owner]
-        observer = self.subscribers[row]
-        offset = positions[ent] - positions[observer]
-        # cheap distance cut first: beyond the observer's widest focus and both auras nothing
-        # can be perceived or touched, so the per-medium work runs only on plausible pairs
-        reach = np.maximum(profile.focus.max(axis=1)[observer],
-                           profile.aura.max(axis=1)[observer] + profile.aura.max(axis=1)[ent])
-        near = (np.einsum("ij,ij->i", offset, offset) < reach.astype(np.float64) ** 2) & (
-            ent != observer)
-        ent, row, observer, offset = ent[near], row[near], observer[near], offset[near]
-        forward = forward_vectors(np.asarray(orientations)[observer])
-        level, aura = pair_awareness(offset, forward, profile, observer, ent)
-        r = self.n_rooms
-        gate = self.visibility.gate[np.where(rooms[observer] >= 0, rooms[observer], r),
-                                    np.where(rooms[ent] >= 0, rooms[ent], r)]
-        apply_gates(level, aura, gate)
-        keep = (level.max(axis=1) > 0) | (aura != 0)
-        return (csr_from_sorted_rows(row[keep], ent[keep], len(self.subscribers), level[keep]),
-                aura[keep])
+               rooms: np.ndarray) -> tuple[Csr, np.ndarray]:
+        subs = self.subscribers
+        cell = self.config.match_cell or max(float(profile.focus.max()), 1e-3) / 16
+        table = build_cell_table(positions[:, :2], rooms, self.n_rooms, cell,
+                                 cell * self.config.match_row_aspect)
+        sphere, visual = gate_radii(profile, subs)
+        forward = forward_vectors(np.asarray(orientations)[subs])
+        cone_cos = profile.cone_cos[subs]
+        owner, first, count, wedges = self._ranges(positions, rooms, table, sphere, visual,
+                                                   forward, cone_cos)
+        flat = expand(first, count)
+        row = np.repeat(owner, count)
+        # offsets, distance and facing of every candidate (entity columns in table order, so
+        # the gathers along each range are sequential)
+        dx, dy, dz = (c[table.order][flat] - c[subs][row] for c in self._columns(positions))
+        d2 = squared_length(dx, dy, dz)
+        along = dx * forward[row, 0]
+        along += dy * forward[row, 1]
+        along += dz * forward[row, 2]
+        # conservative gate (float slack) before the per-medium work; exact levels decide later
+        d = np.sqrt(d2)
+        facing = along >= cone_cos.astype(np.float64)[row] * d - 1e-6 * (1.0 + d)
+        near = (sphere**2)[row] > d2
+        near |= facing & ((visual**2)[row] > d2)
+        near &= flat != table.position_of(subs)[row]  # nobody is a candidate of itself
+        hit = np.flatnonzero(near)
+        row, ent, d2, along = row[hit], table.order[flat[hit]], d2[hit], along[hit]
+        observer = subs[row]
+        level, aura = awareness_levels(np.sqrt(d2).astype(np.float32), along, profile,
+                                       observer, ent)
+        if wedges is not None:
+            indoor = np.flatnonzero(rooms[observer] >= 0)
+            level_in, aura_in = level[indoor], aura[indoor]
+            apply_gates(level_in, aura_in, self._indoor_gate(
+                positions, rooms, row[indoor], ent[indoor], level_in, wedges))
+            level[indoor], aura[indoor] = level_in, aura_in
+        perceived = (level > 0).view(np.uint32).ravel() | aura
+        if perceived.all():
+            return csr_from_sorted_rows(row, ent, len(subs), level), aura
+        keep = np.flatnonzero(perceived)
+        return (csr_from_sorted_rows(row[keep], ent[keep], len(subs),
+                                     np.take(level, keep, axis=0)), aura[keep])
+
+    def _indoor_gate(self, positions: np.ndarray, rooms: np.ndarray, row: np.ndarray,
+                     ent: np.ndarray, level: np.ndarray, wedges: Wedges) -> np.ndarray:
+        """Gate bits of indoor pairs: seen in the same room or through a wedge; heard by hops."""
+        room_of, room_at = rooms[self.subscribers[row]], rooms[ent]
+        see = room_of == room_at
+        test = np.flatnonzero(~see & (level[:, Medium.VISUAL] > 0))
+        see[test] = wedges.sees(row[test], positions[ent[test], :2], room_at[test])
+        return see * _SEE | self.visibility.hear[room_of, room_at] * _HEAR
 
     def _groups(self, sub_pos: np.ndarray, sub_room: np.ndarray) -> MembershipChanges:
         """Grid groups outdoors, receive-set room groups indoors; both with hysteresis.
 
         Room hysteresis samples the corners of a square of half-width ``room_margin`` around
         the subscriber: the rooms (or the outdoors) found there are kept, not yet left.
+        Wanted and kept groups depend only on a few integers per subscriber (its cell range at
+        the join and the leave radius, its room and the sampled rooms), so only subscribers
+        whose integers changed since the last tick are recomputed.
         """
         cfg = self.config
-        m = cfg.room_margin
-        corners = np.array([[0, 0, 0], [m, m, 0], [m, -m, 0], [-m, m, 0], [-m, -m, 0]])
-        sample_room = self.locate((sub_pos[:, None, :] + corners[None]).reshape(-1, 3))
-        sample_room = sample_room.reshape(len(sub_pos), len(corners))
-        rows = np.arange(len(sub_pos))
         units = cfg.grid.to_cell_units(sub_pos)
-        outdoor = sub_room < 0
+        r, big = cfg.radius_cells, cfg.radius_cells + cfg.margin_cells
+        parts = [np.floor(units - r), np.floor(units + r), np.floor(units - big),
+                 np.floor(units + big), sub_room[:, None]]
+        if self.building is not None:
+            m = cfg.room_margin
+            corners = np.array([[m, m, 0], [m, -m, 0], [-m, m, 0], [-m, -m, 0]])
+            sample = self.locate((sub_pos[:, None, :] + corners[None]).reshape(-1, 3))
+            parts.append(sample.reshape(len(sub_pos), len(corners)))
+        signature = np.concatenate(parts, axis=1).astype(np.int64)
+        if self._signature is None:
+            rows = np.arange(len(sub_pos))
+        else:
+            rows = np.flatnonzero((signature != self._signature).any(axis=1))
+        self._signature = signature
+        if len(rows) == 0:
+            return self.membership.unchanged()
+        room = sub_room[rows]
+        sample_room = signature[rows, -(1 + 4 * (self.building is not None)):]
+        outdoor = room < 0
         near_outdoors = (sample_room < 0).any(axis=1)
-        want = [self._grid_keys(units[outdoor], rows[outdoor], cfg.radius_cells),
-                self._room_keys(rows[~outdoor], sub_room[~outdoor])]
+        want = [self._grid_keys(units[rows[outdoor]], rows[outdoor], r),
+                self._room_keys(rows[~outdoor], room[~outdoor])]
         flat_rooms = sample_room.ravel()
-        flat_rows = np.repeat(rows, len(corners))
+        flat_rows = np.repeat(rows, sample_room.shape[1])
         inside = flat_rooms >= 0
-        keep = [self._grid_keys(units[near_outdoors], rows[near_outdoors],
-                                cfg.radius_cells + cfg.margin_cells),
+        keep = [self._grid_keys(units[rows[near_outdoors]], rows[near_outdoors], big),
                 self._room_keys(flat_rows[inside], flat_rooms[inside])]
         return self.membership.update(np.unique(np.concatenate(want)),
-                                      np.unique(np.concatenate(keep)))
+                                      np.unique(np.concatenate(keep)), rows)
 
     def _grid_keys(self, units: np.ndarray, rows: np.ndarray, radius: float) -> np.ndarray:
         return region_group_keys(self.config.grid, self.config.grid_pool, self.membership,
