@@ -25,6 +25,8 @@ import click
 @click.option("--heartbeat-interval", type=float, help="Heartbeat period told to clients.")
 @click.option("--recovery-window", type=int, help="Event PDUs kept for Nack recovery.")
 @click.option("--dr-heartbeat", type=float, help="Seconds between updates of an idle entity.")
+@click.option("--dr-adaptive/--no-dr-adaptive", default=None,
+              help="Shadow-model choice of dead-reckoning algorithm per entity.")
 @click.option("--secret", help="Shared secret: client datagrams must carry a valid HMAC.")
 @click.option("--snapshot-dir", type=click.Path(file_okay=False), help="Disk snapshots here.")
 @click.option("--snapshot-interval", type=float, help="Seconds between disk snapshots.")

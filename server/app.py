@@ -92,7 +92,7 @@ class Server:
         self.identity = Identity(settings.site, settings.application, settings.exercise)
         self.table = EntityTable(self.world, self.identity, Thresholds(
             settings.dr_position_threshold, math.radians(settings.dr_orientation_threshold),
-            settings.dr_heartbeat))
+            settings.dr_heartbeat, settings.dr_adaptive))
         self.ownership = Ownership(self.world)
         self.avatars = AvatarTable()
         self.sessions = SessionTable()

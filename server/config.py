@@ -54,6 +54,7 @@ class ServerSettings:
     dr_position_threshold: float = 1.0  # m (DIS default)
     dr_orientation_threshold: float = 3.0  # degrees (DIS default)
     dr_heartbeat: float = 5.0  # s between Entity State updates of an unchanged entity
+    dr_adaptive: bool = True  # shadow-model choice of DR algorithm (5x the publisher's cost)
     rate_pdus: float = 600.0  # per client, per second
     rate_bytes: float = 512_000.0
     secret: str | None = None

@@ -17,7 +17,12 @@ from dve.protocol.header import TIMESTAMP_UNIT_S
 from dve.protocol.records import EntityId
 from dve.sim import BodyKind, World, capsule
 from dve.sim.dead_reckoning import DRState, dr_parameters
-from dve.sim.dr_publisher import DeadReckoningPublisher, PublishDecision, algorithm_for_body_kind
+from dve.sim.dr_publisher import (
+    DEFAULT_CANDIDATES,
+    DeadReckoningPublisher,
+    PublishDecision,
+    algorithm_for_body_kind,
+)
 from dve.sim.orientation import quat_to_euler
 
 #: DIS entity kinds (SISO-REF-010): platform, lifeform, cultural feature.
@@ -53,6 +58,7 @@ class Thresholds:
     position: float = 1.0  # m
     orientation: float = math.radians(3.0)  # rad
     heartbeat: float = 5.0  # s
+    adaptive: bool = True  # shadow models pick each entity's algorithm (DEFAULT_CANDIDATES)
 
 
 class EntityTable:
@@ -64,8 +70,11 @@ class EntityTable:
         self.identity = identity
         self.thresholds = thresholds or Thresholds()
         kind = world.kind
+        adaptive = self.thresholds.adaptive
         self.publisher = DeadReckoningPublisher(
-            world.count, algorithm_for_body_kind(kind), adaptive=kind != BodyKind.STATIC,
+            world.count, algorithm_for_body_kind(kind),
+            adaptive=(kind != BodyKind.STATIC) & adaptive,
+            candidates=DEFAULT_CANDIDATES if adaptive else (),
             **self._threshold_args(),
         )
         self.entity_kind = np.where(kind == BodyKind.STATIC, KIND_CULTURAL, KIND_PLATFORM)
@@ -104,7 +113,7 @@ class EntityTable:
             self.world.remove(body)
             raise EntityLimitError("no DIS entity numbers left")
         self.publisher.add(1, algorithm_for_body_kind(np.array([BodyKind.KINEMATIC])),
-                           **self._threshold_args())
+                           adaptive=self.thresholds.adaptive, **self._threshold_args())
         self.entity_kind = np.append(self.entity_kind, KIND_LIFEFORM)
         self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
                                                         "S11"))
