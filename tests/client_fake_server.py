@@ -28,8 +28,10 @@ from dve.protocol.extension import (
     AuthTrailerPdu,
     AvatarControlPdu,
     EventSequencePdu,
+    ForceFeedbackPdu,
     GonePdu,
     GroupPlan,
+    HapticStatePdu,
     HeartbeatPdu,
     InterestPdu,
     JoinPdu,
@@ -113,6 +115,8 @@ class FakeServer:
         self.hold_snapshot = asyncio.Event()
         self.hold_snapshot.set()
         self.snapshot_requests = 0
+        self.haptic_states = 0
+        self.feedback_force = (0.0, 0.0, 1.0)
         self.pool = GroupPool("239.255.1.0/24", port=PLAN.port)
         self.grid = GridSpec(CELL)
         self._next_app = 10
@@ -279,6 +283,13 @@ class FakeServer:
             if head is not None and row >= 0:
                 self.world.position[row] = head.position
                 self.world.velocity[row] = head.linear_velocity or (0.0, 0.0, 0.0)
+        elif isinstance(pdu, HapticStatePdu):
+            self.haptic_states += 1
+            await self.control.send([ForceFeedbackPdu(
+                entity_id=pdu.entity_id, force=self.feedback_force,
+                contact_point=pdu.tool_position, contact_normal=(0.0, 0.0, 1.0),
+                stiffness=400.0, damping=1.0, timestamp=pdu.timestamp).encode()],
+                client.address)
         elif isinstance(pdu, SignalPdu):
             await self.announce(pdu)
         elif isinstance(pdu, InterestPdu):
