@@ -13,8 +13,9 @@ import pickle
 import struct
 from typing import Any
 
+import pdu_strategies as ps
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.protocol import errors
@@ -60,171 +61,10 @@ from dve.protocol.records import (
     Vector3Float,
 )
 
-SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-# --- strategies ---------------------------------------------------------------------------
-
-u8 = st.integers(0, 0xFF)
-u16 = st.integers(0, 0xFFFF)
-u32 = st.integers(0, 0xFFFF_FFFF)
-i32 = st.integers(-(2**31), 2**31 - 1)
-#: Floats that a 32-bit field holds exactly, so that the round trip is exact.
-f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
-f64 = st.floats(allow_nan=False, allow_infinity=False)
-
-entity_ids = st.builds(EntityId, u16, u16, u16)
-event_ids = st.builds(EventId, u16, u16, u16)
-entity_types = st.builds(EntityType, u8, u8, u16, u8, u8, u8, u8)
-vec3f = st.builds(Vector3Float, f32, f32, f32)
-vec3d = st.builds(Vector3Double, f64, f64, f64)
-eulers = st.builds(EulerAngles, f32, f32, f32)
-dead_reckonings = st.builds(
-    DeadReckoningParameters, u8, st.binary(min_size=15, max_size=15), vec3f, vec3f
-)
-#: Markings: up to 11 Latin-1 characters without NUL (NUL ends the text on the wire).
-marking_texts = st.text(st.characters(min_codepoint=1, max_codepoint=255), max_size=11)
-markings = st.builds(EntityMarking, u8, marking_texts)
-variable_parameters = st.builds(VariableParameter, u8, st.binary(min_size=15, max_size=15))
-clock_times = st.builds(ClockTime, i32, u32)
-fixed_datums = st.builds(FixedDatum, u32, u32)
-headers = st.builds(
-    PduHeader,
-    protocol_version=st.sampled_from([6, 7]),
-    exercise_id=u8,
-    timestamp=u32,
-    pdu_status=u8,
-    padding=u8,
-)
-
-
-@st.composite
-def bit_strings(draw: Any, max_bytes: int = 24) -> tuple[bytes, int]:
-    """Bytes and a bit length that need exactly those bytes (often not whole bytes)."""
-    size = draw(st.integers(0, max_bytes))
-    value = draw(st.binary(min_size=size, max_size=size))
-    bits = 8 * size - (draw(st.integers(0, 7)) if size else 0)
-    return value, bits
-
-
-@st.composite
-def variable_datums(draw: Any) -> VariableDatum:
-    value, bits = draw(bit_strings())
-    return VariableDatum(draw(u32), value, bits)
-
-
-@st.composite
-def record_sets(draw: Any) -> RecordSet:
-    length = draw(st.integers(0, 70))
-    count = draw(st.integers(0, 6))
-    size = (length * count + 7) // 8
-    values = draw(st.binary(min_size=size, max_size=size))
-    return RecordSet(draw(u32), draw(u32), length, count, values)
-
-
-@st.composite
-def signal_data(draw: Any) -> dict[str, Any]:
-    value, bits = draw(bit_strings(max_bytes=40))
-    return {"data": value, "data_length": bits}
-
-
-def _request() -> dict[str, Any]:
-    return {"header": headers, "originating_id": entity_ids, "receiving_id": entity_ids}
-
+SETTINGS = ps.hypothesis_settings(max_examples=60)
 
 #: Keyword-argument strategies for every standard PDU class.
-PDU_KWARGS: dict[type, Any] = {
-    EntityStatePdu: st.fixed_dictionaries(
-        {
-            "header": headers,
-            "entity_id": entity_ids,
-            "force_id": u8,
-            "entity_type": entity_types,
-            "alternative_entity_type": entity_types,
-            "linear_velocity": vec3f,
-            "location": vec3d,
-            "orientation": eulers,
-            "appearance": u32,
-            "dead_reckoning": dead_reckonings,
-            "marking": markings,
-            "capabilities": u32,
-            "variable_parameters": st.lists(variable_parameters, max_size=6).map(tuple),
-        }
-    ),
-    CollisionPdu: st.fixed_dictionaries(
-        {
-            "header": headers,
-            "issuing_entity_id": entity_ids,
-            "colliding_entity_id": entity_ids,
-            "event_id": event_ids,
-            "collision_type": u8,
-            "velocity": vec3f,
-            "mass": f32,
-            "location": vec3f,
-        }
-    ),
-    CreateEntityPdu: st.fixed_dictionaries({**_request(), "request_id": u32}),
-    RemoveEntityPdu: st.fixed_dictionaries({**_request(), "request_id": u32}),
-    StartResumePdu: st.fixed_dictionaries(
-        {
-            **_request(),
-            "real_world_time": clock_times,
-            "simulation_time": clock_times,
-            "request_id": u32,
-        }
-    ),
-    StopFreezePdu: st.fixed_dictionaries(
-        {
-            **_request(),
-            "real_world_time": clock_times,
-            "reason": u8,
-            "frozen_behavior": u8,
-            "request_id": u32,
-        }
-    ),
-    AcknowledgePdu: st.fixed_dictionaries(
-        {**_request(), "acknowledge_flag": u16, "response_flag": u16, "request_id": u32}
-    ),
-    SetDataPdu: st.fixed_dictionaries(
-        {
-            **_request(),
-            "request_id": u32,
-            "fixed_datums": st.lists(fixed_datums, max_size=5).map(tuple),
-            "variable_datums": st.lists(variable_datums(), max_size=5).map(tuple),
-        }
-    ),
-    DataPdu: st.fixed_dictionaries(
-        {
-            **_request(),
-            "request_id": u32,
-            "fixed_datums": st.lists(fixed_datums, max_size=5).map(tuple),
-            "variable_datums": st.lists(variable_datums(), max_size=5).map(tuple),
-        }
-    ),
-    SignalPdu: st.tuples(
-        st.fixed_dictionaries(
-            {
-                "header": headers,
-                "entity_id": entity_ids,
-                "radio_number": u16,
-                "encoding_scheme": u16,
-                "tdl_type": u16,
-                "sample_rate": u32,
-                "samples": u16,
-            }
-        ),
-        signal_data(),
-    ).map(lambda parts: {**parts[0], **parts[1]}),
-    TransferOwnershipPdu: st.fixed_dictionaries(
-        {
-            **_request(),
-            "request_id": u32,
-            "required_reliability_service": u8,
-            "transfer_type": u8,
-            "transfer_entity_id": entity_ids,
-            "record_sets": st.lists(record_sets(), max_size=4).map(tuple),
-        }
-    ),
-}
+PDU_KWARGS = ps.pdu_kwargs()
 
 pdu_cases = st.sampled_from(sorted(PDU_KWARGS, key=lambda c: c.PDU_TYPE)).flatmap(
     lambda cls: st.tuples(st.just(cls), PDU_KWARGS[cls])
@@ -319,7 +159,7 @@ def test_signal_default_bit_length_is_all_bytes() -> None:
     assert len(encode(pdu)) == 32 + 8
 
 
-@given(st.lists(record_sets(), max_size=5))
+@given(st.lists(ps.record_sets(), max_size=5))
 @SETTINGS
 def test_transfer_ownership_size_with_record_sets(sets: list[RecordSet]) -> None:
     data = encode(TransferOwnershipPdu(record_sets=sets))
@@ -528,7 +368,7 @@ def test_transfer_ownership_offsets() -> None:
 # --- header ---------------------------------------------------------------------------------
 
 
-@given(headers, st.sampled_from(sorted(FIXED_SIZES, key=lambda c: c.PDU_TYPE)))
+@given(ps.headers, st.sampled_from(sorted(FIXED_SIZES, key=lambda c: c.PDU_TYPE)))
 @SETTINGS
 def test_header_fields_big_endian(header: PduHeader, cls: type) -> None:
     data = encode(cls(header=header))
@@ -599,7 +439,7 @@ def test_timestamp_seconds_round_trip(seconds: float, absolute: bool) -> None:
     assert back <= seconds < back + TIMESTAMP_UNIT_S * (1 + 1e-9)
 
 
-@given(u32)
+@given(ps.u32)
 @settings(max_examples=300, deadline=None)
 def test_timestamp_units_round_trip(stamp: int) -> None:
     seconds, absolute = timestamp_seconds(stamp)
@@ -703,7 +543,7 @@ def test_pickle_round_trip_of_decoded_pdu() -> None:
     assert pickle.loads(pickle.dumps(pdu)) == pdu
 
 
-@given(st.tuples(f64, f64, f64).filter(lambda v: all(abs(x) < 3.0e38 for x in v)))
+@given(st.tuples(ps.f64, ps.f64, ps.f64).filter(lambda v: all(abs(x) < 3.0e38 for x in v)))
 @SETTINGS
 def test_f32_field_holds_its_wire_value(velocity: tuple[float, float, float]) -> None:
     """A PDU equals its own decoded bytes for any finite float its f32 fields accept.

@@ -12,8 +12,10 @@ from typing import Any
 
 import msgpack
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
+from pdu_strategies import entity_ids, hypothesis_settings, tuples_of
+from pdu_strategies import plain_headers as headers
 
 from dve.protocol import errors
 from dve.protocol.codec import decode, decode_datagram, encode
@@ -45,7 +47,7 @@ from dve.protocol.header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader
 from dve.protocol.pdus import STANDARD_PDUS
 from dve.protocol.records import EntityId
 
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = hypothesis_settings(max_examples=40)
 
 # --- strategies ---------------------------------------------------------------------------
 
@@ -56,23 +58,6 @@ texts = st.text(max_size=30)
 tokens = st.binary(max_size=32)
 vec3 = st.tuples(floats, floats, floats)
 quaternions = st.tuples(floats, floats, floats, floats)
-entity_ids = st.builds(
-    EntityId, st.integers(0, 0xFFFF), st.integers(0, 0xFFFF), st.integers(0, 0xFFFF)
-)
-headers = st.builds(
-    lambda exercise, stamp, status: PduHeader(
-        exercise_id=exercise, timestamp=stamp, pdu_status=status
-    ),
-    st.integers(0, 255),
-    st.integers(0, 2**32 - 1),
-    st.integers(0, 255),
-)
-
-
-def tuples_of(strategy: Any, max_size: int) -> Any:
-    return st.lists(strategy, max_size=max_size).map(tuple)
-
-
 sensors = st.builds(
     TrackerSensor,
     sensor=ints,

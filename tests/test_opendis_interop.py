@@ -22,12 +22,12 @@ import io
 import struct
 from typing import Any
 
+import pdu_strategies as ps
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from dve.protocol.codec import decode, encode
-from dve.protocol.header import PduHeader
 from dve.protocol.pdus import (
     AcknowledgePdu,
     CollisionPdu,
@@ -42,16 +42,10 @@ from dve.protocol.pdus import (
 )
 from dve.protocol.records import (
     ClockTime,
-    DeadReckoningParameters,
     EntityId,
-    EntityMarking,
     EntityType,
-    EulerAngles,
-    EventId,
-    FixedDatum,
     VariableDatum,
     VariableParameter,
-    Vector3Double,
     Vector3Float,
 )
 
@@ -60,127 +54,31 @@ from opendis import dis7  # noqa: E402
 from opendis.DataOutputStream import DataOutputStream  # noqa: E402
 from opendis.PduFactory import createPdu  # noqa: E402
 
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = ps.hypothesis_settings(max_examples=40)
 
-u8 = st.integers(0, 0xFF)
-u16 = st.integers(0, 0xFFFF)
-u32 = st.integers(0, 0xFFFF_FFFF)
-f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
-f64 = st.floats(allow_nan=False, allow_infinity=False)
-entity_ids = st.builds(EntityId, u16, u16, u16)
-entity_types = st.builds(EntityType, u8, u8, u16, u8, u8, u8, u8)
-vec3f = st.builds(Vector3Float, f32, f32, f32)
-#: opendis writes the hour unsigned; the standard's field is signed, so stay non-negative.
-clock_times = st.builds(ClockTime, st.integers(0, 2**31 - 1), u32)
-headers = st.builds(
-    lambda exercise, stamp, status: PduHeader(
-        exercise_id=exercise, timestamp=stamp, pdu_status=status
-    ),
-    u8,
-    u32,
-    u8,
-)
 #: Variable parameter data as opendis models it: a double, u32, u16 and u8 (15 bytes).
-vp_data = st.builds(lambda a, b, c, d: struct.pack(">dIHB", a, b, c, d), f64, u32, u16, u8)
+vp_data = st.builds(
+    lambda a, b, c, d: struct.pack(">dIHB", a, b, c, d), ps.f64, ps.u32, ps.u16, ps.u8
+)
 #: opendis handles only whole-byte datum values.
 whole_byte_datums = st.builds(
     lambda datum_id, value: VariableDatum(datum_id, value, 8 * len(value)),
-    u32,
+    ps.u32,
     st.binary(max_size=30),
 )
-
-
-def _ids() -> dict[str, Any]:
-    return {"header": headers, "originating_id": entity_ids, "receiving_id": entity_ids}
-
-
-OUR_KWARGS: dict[type, Any] = {
-    EntityStatePdu: st.fixed_dictionaries(
-        {
-            "header": headers,
-            "entity_id": entity_ids,
-            "force_id": u8,
-            "entity_type": entity_types,
-            "alternative_entity_type": entity_types,
-            "linear_velocity": vec3f,
-            "location": st.builds(Vector3Double, f64, f64, f64),
-            "orientation": st.builds(EulerAngles, f32, f32, f32),
-            "appearance": u32,
-            "dead_reckoning": st.builds(
-                DeadReckoningParameters, u8, st.binary(min_size=15, max_size=15), vec3f, vec3f
-            ),
-            "marking": st.builds(
-                EntityMarking,
-                u8,
-                st.text(st.characters(min_codepoint=1, max_codepoint=255), max_size=11),
-            ),
-            "capabilities": u32,
-            "variable_parameters": st.lists(st.builds(VariableParameter, u8, vp_data), max_size=5),
-        }
-    ),
-    CollisionPdu: st.fixed_dictionaries(
-        {
-            "header": headers,
-            "issuing_entity_id": entity_ids,
-            "colliding_entity_id": entity_ids,
-            "event_id": st.builds(EventId, u16, u16, u16),
-            "collision_type": u8,
-            "velocity": vec3f,
-            "mass": f32,
-            "location": vec3f,
-        }
-    ),
-    CreateEntityPdu: st.fixed_dictionaries({**_ids(), "request_id": u32}),
-    RemoveEntityPdu: st.fixed_dictionaries({**_ids(), "request_id": u32}),
-    StartResumePdu: st.fixed_dictionaries(
-        {
-            **_ids(),
-            "real_world_time": clock_times,
-            "simulation_time": clock_times,
-            "request_id": u32,
-        }
-    ),
-    StopFreezePdu: st.fixed_dictionaries(
-        {
-            **_ids(),
-            "real_world_time": clock_times,
-            "reason": u8,
-            "frozen_behavior": u8,
-            "request_id": u32,
-        }
-    ),
-    AcknowledgePdu: st.fixed_dictionaries(
-        {**_ids(), "acknowledge_flag": u16, "response_flag": u16, "request_id": u32}
-    ),
-    SetDataPdu: st.fixed_dictionaries(
-        {
-            **_ids(),
-            "request_id": u32,
-            "fixed_datums": st.lists(st.builds(FixedDatum, u32, u32), max_size=4),
-            "variable_datums": st.lists(whole_byte_datums, max_size=4),
-        }
-    ),
-    DataPdu: st.fixed_dictionaries(
-        {
-            **_ids(),
-            "request_id": u32,
-            "fixed_datums": st.lists(st.builds(FixedDatum, u32, u32), max_size=4),
-            "variable_datums": st.lists(whole_byte_datums, max_size=4),
-        }
-    ),
-    SignalPdu: st.fixed_dictionaries(
-        {
-            "header": headers,
-            "entity_id": entity_ids,
-            "radio_number": u16,
-            "encoding_scheme": u16,
-            "tdl_type": u16,
-            "sample_rate": u32,
-            "samples": u16,
-            "data": st.binary(max_size=64),  # whole bytes: opendis counts bits as 8 * bytes
-        }
-    ),
-}
+#: What opendis 1.0 holds of the standard's fields (see the module docstring).
+OPENDIS_FIELDS = ps.PduFields(
+    headers=ps.plain_headers,
+    # opendis writes the hour unsigned; the standard's field is signed, so stay non-negative.
+    clock_times=st.builds(ClockTime, st.integers(0, 2**31 - 1), ps.u32),
+    variable_parameters=st.lists(st.builds(VariableParameter, ps.u8, vp_data), max_size=5),
+    fixed_datums=st.lists(ps.fixed_datums, max_size=4),
+    variable_datums=st.lists(whole_byte_datums, max_size=4),
+    # whole bytes: opendis counts bits as 8 * bytes
+    signal_data={"data": st.binary(max_size=64)},
+    transfer_ownership=False,  # opendis has no Transfer Ownership PDU
+)
+OUR_KWARGS = ps.pdu_kwargs(OPENDIS_FIELDS)
 CLASSES = sorted(OUR_KWARGS, key=lambda cls: cls.PDU_TYPE)
 
 
