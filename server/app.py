@@ -18,8 +18,10 @@ from dve.interest_mgmt.building import Building, building_from_world
 from dve.protocol.codec import AnyPdu
 from dve.protocol.extension import (
     GonePdu,
+    HapticStatePdu,
     HeartbeatPdu,
     StatusReportPdu,
+    TrackerStatePdu,
     WelcomePdu,
 )
 from dve.protocol.header import PduHeader, dis_timestamp
@@ -34,14 +36,23 @@ from dve.protocol.pdus import (
 )
 from dve.protocol.records import EntityId, EventId, Vector3Float
 from dve.protocol.transport import Address
-from dve.sim import LoadedWorld, StepResult, load_default_world, load_world, step
+from dve.sim import (
+    BodyKind,
+    LoadedWorld,
+    StepResult,
+    load_default_world,
+    load_world,
+    sphere,
+    step,
+)
 from dve.sim.events import CollisionEvents
 from dve.sim.orientation import euler_to_quat
 
 from .auth import RateLimit
 from .avatars import AvatarTable
 from .config import ServerSettings
-from .entities import EntityTable, Identity, Thresholds
+from .entities import KIND_LIFEFORM, EntityTable, Identity, Thresholds
+from .haptics import HapticTools
 from .metrics import ServerMetrics
 from .ownership import Ownership
 from .publishing import Publisher, group_plan, interest_config
@@ -58,6 +69,7 @@ STOP_REASON_TERMINATION = 2
 SPAWN_ORIGIN = np.array([2.0, -6.0, 0.9])
 SPAWN_SPACING = 1.5
 SPAWN_SLOTS = 16
+HAND_RADIUS = 0.08
 
 
 @dataclass
@@ -95,6 +107,7 @@ class Server:
             settings.dr_heartbeat, settings.dr_adaptive))
         self.ownership = Ownership(self.world)
         self.avatars = AvatarTable()
+        self.haptics = HapticTools()
         self.sessions = SessionTable()
         self.events = EventChannel(SESSION_CHANNEL, settings.recovery_window, settings.exercise,
                                    first_sequence)
@@ -144,9 +157,7 @@ class Server:
             session.avatar = self.table.add_avatar(spawn, name)
             self.avatars.add(session.avatar)
             avatar_entity = self.table.entity_id(session.avatar)
-            self.emit(CreateEntityPdu(header=self._header(), originating_id=self.server_id,
-                                      receiving_id=avatar_entity,
-                                      request_id=self._next_request()))
+            self._announce_created(session.avatar)
         if not multicast and session.avatar is not None:
             self.relay_sessions.append(session)
             self._update_relay()
@@ -170,10 +181,18 @@ class Server:
         if session in self.relay_sessions:
             self.relay_sessions.remove(session)
             self._update_relay()
+        bodies = list(session.hands.values())
+        for body in bodies:
+            self.avatars.remove(body)
+        tool = self.haptics.drop(session.token)
+        if tool is not None:
+            bodies.append(tool)
         if session.avatar is not None:
-            entity = self.table.entity_id(session.avatar)
             self.avatars.remove(session.avatar)
-            self.table.remove([session.avatar])
+            bodies.append(session.avatar)
+        entities = [self.table.entity_id(b) for b in bodies]
+        self.table.remove(bodies)
+        for entity in entities:
             self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
                                       receiving_id=entity, request_id=self._next_request()))
         self._count_entities()
@@ -188,6 +207,12 @@ class Server:
     def heartbeat(self, session: Session, pdu: HeartbeatPdu) -> HeartbeatPdu:
         return HeartbeatPdu(session_token=session.token, sequence=pdu.sequence,
                             sent_time=pdu.sent_time)
+
+    def _announce_created(self, body: int) -> None:
+        self.emit(CreateEntityPdu(header=self._header(), originating_id=self.server_id,
+                                  receiving_id=self.table.entity_id(body),
+                                  request_id=self._next_request()))
+        self._count_entities()
 
     def _update_relay(self) -> None:
         self.relay_bodies = np.array([s.avatar for s in self.relay_sessions], np.int64)
@@ -207,14 +232,34 @@ class Server:
         self.avatars.control(body, velocity, yaw_rate)
         return True
 
-    def tracker_pose(self, session: Session, entity: EntityId,
-                     position: tuple[float, float, float],
-                     orientation: tuple[float, float, float, float]) -> bool:
-        body = self.table.body_of(entity)
+    def tracker_state(self, session: Session, pdu: TrackerStatePdu) -> bool:
+        """Sensor 0 drives the avatar, sensors 1 and 2 its hands (made on first report)."""
+        body = self.table.body_of(pdu.entity_id)
         if body is None or body != session.avatar:
             return False
-        self.avatars.track(body, position, orientation)
+        for sensor in pdu.sensors:
+            if sensor.lost or sensor.sensor > 2:
+                continue
+            if sensor.sensor == 0:
+                driven = body
+            else:
+                driven = session.hands.get(sensor.sensor)
+                if driven is None:
+                    driven = self.table.add_body(sphere(HAND_RADIUS), sensor.position,
+                                                 BodyKind.KINEMATIC, KIND_LIFEFORM,
+                                                 f"{session.name[:6]}-hand{sensor.sensor}")
+                    session.hands[sensor.sensor] = driven
+                    self.avatars.add(driven)
+                    self._announce_created(driven)
+            self.avatars.track(driven, sensor.position, sensor.orientation)
         return True
+
+    def haptic_state(self, session: Session, pdu: HapticStatePdu) -> None:
+        """The tool pose drives the session's coupled tool body (made on first report)."""
+        created = self.haptics.drive(self.table, session.token, pdu.entity_id,
+                                     pdu.tool_position, pdu.tool_orientation)
+        if created is not None:
+            self._announce_created(created)
 
     def owned_state(self, session: Session, pdu: EntityStatePdu) -> bool:
         """Apply an Entity State PDU for an object the client owns; False if it does not."""
@@ -294,6 +339,11 @@ class Server:
             result: StepResult = step(self.world, dt)
             if len(result.events):
                 events.append(result.events)
+            feedback = self.haptics.feedback(self.world, result, self.world.time)
+            for token, pdu in feedback:
+                session = self.sessions.get(token)
+                if session is not None:
+                    self.pending.reply(session.address, pdu)
         for found in events:
             self._collisions(found)
         outbox, self.pending = self.pending, Outbox()

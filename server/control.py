@@ -14,6 +14,7 @@ from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import (
     AuthTrailerPdu,
     AvatarControlPdu,
+    HapticStatePdu,
     HeartbeatPdu,
     InterestPdu,
     JoinPdu,
@@ -125,10 +126,10 @@ class ControlHandler:
             if not server.avatar_control(session, pdu.entity_id, pdu.velocity, pdu.yaw_rate):
                 self.reject("not_owner", address, now, "AvatarControl for another entity")
         elif isinstance(pdu, TrackerStatePdu):
-            head = next((s for s in pdu.sensors if s.sensor == 0 and not s.lost), None)
-            if head is not None and not server.tracker_pose(session, pdu.entity_id,
-                                                            head.position, head.orientation):
+            if not server.tracker_state(session, pdu):
                 self.reject("not_owner", address, now, "TrackerState for another entity")
+        elif isinstance(pdu, HapticStatePdu):
+            server.haptic_state(session, pdu)
         elif isinstance(pdu, EntityStatePdu):
             if not server.owned_state(session, pdu):
                 self.reject("spoofed_entity_state", address, now, str(pdu.entity_id))

@@ -15,7 +15,7 @@ import numpy as np
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.header import TIMESTAMP_UNIT_S
 from dve.protocol.records import EntityId
-from dve.sim import BodyKind, World, capsule
+from dve.sim import BodyKind, Shape, World, capsule
 from dve.sim.dead_reckoning import DRState, dr_parameters
 from dve.sim.dr_publisher import (
     DEFAULT_CANDIDATES,
@@ -106,15 +106,19 @@ class EntityTable:
     # ------------------------------------------------------------------ rows
     def add_avatar(self, position: np.ndarray, name: str) -> int:
         """A kinematic capsule standing at ``position``; returns its world id."""
-        body = self.world.add_body(
-            capsule(AVATAR_RADIUS, AVATAR_HALF_LENGTH), position, kind=BodyKind.KINEMATIC
-        )
+        return self.add_body(capsule(AVATAR_RADIUS, AVATAR_HALF_LENGTH), position,
+                             BodyKind.KINEMATIC, KIND_LIFEFORM, name)
+
+    def add_body(self, shape: Shape, position: np.ndarray, kind: BodyKind, entity_kind: int,
+                 name: str, mass: float | None = None) -> int:
+        """One body in the world and the publisher alike; returns its world id."""
+        body = self.world.add_body(shape, position, kind=kind, mass=mass)
         if body + 1 > MAX_ENTITY_NUMBER:
             self.world.remove(body)
             raise EntityLimitError("no DIS entity numbers left")
-        self.publisher.add(1, algorithm_for_body_kind(np.array([BodyKind.KINEMATIC])),
+        self.publisher.add(1, algorithm_for_body_kind(np.array([kind])),
                            adaptive=self.thresholds.adaptive, **self._threshold_args())
-        self.entity_kind = np.append(self.entity_kind, KIND_LIFEFORM)
+        self.entity_kind = np.append(self.entity_kind, entity_kind)
         self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
                                                         "S11"))
         self.discontinuous = np.append(self.discontinuous, True)

@@ -42,6 +42,7 @@ class Session:
     desired_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rate: float = 0.0
     owned: set[int] = field(default_factory=set)  # world ids of objects it owns
+    hands: dict[int, int] = field(default_factory=dict)  # tracker sensor -> hand body
 
 
 class SessionTable:

@@ -13,8 +13,15 @@ from hypothesis import strategies as st
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode, decode_datagram
-from dve.protocol.extension import EventSequencePdu
+from dve.protocol.extension import (
+    EventSequencePdu,
+    ForceFeedbackPdu,
+    HapticStatePdu,
+    TrackerSensor,
+    TrackerStatePdu,
+)
 from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu
+from dve.protocol.records import EntityId
 from dve.server.app import Server, load_server_world
 from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
@@ -231,3 +238,55 @@ def test_unreadable_newest_snapshot_falls_back_to_an_older_one(world_source, tmp
     (tmp_path / "snapshot-999999999999999.dvesnap").write_bytes(b"\x00garbage")
     fresh, world_hash, _ = load_server_world(None)
     assert restore_latest(fresh.world, world_hash, tmp_path).time == 0.0
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def test_haptic_tool_pushes_a_crate_and_gets_force_feedback(world_source) -> None:
+    server = _server(world_source)
+    welcome = server.join(1, "h", ("127.0.0.1", 9), False, True, 0.0)
+    session = server.sessions.get(welcome.session_token)
+    crate = server.loaded.bodies["crate-00"]
+    start = server.world.position[server.world.row(crate)].copy()
+    feedback = []
+    for i in range(60):  # the tool tip moves from beside the crate into it, along +x
+        tip = (start[0] - 0.5 + 0.01 * i, start[1], start[2])
+        server.haptic_state(session, HapticStatePdu(
+            entity_id=EntityId(2, 1, 1), tool_position=tip, tool_orientation=(0, 0, 0, 1),
+            tool_velocity=(0.6, 0, 0), commanded_force=(0, 0, 0), timestamp=i / 60))
+        for address, datagrams in server.tick().unicast:
+            feedback += [p for d in datagrams for p in decode_datagram(d)
+                         if isinstance(p, ForceFeedbackPdu) and address == ("127.0.0.1", 9)]
+    assert feedback, "no ForceFeedback while the tool pressed into the crate"
+    last = feedback[-1]
+    assert last.entity_id == EntityId(2, 1, 1) and last.force[0] > 0.0  # pulled into the crate
+    assert last.contact_normal[0] > 0.5  # the crate face the tool touches faces -x
+    assert np.linalg.norm(last.force) <= 40.0 + 1e-6
+    assert server.world.position[server.world.row(crate)][0] > start[0] + 1e-3  # pushed
+    server.leave(session, "leave")
+    assert server.table.publisher.count == server.world.count
+
+
+def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
+    server = _server(world_source)
+    welcome = server.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
+    session = server.sessions.get(welcome.session_token)
+    head = tuple(server.world.position[server.world.row(welcome.avatar.entity - 1)])
+    sensors = tuple(TrackerSensor(sensor=k, position=(head[0] + 0.3 * k, head[1] + 0.2,
+                                                      head[2] + 0.1 * k),
+                                  orientation=(0, 0, 0, 1), timestamp=0.0) for k in range(3))
+    pdu = TrackerStatePdu(entity_id=welcome.avatar, sensors=sensors)
+    assert server.tracker_state(session, pdu)
+    assert not server.tracker_state(session, pdu.replace(entity_id=EntityId(1, 1, 1)))
+    creates = [decode_datagram(e)[1] for e in server.tick().events]
+    assert sum(isinstance(c, CreateEntityPdu) for c in creates) == 3  # avatar + two hands
+    for _ in range(10):
+        server.tracker_state(session, pdu)
+        server.tick()
+    for k, body in [(0, welcome.avatar.entity - 1), *session.hands.items()]:
+        position = server.world.position[server.world.row(body)]
+        assert np.allclose(position, sensors[k].position, atol=1e-6)
+    server.leave(session, "leave")
+    removes = [decode_datagram(e)[1] for e in server.tick().events]
+    assert sum(isinstance(r, RemoveEntityPdu) for r in removes) == 3
