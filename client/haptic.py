@@ -122,15 +122,11 @@ class HapticLoop:
         self.latest: HapticSample | None = None
         self.servo = ServoLoop(self.tick, settings.servo_rate)
 
-    def start(self) -> None:
+    def start_in_this_thread(self) -> None:
+        """Put the proxy on the tool and servo until the loop is told to stop (blocking)."""
         tool = self.device.read(time.perf_counter())
         self.renderer.reset(np.array([tool.position]))
-        self.servo.start()
-
-    def stop(self) -> ServoStats:
-        self.servo.stop()
-        self.device.close()
-        return self.servo.stats()
+        self.servo._run()
 
     def take_feedback(self, pdu: ForceFeedbackPdu) -> None:
         self.feedback = (time.perf_counter(), tuple(map(float, pdu.force)))
@@ -168,10 +164,16 @@ class HapticRunStats:
     peak_local_force: float
 
 
+def _poses(bodies: list[HapticBody]) -> np.ndarray:
+    return np.array([(*b.position, *b.orientation) for b in bodies]).reshape(-1, 7)
+
+
 async def run_haptic(client: Client, device: HapticDevice, settings: HapticSettings,
                      duration: float | None = None, loaded: LoadedWorld | None = None,
                      on_publish=None) -> HapticRunStats:
-    """Servo the device while publishing HapticState; returns loop and traffic figures."""
+    """Servo the device in its own process while publishing HapticState from here."""
+    from .servo_process import ServoProcess
+
     profile = device_profile(settings.device)
     material = Material(stiffness=profile.max_stiffness, damping=settings.damping)
     tool = device.read(time.perf_counter())
@@ -183,12 +185,13 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
         scene = LocalScene(world, site, app, tool.position, settings.scene_radius, material,
                            settings.mesh_spacing)
         scene.follow(frame)
-    loop = HapticLoop(device, scene, profile, settings)
+    bodies = scene.bodies if scene else []
+    servo = ServoProcess(lambda: HapticLoop(device, scene, profile, settings), len(bodies))
     counts = {"feedbacks": 0}
 
     def on_pdu(pdu: AnyPdu) -> None:
         if isinstance(pdu, ForceFeedbackPdu):
-            loop.take_feedback(pdu)
+            servo.set_feedback(tuple(map(float, pdu.force)))
             counts["feedbacks"] += 1
 
     client.listeners.append(on_pdu)
@@ -197,17 +200,17 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
     published = contacts = 0
     peak = 0.0
     period = 1.0 / settings.publish_rate
-    loop.start()
+    servo.start()
     start = client.clock()
     try:
         while duration is None or client.clock() - start < duration:
-            if loop.servo.failure is not None:
-                raise loop.servo.failure
+            if not servo.alive:
+                raise ClientError("the haptic servo process died")
             if client.failure is not None:
                 raise client.failure
-            if scene is not None:
-                scene.follow(client.frame())
-            sample = loop.latest
+            if scene is not None and scene.follow(client.frame()):
+                servo.set_poses(_poses(bodies))
+            sample = servo.latest()
             if sample is not None and client.session.joined:
                 pdu = haptic_state(entity, sample, client.clock())
                 await client.send([pdu])
@@ -218,6 +221,7 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
                     on_publish(sample, pdu)
             await asyncio.sleep(period)
     finally:
-        stats = loop.stop()
         client.listeners.remove(on_pdu)
+        stats = servo.stop()
+        device.close()
     return HapticRunStats(stats, published, counts["feedbacks"], contacts, peak)

@@ -1,7 +1,8 @@
-"""``dve client`` and ``dve tracker``: argument parsing only; the work is in ``dve.client``.
+"""``dve client``, ``dve tracker``, ``dve haptic``: argument parsing only (``dve.client``
+does the work).
 
-``dve client`` is registered by dve/cli.py; the tracking command is added to the same
-group from here, so the client's commands live in one file.
+``dve client`` is registered by dve/cli.py; the tracking and haptic commands are added to
+the same group from here, so the client's commands live in one file.
 """
 
 from __future__ import annotations
@@ -180,10 +181,50 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
     _run(lambda: run_tracker_app(options, out=click.echo))
 
 
+@click.command("haptic")
+@session_options
+@click.option("--name", default="haptic", show_default=True)
+@click.option("--device", "device_name", default="touch", show_default=True,
+              type=click.Choice(["touch", "omni", "desktop", "falcon", "omega"]),
+              help="Device profile (CHAI3D's stiffness and peak force).")
+@click.option("--driver", type=click.Choice(["virtual", "udp"]), default="virtual",
+              show_default=True, help="virtual: scripted tool; udp: a device bridge.")
+@click.option("--udp-port", type=click.IntRange(1, 65535), default=3010, show_default=True,
+              help="Port the UDP bridge sends `P x y z [qx qy qz qw] [buttons]` lines to.")
+@click.option("--path", "tool_path", type=click.Choice(["press", "circle"]), default="press",
+              show_default=True, help="The virtual tool's stroke.")
+@click.option("--at", metavar="X,Y,Z", help="Where the stroke starts (default: above a crate).")
+@click.option("--depth", type=click.FloatRange(min=0.0), default=0.05, show_default=True,
+              help="How far the press stroke goes down, metres.")
+@click.option("--rate", type=click.FloatRange(min=100.0, max=4000.0), default=1000.0,
+              show_default=True, help="Servo rate, Hz.")
+@click.option("--publish-rate", type=click.FloatRange(min=1.0, max=1000.0), default=100.0,
+              show_default=True, help="HapticState PDUs per second.")
+@click.option("--blend", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
+              help="Weight of the server's ForceFeedback while it is fresh.")
+def haptic_command(device_name: str, driver: str, udp_port: int, tool_path: str,
+                   at: str | None, depth: float, rate: float, publish_rate: float,
+                   blend: float, name: str, duration: float | None, **session: Any) -> None:
+    """Render forces locally at 1 kHz and publish the tool as HapticState.
+
+    With no options a virtual device presses a crate of the local server's world.
+    """
+    from dve.client.haptic import HapticSettings
+    from dve.client.haptic_app import HapticOptions, run_haptic_app
+
+    options = HapticOptions(
+        config=_config(name, True, 50.0, session), driver=driver, udp_port=udp_port,
+        path=tool_path, at=_vec(at), depth=depth, duration=duration,
+        settings=HapticSettings(device=device_name, servo_rate=rate, publish_rate=publish_rate,
+                                blend=blend))
+    _run(lambda: run_haptic_app(options, out=click.echo))
+
+
 def _register() -> None:
     from dve.cli import cli
 
     cli.add_command(tracker_command)
+    cli.add_command(haptic_command)
 
 
 _register()

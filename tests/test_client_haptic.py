@@ -133,9 +133,12 @@ async def test_haptic_state_out_and_force_feedback_in(netns: NetNamespace) -> No
                                      on_publish=lambda sample, pdu: published.append(pdu))
             assert stats.published > 20 and server.haptic_states == stats.published
             assert stats.feedbacks > 10
-            assert stats.servo.ticks > 100 and device.forces_written == stats.servo.ticks
+            assert stats.servo.ticks > 100 and stats.servo.rate > 0  # the servo process ran
             assert published[-1].entity_id == client.welcome.avatar
-            # free space locally: the only force the device felt was the server's, blended
-            assert device.peak_force == pytest.approx(0.5, rel=1e-6)
+            # free space locally: the only force commanded is the server's 1 N, blended 50 %
+            commanded = np.array([pdu.commanded_force for pdu in published[-10:]])
+            assert np.allclose(commanded, [0.0, 0.0, 0.5])
+            heights = [pdu.tool_position[2] for pdu in published]
+            assert max(heights) - min(heights) > 0.02  # the tool stroked (press path)
     finally:
         await server.close(stop_freeze=False)
