@@ -11,7 +11,11 @@ rooms with doorways, walls opaque) with 1,024 entities; a crowd that walks into 
 * messages and bytes per client per second (144-byte Entity State PDUs) after rate LOD and
   budget, against broadcast-to-all, and what a client receives from its joined multicast groups;
 * multicast groups in use, group joins + leaves per client per second (after the first tick);
-* matching time per tick (InterestManager.update, median) against the oracle in the same run.
+* messages per client per second if every relevant pair were sent every tick (what culling
+  alone gives, before rate LOD), to show how much of the reduction each part earns;
+* matching time per tick (InterestManager.update; median and best) against the oracle in the
+  same run. The machine is shared: the median is the target figure, the best shows the cost
+  without interference.
 
 Usage: ``python bench/bench_interest.py [--quick] [--json PATH]``
 """
@@ -103,7 +107,7 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
     sched = UpdateScheduler(sc.n, RateLod(0.5, 4), np.full(sc.n, MAX_INTERVAL), ESPDU_BYTES,
                             budget)
     t_match, t_oracle = [], []
-    sent_total = sent_true = 0
+    sent_total = sent_true = relevant_total = 0
     recall_hits = recall_all = prec_hits = prec_all = deliv_hits = 0
     group_changes = 0
     mcast_msgs = 0.0
@@ -116,6 +120,7 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
         t_match.append(time.perf_counter() - t0)
         gc.enable()
         send = sched.schedule(tick, res.relevant)
+        relevant_total += len(res.relevant.indices)
         sent_total += int(send.sum())
         if tick > 0:
             group_changes += len(res.changes.joins.indices) + len(res.changes.leaves.indices)
@@ -142,7 +147,8 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
     oracle_ticks = len(t_oracle)
     msgs = sent_total / len(subs) / seconds
     broadcast = (sc.n - 1) * RATE_HZ
-    match_ms = statistics.median(t_match) * 1e3
+    steady = t_match[1:] if len(t_match) > 1 else t_match  # tick 0 joins everything
+    match_ms = statistics.median(steady) * 1e3
     oracle_ms = statistics.median(t_oracle) * 1e3
     return {
         "recall": recall_hits / max(recall_all, 1),
@@ -153,11 +159,16 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
         "bytes_per_client_s": msgs * ESPDU_BYTES,
         "broadcast_msgs_per_client_s": broadcast,
         "msg_reduction_x": broadcast / max(msgs, 1e-9),
+        "culled_full_rate_msgs_per_client_s": relevant_total / len(subs) / seconds,
+        "culled_full_rate_reduction_x": broadcast / max(relevant_total / len(subs) / seconds,
+                                                       1e-9),
         "multicast_msgs_per_client_s": mcast_msgs / len(subs) / seconds,
         "groups_in_use": float(np.mean(groups_used)),
         "joins_leaves_per_client_s": group_changes / len(subs) / max(seconds - 1 / RATE_HZ, 1e-9),
         "match_ms": match_ms,
+        "match_best_ms": min(steady) * 1e3,
         "oracle_ms": oracle_ms,
+        "oracle_best_ms": min(t_oracle) * 1e3,
         "speedup_x": oracle_ms / match_ms,
         "budget_overruns": float(sched.overrun_ticks),
     }
@@ -193,12 +204,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{sc.name}: {sc.n} entities, {sc.n_subs} subscribers, {sc.ticks} ticks",
               file=sys.stderr)
         results[sc.name] = run(sc)
-    cols = ["recall", "precision", "delivery_recall", "msgs_per_client_s",
-            "broadcast_msgs_per_client_s", "msg_reduction_x", "multicast_msgs_per_client_s",
-            "groups_in_use", "joins_leaves_per_client_s", "match_ms", "oracle_ms", "speedup_x"]
-    print(f"{'scenario':<12}" + "".join(f"{c[:14]:>15}" for c in cols))
+    cols = {"recall": "recall", "precision": "precision", "delivery_recall": "deliv.recall",
+            "msgs_per_client_s": "msgs/cl/s", "bytes_per_client_s": "bytes/cl/s",
+            "broadcast_msgs_per_client_s": "bcast msgs/s", "msg_reduction_x": "reduction x",
+            "culled_full_rate_reduction_x": "cull-only x",
+            "multicast_msgs_per_client_s": "mcast msgs/s", "groups_in_use": "groups",
+            "joins_leaves_per_client_s": "join+leave/s", "match_ms": "match ms",
+            "match_best_ms": "match best", "oracle_ms": "oracle ms", "speedup_x": "speedup x"}
+    print(f"{'scenario':<12}" + "".join(f"{c:>13}" for c in cols.values()))
     for name, r in results.items():
-        print(f"{name:<12}" + "".join(f"{r[c]:>15.3f}" for c in cols))
+        print(f"{name:<12}" + "".join(f"{r[c]:>13.3f}" for c in cols))
     metrics: dict[str, Any] = {f"{s}.{k}": v for s, r in results.items() for k, v in r.items()}
     big = [s for s in results if s.startswith("field_")][-1]
     min_recall = min(r["recall"] for r in results.values())

@@ -68,6 +68,12 @@ class AwarenessProfile:
                 np.float32(1.0) / self.nimbus).astype(np.float32)
 
     @cached_property
+    def widest_aura(self) -> np.ndarray:
+        """Each entity's largest aura over the media: beyond the sum of two of these no
+        aura overlaps in any medium."""
+        return np.maximum.reduce([self.aura[:, m] for m in range(N_MEDIA)])
+
+    @cached_property
     def widest(self) -> tuple[np.ndarray, np.ndarray]:
         """Largest nimbus and aura per medium over all entities (profiles are values: build a
         new one rather than editing the arrays in place)."""
@@ -137,9 +143,14 @@ def awareness_levels(d: np.ndarray, along: np.ndarray, profile: AwarenessProfile
     cone = np.take(profile.cone_cos, observer)
     # a full sphere (cos <= -1) must not lose a pair to float32 rounding of d
     level[:, Medium.VISUAL] *= (cone <= -1.0) | (along >= cone * d)
-    reach = np.take(profile.aura, observer, axis=0)
-    reach += np.take(profile.aura, observed, axis=0)
-    return level, pack_media_bits(d4 < reach)
+    # auras are small: only pairs closer than both widest auras can overlap in any medium
+    widest = profile.widest_aura
+    close = np.flatnonzero(d < np.take(widest, observer) + np.take(widest, observed))
+    bits = np.zeros(len(d), np.uint8)
+    reach = np.take(profile.aura, observer[close], axis=0)
+    reach += np.take(profile.aura, observed[close], axis=0)
+    bits[close] = pack_media_bits(d4[close] < reach)
+    return level, bits
 
 
 def pack_media_bits(flags: np.ndarray) -> np.ndarray:

@@ -121,11 +121,13 @@ def sector_box(radius: np.ndarray, heading: np.ndarray, half_angle: np.ndarray) 
 
 
 def build_cell_table(xy: np.ndarray, rooms: np.ndarray, n_rooms: int, cell_w: float,
-                     cell_h: float) -> CellTable:
+                     cell_h: float, hint: np.ndarray | None = None) -> CellTable:
     """Bucket entities at ground positions ``xy`` (n, 2); ``rooms`` is -1 for outdoor ones.
 
     Cells are ``cell_w`` wide (x) and ``cell_h`` high (y): rows cost one range each, so tall
-    rows of narrow cells keep both the range count and the wasted candidates low.
+    rows of narrow cells keep both the range count and the wasted candidates low. ``hint`` is
+    last tick's ``order``: few entities change cells per tick, so the slots in that order are
+    nearly sorted and a stable (run-detecting) sort of them costs about half a fresh sort.
     """
     if not (cell_w > 0 and cell_h > 0):
         raise GridConfigError(f"match cell sizes must be positive, got {cell_w}, {cell_h}")
@@ -148,7 +150,10 @@ def build_cell_table(xy: np.ndarray, rooms: np.ndarray, n_rooms: int, cell_w: fl
     cy = np.minimum(((y - lo[1]) / cell_h).astype(np.int64), height - 1)
     n_cells = width * height
     slot = np.where(outdoor, cy * width + cx, n_cells + rooms)
-    order = np.argsort(slot)
+    if hint is not None and len(hint) == n:
+        order = hint[np.argsort(slot[hint], kind="stable")]
+    else:
+        order = np.argsort(slot, kind="stable")
     start = np.zeros(n_cells + n_rooms + 1, np.int64)
     np.cumsum(np.bincount(slot, minlength=n_cells + n_rooms), out=start[1:])
     return CellTable(order, start, lo, cell_w, cell_h, width, height)

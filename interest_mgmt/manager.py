@@ -26,9 +26,9 @@ from .awareness import (
     forward_vectors,
     gate_radii,
     ground_cone,
-    squared_length,
 )
 from .building import Building
+from .candidates import near_pairs
 from .cell_table import CellTable, build_cell_table, expand
 from .csr import Csr, csr_from_sorted_rows, expand_ranges
 from .errors import GridConfigError, ShapeMismatchError
@@ -103,6 +103,9 @@ class InterestManager:
         self.membership = HysteresisMembership(
             len(self.subscribers), config.grid_pool.size + config.room_pool.size)
         self._signature: np.ndarray | None = None  # per subscriber: what its groups depend on
+        self._radii: tuple[AwarenessProfile, tuple[np.ndarray, ...]] | None = None
+        self._publish: tuple[np.ndarray, np.ndarray] | None = None  # (cell and room, group)
+        self._order: np.ndarray | None = None  # last tick's cell-table order (a sort hint)
 
     def endpoint(self, group: int) -> tuple[str, int]:
         """(address, port) of a global group id."""
@@ -122,18 +125,44 @@ class InterestManager:
         if positions.shape != (profile.n, 3) or len(orientations) != profile.n:
             raise ShapeMismatchError(f"positions {positions.shape}, orientations "
                                      f"{np.shape(orientations)}, profile of {profile.n} entities")
+        radii = self._subscriber_radii(profile)
+        rooms = self.locate(positions)
+        publish = self._publish_groups(positions, rooms)
+        relevant, aura = self._match(positions, orientations, profile, rooms, radii)
+        changes = self._groups(positions[self.subscribers], rooms[self.subscribers])
+        return TickResult(relevant, aura, changes, publish, rooms)
+
+    def _subscriber_radii(self, profile: AwarenessProfile) -> tuple[np.ndarray, ...]:
+        """Gate radii and view cones of the subscribers; kept while the profile is the same
+        object (profiles are values), and checked against the grid's reach once."""
+        if self._radii is not None and self._radii[0] is profile:
+            return self._radii[1]
         reach = self.config.radius_cells * self.config.grid.cell_size
         if len(self.subscribers) and profile.focus[self.subscribers].max() > reach:
             raise GridConfigError(f"a subscriber's focus exceeds the grid's reach of {reach} m; "
                                   "use larger cells or a larger radius")
-        grid = self.config.grid
-        rooms = self.locate(positions)
-        publish = np.where(rooms >= 0, self.config.grid_pool.size
-                           + rooms % self.config.room_pool.size,
-                           self.config.grid_pool.group_of_cells(grid.cells_of(positions)))
-        relevant, aura = self._match(positions, orientations, profile, rooms)
-        changes = self._groups(positions[self.subscribers], rooms[self.subscribers])
-        return TickResult(relevant, aura, changes, publish, rooms)
+        sphere, visual = gate_radii(profile, self.subscribers)
+        cone_cos = profile.cone_cos[self.subscribers]
+        radii = (sphere, visual, cone_cos, cone_cos.astype(np.float64))
+        self._radii = (profile, radii)
+        return radii
+
+    def _publish_groups(self, positions: np.ndarray, rooms: np.ndarray) -> np.ndarray:
+        """Group of every entity's cell (or room); recomputed only where that changed."""
+        cells = self.config.grid.cells_of(positions)
+        where = np.column_stack([cells, rooms])
+        if self._publish is not None and self._publish[0].shape == where.shape:
+            last_where, publish = self._publish
+            moved = np.flatnonzero((where != last_where).any(axis=1))
+            publish = publish.copy()
+        else:
+            moved, publish = np.arange(len(rooms)), np.zeros(len(rooms), np.int64)
+        room = rooms[moved]
+        publish[moved] = np.where(room >= 0, self.config.grid_pool.size
+                                  + room % self.config.room_pool.size,
+                                  self.config.grid_pool.group_of_cells(cells[moved]))
+        self._publish = (where, publish)
+        return publish
 
     def _ranges(self, positions: np.ndarray, rooms: np.ndarray, table: CellTable,
                 sphere: np.ndarray, visual: np.ndarray, forward: np.ndarray,
@@ -167,41 +196,25 @@ class InterestManager:
         return (owner[order], np.concatenate([first, in_first])[order],
                 np.concatenate([count, in_count])[order], wedges)
 
-    @staticmethod
-    def _columns(positions: np.ndarray) -> list[np.ndarray]:
-        return [np.ascontiguousarray(positions[:, k]) for k in range(3)]
-
     def _match(self, positions: np.ndarray, orientations: np.ndarray, profile: AwarenessProfile,
-               rooms: np.ndarray) -> tuple[Csr, np.ndarray]:
+               rooms: np.ndarray, radii: tuple[np.ndarray, ...]) -> tuple[Csr, np.ndarray]:
         subs = self.subscribers
         cell = self.config.match_cell or max(float(profile.focus.max()), 1e-3) / 16
         table = build_cell_table(positions[:, :2], rooms, self.n_rooms, cell,
-                                 cell * self.config.match_row_aspect)
-        sphere, visual = gate_radii(profile, subs)
+                                 cell * self.config.match_row_aspect, self._order)
+        self._order = table.order
+        sphere, visual, cone_cos, cone64 = radii
         forward = forward_vectors(np.asarray(orientations)[subs])
-        cone_cos = profile.cone_cos[subs]
         owner, first, count, wedges = self._ranges(positions, rooms, table, sphere, visual,
                                                    forward, cone_cos)
         flat = expand(first, count)
         row = np.repeat(owner, count)
-        # offsets, distance and facing of every candidate (entity columns in table order, so
-        # the gathers along each range are sequential)
-        dx, dy, dz = (c[table.order][flat] - c[subs][row] for c in self._columns(positions))
-        d2 = squared_length(dx, dy, dz)
-        along = dx * forward[row, 0]
-        along += dy * forward[row, 1]
-        along += dz * forward[row, 2]
-        # conservative gate (float slack) before the per-medium work; exact levels decide later
-        d = np.sqrt(d2)
-        facing = along >= cone_cos.astype(np.float64)[row] * d - 1e-6 * (1.0 + d)
-        near = (sphere**2)[row] > d2
-        near |= facing & ((visual**2)[row] > d2)
-        near &= flat != table.position_of(subs)[row]  # nobody is a candidate of itself
-        hit = np.flatnonzero(near)
-        row, ent, d2, along = row[hit], table.order[flat[hit]], d2[hit], along[hit]
+        near = near_pairs(positions, table.order, flat, row, positions[subs], forward, cone64,
+                          sphere, visual, table.position_of(subs))
+        row, ent = row[near.hit], table.order[flat[near.hit]]
         observer = subs[row]
-        level, aura = awareness_levels(np.sqrt(d2).astype(np.float32), along, profile,
-                                       observer, ent)
+        level, aura = awareness_levels(np.sqrt(near.d2).astype(np.float32), near.along,
+                                       profile, observer, ent)
         if wedges is not None:
             indoor = np.flatnonzero(rooms[observer] >= 0)
             level_in, aura_in = level[indoor], aura[indoor]
