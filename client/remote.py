@@ -189,7 +189,10 @@ class RemoteEntities:
         elif isinstance(pdu, TransferOwnershipPdu):
             target = entity_key(pdu.transfer_entity_id)
             if pdu.transfer_type == TRANSFER_GRANTED:
-                self.facts.set_owner(np.array([target]), entity_key(pdu.receiving_id))
+                # a grant back to the simulator (its own site/application) is a release
+                by_server = tuple(pdu.receiving_id[:2]) == tuple(pdu.transfer_entity_id[:2])
+                owner = SERVER_OWNED if by_server else entity_key(pdu.receiving_id)
+                self.facts.set_owner(np.array([target]), owner)
             elif pdu.transfer_type == TRANSFER_RELEASE:
                 self.facts.set_owner(np.array([target]), SERVER_OWNED)
 

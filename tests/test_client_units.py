@@ -141,6 +141,10 @@ def test_remote_table_events_owners_and_timeout() -> None:
     frame = remote.frame(0.5)
     assert frame.owner[frame.find(entity_key((1, 1, 3)))] == entity_key((1, 5, 0))
     assert frame.owner[frame.find(entity_key((1, 1, 1)))] == SERVER_OWNED
+    remote.apply_event(TransferOwnershipPdu(receiving_id=EntityId(1, 1, 0), transfer_type=2,
+                                            transfer_entity_id=EntityId(1, 1, 3)))
+    frame = remote.frame(0.5)
+    assert frame.owner[frame.find(entity_key((1, 1, 3)))] == SERVER_OWNED  # back to the server
     remote.apply_event(CreateEntityPdu(receiving_id=EntityId(1, 1, 50)))
     assert len(remote.facts) == 3 and len(remote) == 2
     later = states(1)
