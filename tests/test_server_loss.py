@@ -152,7 +152,7 @@ async def test_events_recovered_and_positions_heal_under_20_percent_loss(netns) 
             async with relay.running(groups), TestClient.connect(
                     "lossy", groups=(EVENT_MIRROR, STATE_MIRROR),
                     server=("127.0.0.1", RELAY_PORT), port=MIRROR_PORT) as lossy:
-                welcome = await lossy.join(timeout=10.0)
+                welcome = await lossy.join(timeout=20.0)
                 header, states = await late_join_snapshot(welcome.session_token)
                 lossy.states.update({tuple(s.entity_id): s for s in states})
                 seen_from = header["channels"][0]

@@ -2,45 +2,65 @@
 
 from __future__ import annotations
 
-import asyncio
-
 import pytest
 from test_server_support import TestClient, late_join_snapshot, run_server
 
-from dve.protocol.pdus import StopFreezePdu
+from dve.protocol.pdus import AcknowledgePdu, StopFreezePdu, TransferOwnershipPdu
+from dve.protocol.records import EntityId, Vector3Double, Vector3Float
+from dve.server.snapshot import read_snapshot, snapshot_files
 from dve.sim import load_default_world
 
 pytestmark = pytest.mark.netns
+PLACE = (4.5, 6.5, 0.25)  # free floor in the hall
 
 
-def _positions(states) -> dict[int, tuple[float, float, float]]:
-    return {s.entity_id.entity: tuple(s.location) for s in states}
+def _request(crate: EntityId, transfer_type: int) -> TransferOwnershipPdu:
+    return TransferOwnershipPdu(receiving_id=EntityId(1, 1, 0), request_id=transfer_type,
+                                transfer_type=transfer_type, transfer_entity_id=crate)
+
+
+def _location(states, entity: int) -> tuple[float, float, float]:
+    return next(tuple(s.location) for s in states if s.entity_id.entity == entity)
 
 
 async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
-    folder = str(tmp_path / "snapshots")
-    ball = load_default_world().bodies["ball-00"] + 1  # starts on top of the ramp
-    args = ("--tick-hz", "30", "--snapshot-dir", folder)
+    folder = tmp_path / "snapshots"
+    body = load_default_world().bodies["crate-05"]
+    crate = EntityId(1, 1, body + 1)
+    args = ("--tick-hz", "30", "--snapshot-dir", str(folder))
     with run_server(netns, *args) as first:
-        async with TestClient.connect("w") as watch:
-            welcome = await watch.join(wants_avatar=False)
-            await asyncio.sleep(3.0)  # the balls roll down the ramp
-            _, before = await late_join_snapshot(welcome.session_token)
+        async with TestClient.connect("mover") as mover:
+            welcome = await mover.join(wants_avatar=False)
+            # carry the crate to a new place (the owner's Entity State moves it), let go
+            await mover.send(_request(crate, 1))
+            assert (await mover.reply(AcknowledgePdu)).response_flag == 1
+            await mover.wait_for(lambda: tuple(crate) in mover.states, what="crate state")
+            state = mover.states[tuple(crate)]
+            await mover.send(state.replace(location=Vector3Double(*PLACE),
+                                           linear_velocity=Vector3Float()))
+            await mover.send(_request(crate, 3))
+            assert (await mover.reply(AcknowledgePdu)).response_flag == 1
+            await mover.wait_for(lambda: abs(mover.states[tuple(crate)].location.x - PLACE[0])
+                                 < 0.05, what="the crate at its new place")
             code, took = first.stop()
-            await watch.wait_for(lambda: watch.events.of_type(StopFreezePdu), what="Stop/Freeze")
-        assert code == 0 and took < 2.0
-        last_sequence = max(watch.events.by_sequence)
-    start = load_default_world().world
-    initial = tuple(start.position[start.row(ball - 1)])
-    saved = _positions(before)[ball]
-    assert abs(saved[0] - initial[0]) > 0.5  # it did move
-    assert list((tmp_path / "snapshots").glob("snapshot-*.dvesnap"))
+            await mover.wait_for(lambda: mover.events.of_type(StopFreezePdu), what="Stop/Freeze")
+        assert code == 0 and took < 2.0, first.log()[-2000:]
+        last_sequence = max(mover.events.by_sequence)
+        assert max(mover.events.by_sequence.items())[1].__class__ is StopFreezePdu
+    (newest, *_) = snapshot_files(folder)
+    saved = read_snapshot(newest)
+    assert saved["sequences"][0] == last_sequence  # the final snapshot follows Stop/Freeze
     with run_server(netns, *args, "--restore") as second:
-        async with TestClient.connect("w2") as watch:
+        async with TestClient.connect("after") as watch:
             welcome = await watch.join(wants_avatar=False)
-            header, after = await late_join_snapshot(welcome.session_token)
+            header, states = await late_join_snapshot(welcome.session_token)
         second.stop()
-    restored = _positions(after)[ball]
-    assert max(abs(a - b) for a, b in zip(restored, saved, strict=True)) < 0.5
+    restored = _location(states, crate.entity)
+    assert max(abs(a - b) for a, b in zip(restored, PLACE, strict=True)) < 0.05
     assert header["channels"][0] >= last_sequence  # the event stream continues, not restarts
-    assert header["simulation_time"] >= 3.0
+    with run_server(netns, "--tick-hz", "30") as fresh:  # without --restore: the file's world
+        async with TestClient.connect("fresh") as watch:
+            welcome = await watch.join(wants_avatar=False)
+            _, states = await late_join_snapshot(welcome.session_token)
+        fresh.stop()
+    assert abs(_location(states, crate.entity)[0] - PLACE[0]) > 1.0

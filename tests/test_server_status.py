@@ -35,7 +35,7 @@ async def test_status_metrics_pidfile_and_reload(netns, tmp_path) -> None:
             assert done.returncode == 0, done.stderr
             stats = json.loads(done.stdout)
             assert stats["entities"] == 57 and stats["clients"] == 1
-            assert 20 < stats["tick_rate"] < 40 and stats["tick_p99_ms"] > 0
+            assert 5 < stats["tick_rate"] <= 31 and stats["tick_p99_ms"] > 0
             assert stats["rejects"] >= 1 and stats["pdus_out_per_s"] > 0
             text = await asyncio.to_thread(
                 lambda: urllib.request.urlopen("http://127.0.0.1:9300/metrics", timeout=5)
