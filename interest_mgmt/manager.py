@@ -31,6 +31,7 @@ from .building import Building
 from .candidates import near_pairs
 from .cell_table import CellTable, build_cell_table, expand
 from .csr import Csr, csr_from_sorted_rows, expand_ranges
+from .dynamic_grid import CellSplits, SplitPolicy
 from .errors import GridConfigError, ShapeMismatchError
 from .grid import GridSpec
 from .grid_groups import region_group_keys
@@ -53,6 +54,7 @@ class InterestConfig:
     margin_cells: float = 0.5
     room_margin: float = 1.0
     audio_hops: int = 1
+    splits: SplitPolicy | None = field(default_factory=SplitPolicy)  # None: a static grid
     match_cell: float | None = None  # matching cell width (m); None = widest focus / 16
     match_row_aspect: float = 4.0  # matching row height / cell width
 
@@ -100,8 +102,12 @@ class InterestManager:
         self.n_rooms = building.n_rooms if building is not None else 0
         self.visibility = Visibility.of(building, config.audio_hops)
         self.portals = RoomPortals.of(building) if building is not None else None
+        self._split_offset = config.grid_pool.size + config.room_pool.size
+        self.splits = (CellSplits(config.grid, config.splits) if config.splits is not None
+                       else None)
         self.membership = HysteresisMembership(
-            len(self.subscribers), config.grid_pool.size + config.room_pool.size)
+            len(self.subscribers), self._split_offset
+            + (config.splits.pool.size if config.splits is not None else 0))
         self._signature: np.ndarray | None = None  # per subscriber: what its groups depend on
         self._radii: tuple[AwarenessProfile, tuple[np.ndarray, ...]] | None = None
         self._publish: tuple[np.ndarray, np.ndarray] | None = None  # (cell and room, group)
@@ -112,7 +118,9 @@ class InterestManager:
         size = self.config.grid_pool.size
         if group < size:
             return self.config.grid_pool.endpoint(group)
-        return self.config.room_pool.endpoint(group - size)
+        if group < self._split_offset or self.config.splits is None:
+            return self.config.room_pool.endpoint(group - size)
+        return self.config.splits.pool.endpoint(group - self._split_offset)
 
     def locate(self, positions: np.ndarray) -> np.ndarray:
         if self.building is None:
@@ -148,19 +156,32 @@ class InterestManager:
         return radii
 
     def _publish_groups(self, positions: np.ndarray, rooms: np.ndarray) -> np.ndarray:
-        """Group of every entity's cell (or room); recomputed only where that changed."""
-        cells = self.config.grid.cells_of(positions)
+        """Group of every entity's cell, sub-cell or room; recomputed only where that may have
+        changed (everywhere outdoors while some cell is split)."""
+        grid = self.config.grid
+        units = grid.to_cell_units(positions)
+        cells = np.floor(units).astype(np.int64)
+        outdoor = rooms < 0
+        if self.splits is not None:
+            self.splits.update(cells[outdoor])
         where = np.column_stack([cells, rooms])
         if self._publish is not None and self._publish[0].shape == where.shape:
             last_where, publish = self._publish
-            moved = np.flatnonzero((where != last_where).any(axis=1))
+            if self.splits is not None and len(self.splits.touched):
+                moved = np.arange(len(rooms))
+            else:
+                moved = np.flatnonzero((where != last_where).any(axis=1))
             publish = publish.copy()
         else:
             moved, publish = np.arange(len(rooms)), np.zeros(len(rooms), np.int64)
         room = rooms[moved]
+        if self.splits is not None:
+            outside = self.splits.leaf_groups(units[moved], self.config.grid_pool,
+                                              self._split_offset)
+        else:
+            outside = self.config.grid_pool.group_of_cells(cells[moved])
         publish[moved] = np.where(room >= 0, self.config.grid_pool.size
-                                  + room % self.config.room_pool.size,
-                                  self.config.grid_pool.group_of_cells(cells[moved]))
+                                  + room % self.config.room_pool.size, outside)
         self._publish = (where, publish)
         return publish
 
@@ -260,7 +281,13 @@ class InterestManager:
         if self._signature is None:
             rows = np.arange(len(sub_pos))
         else:
-            rows = np.flatnonzero((signature != self._signature).any(axis=1))
+            changed = (signature != self._signature).any(axis=1)
+            if self.splits is not None and len(self.splits.touched):
+                # near a split (or just merged) cell the groups follow the exact position
+                cells, valid = cfg.grid.region(units, big)
+                touched = np.isin(cfg.grid.keys(cells), self.splits.touched) & valid
+                changed |= touched.any(axis=1)
+            rows = np.flatnonzero(changed)
         self._signature = signature
         if len(rows) == 0:
             return self.membership.unchanged()
@@ -279,8 +306,12 @@ class InterestManager:
                                       np.unique(np.concatenate(keep)), rows)
 
     def _grid_keys(self, units: np.ndarray, rows: np.ndarray, radius: float) -> np.ndarray:
-        return region_group_keys(self.config.grid, self.config.grid_pool, self.membership,
-                                 units, rows, radius)
+        if self.splits is None:
+            return region_group_keys(self.config.grid, self.config.grid_pool, self.membership,
+                                     units, rows, radius)
+        owner, groups = self.splits.region_groups(units, radius, self.config.grid_pool,
+                                                  self._split_offset)
+        return self.membership.encode(rows[owner], groups)
 
     def _room_keys(self, rows: np.ndarray, rooms: np.ndarray) -> np.ndarray:
         receive = self.visibility.receive
