@@ -70,6 +70,9 @@ SPAWN_ORIGIN = np.array([2.0, -6.0, 0.9])
 SPAWN_SPACING = 1.5
 SPAWN_SLOTS = 16
 HAND_RADIUS = 0.08
+#: Metres (or m/s) from the origin beyond which a body has left the world: client input
+#: past it is refused, and bodies that fly past it (or turn non-finite) are removed.
+WORLD_LIMIT = 1.0e5
 
 
 @dataclass
@@ -82,6 +85,15 @@ class Outbox:
 
     def reply(self, address: Address, *pdus: AnyPdu) -> None:
         self.unicast.append((address, [b"".join(p.encode() for p in pdus)]))
+
+
+class OutOfWorld(ValueError):
+    """A client's value lies outside the world's bounds (``WORLD_LIMIT``)."""
+
+
+def _check_within(vector: tuple[float, ...], what: str) -> None:
+    if max(abs(x) for x in vector) > WORLD_LIMIT:
+        raise OutOfWorld(f"{what} {tuple(vector)} beyond {WORLD_LIMIT} m")
 
 
 def load_server_world(path: str | None) -> tuple[LoadedWorld, str, bytes]:
@@ -240,6 +252,7 @@ class Server:
         for sensor in pdu.sensors:
             if sensor.lost or sensor.sensor > 2:
                 continue
+            _check_within(sensor.position, "tracker position")
             if sensor.sensor == 0:
                 driven = body
             else:
@@ -256,6 +269,7 @@ class Server:
 
     def haptic_state(self, session: Session, pdu: HapticStatePdu) -> None:
         """The tool pose drives the session's coupled tool body (made on first report)."""
+        _check_within(pdu.tool_position, "tool position")
         created = self.haptics.drive(self.table, session.token, pdu.entity_id,
                                      pdu.tool_position, pdu.tool_orientation)
         if created is not None:
@@ -266,6 +280,8 @@ class Server:
         body = self.table.body_of(pdu.entity_id)
         if body is None or body not in session.owned:
             return False
+        _check_within(pdu.location, "location")
+        _check_within(pdu.linear_velocity, "velocity")
         row = self.world.row(body)
         self.world.position[row] = tuple(pdu.location)
         self.world.linear_velocity[row] = tuple(pdu.linear_velocity)
@@ -346,6 +362,7 @@ class Server:
                     self.pending.reply(session.address, pdu)
         for found in events:
             self._collisions(found)
+        self._cull()
         outbox, self.pending = self.pending, Outbox()
         decision = self.table.decide()
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
@@ -363,6 +380,27 @@ class Server:
                 if datagrams:
                     outbox.unicast.append((session.address, datagrams))
         return outbox
+
+    def _cull(self) -> None:
+        """Remove server-owned bodies that left the world or went non-finite (a sim fault
+        must not stop publishing for everyone)."""
+        w = self.world
+        bad = ~(np.abs(w.position) <= WORLD_LIMIT).all(axis=1)
+        bad |= ~(np.abs(w.linear_velocity) <= WORLD_LIMIT).all(axis=1)
+        bad |= ~np.isfinite(w.orientation).all(axis=1)
+        if not bad.any():
+            return
+        driven = np.concatenate((self.avatars.body, self.haptics.bodies()))
+        lost = w.id[bad & ~np.isin(w.id, driven) & (w.owner < 0)].tolist()
+        if not lost:
+            return
+        self.metrics.reject("body_left_world", len(lost))
+        entities = [self.table.entity_id(b) for b in lost]
+        self.table.remove(lost)
+        for entity in entities:
+            self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
+                                      receiving_id=entity, request_id=self._next_request()))
+        self._count_entities()
 
     def _collisions(self, found: CollisionEvents) -> None:
         limit = self.settings.max_collision_events

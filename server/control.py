@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
-from dve.protocol.errors import ProtocolError
+from dve.protocol.errors import EncodeError, ProtocolError
 from dve.protocol.extension import (
     AuthTrailerPdu,
     AvatarControlPdu,
@@ -25,6 +25,7 @@ from dve.protocol.extension import (
 )
 from dve.protocol.pdus import EntityStatePdu, TransferOwnershipPdu
 from dve.protocol.transport import Address
+from dve.sim.errors import SimError
 
 from .app import Server
 from .auth import AuthRejected, RateLimit, trailer_of, verify
@@ -69,10 +70,11 @@ class ControlHandler:
             session = self.server.sessions.get(trailer.session_token)
             if session is None:
                 raise AuthRejected("unknown_token")
-            if not session.limit.allow(len(parts), len(data), now):
-                raise AuthRejected("rate_limited")
+            # authenticate first, so forged datagrams cannot use up the session's budget
             verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], session.counter,
                    self.secret)
+            if not session.limit.allow(len(parts), len(data), now):
+                raise AuthRejected("rate_limited")
             session.counter = trailer.counter
             session.last_seen = now
             session.address = address
@@ -85,7 +87,11 @@ class ControlHandler:
             return
         metrics.pdus_in.labels("AuthTrailerPdu").inc()
         for pdu in pdus:
-            self._dispatch(session, pdu, address, now)
+            try:
+                self._dispatch(session, pdu, address, now)
+            except (SimError, EncodeError, ValueError) as exc:
+                # input that decoded but cannot be applied (a pose the world refuses, ...)
+                self.reject("unusable_input", address, now, f"{type(pdu).__name__}: {exc}")
 
     def _anonymous(self, parts: list[memoryview], trailer: AuthTrailerPdu | None, data: bytes,
                    address: Address, now: float) -> None:

@@ -22,7 +22,7 @@ from dve.protocol.extension import (
 )
 from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu
 from dve.protocol.records import EntityId
-from dve.server.app import Server, load_server_world
+from dve.server.app import OutOfWorld, Server, load_server_world
 from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
 from dve.server.reliability import EventChannel
@@ -290,3 +290,23 @@ def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
     server.leave(session, "leave")
     removes = [decode_datagram(e)[1] for e in server.tick().events]
     assert sum(isinstance(r, RemoveEntityPdu) for r in removes) == 3
+
+
+def test_bodies_that_leave_the_world_are_removed_and_announced(world_source) -> None:
+    server = _server(world_source)
+    crate = server.loaded.bodies["crate-03"]
+    server.world.position[server.world.row(crate)] = (2.0e5, 0.0, 0.0)
+    removed = [decode_datagram(e)[1] for e in server.tick().events]
+    assert [r.receiving_id.entity for r in removed if isinstance(r, RemoveEntityPdu)] == [
+        crate + 1]
+    assert crate not in server.world and server.table.publisher.count == server.world.count
+    assert server.metrics.totals["rejects_body_left_world"] == 1
+
+
+def test_client_input_beyond_the_world_is_refused(world_source) -> None:
+    server = _server(world_source)
+    welcome = server.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
+    session = server.sessions.get(welcome.session_token)
+    far = TrackerSensor(sensor=0, position=(1e9, 0, 0), orientation=(0, 0, 0, 1), timestamp=0.0)
+    with pytest.raises(OutOfWorld):
+        server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar, sensors=(far,)))
