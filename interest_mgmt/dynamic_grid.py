@@ -54,7 +54,7 @@ class CellSplits:
 
     def update(self, cells: np.ndarray) -> None:
         """Recount the entities per cell (``cells`` (n, 2) integer coordinates)."""
-        keys, counts = np.unique(self.grid.keys(cells), return_counts=True)
+        keys, counts = self._crowded(cells)
         level = self.level_of_keys(keys)
         up = counts > self.policy.split_at * 4.0**level
         down = counts < self.policy.split_at * 4.0 ** (level - 1) / 2
@@ -63,6 +63,30 @@ class CellSplits:
         previous = self.keys
         self.keys, self.levels = keys[split], level[split]
         self.touched = np.union1d(previous, self.keys)
+
+    def _crowded(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted keys and counts of the cells that are split now or hold more than
+        ``split_at`` entities (the only ones whose level can change)."""
+        if len(cells) == 0:
+            return self.keys, np.zeros(len(self.keys), np.int64)
+        lo = cells.min(axis=0)
+        shape = cells.max(axis=0) - lo + 1
+        if shape[0] * shape[1] > 4 * len(cells) + 4096:  # sparse world: sort instead
+            keys, counts = np.unique(self.grid.keys(cells), return_counts=True)
+            interesting = (counts > self.policy.split_at) | np.isin(keys, self.keys)
+            return keys[interesting], counts[interesting]
+        dense = np.bincount((cells[:, 0] - lo[0]) * shape[1] + (cells[:, 1] - lo[1]),
+                            minlength=int(shape[0] * shape[1]))
+        full = np.flatnonzero(dense > self.policy.split_at)
+        full_cells = np.column_stack([full // shape[1] + lo[0], full % shape[1] + lo[1]])
+        keys = np.union1d(self.grid.keys(full_cells), self.keys)
+        if len(self.keys) == 0:
+            return keys, dense[full]
+        rel = self.grid.cells_of_keys(keys) - lo
+        inside = ((rel >= 0) & (rel < shape)).all(axis=1)
+        counts = np.zeros(len(keys), np.int64)
+        counts[inside] = dense[rel[inside, 0] * shape[1] + rel[inside, 1]]
+        return keys, counts
 
     def level_of_keys(self, keys: np.ndarray) -> np.ndarray:
         if len(self.keys) == 0:

@@ -54,6 +54,13 @@ class GridSpec:
             key = (key << _KEY_BITS) | shifted[..., axis]
         return key
 
+    def cells_of_keys(self, keys: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`keys` for keys of this grid's dimension."""
+        keys = np.asarray(keys, np.int64)
+        mask = (1 << _KEY_BITS) - 1
+        return np.stack([((keys >> (_KEY_BITS * (self.dims - 1 - axis))) & mask) - _KEY_OFFSET
+                         for axis in range(self.dims)], axis=-1)
+
     def region(self, units: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """Cells within ``radius`` cells of each position: ``(m, w**dims, dims)`` coords + mask.
 

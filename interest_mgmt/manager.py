@@ -110,7 +110,7 @@ class InterestManager:
             + (config.splits.pool.size if config.splits is not None else 0))
         self._signature: np.ndarray | None = None  # per subscriber: what its groups depend on
         self._radii: tuple[AwarenessProfile, tuple[np.ndarray, ...]] | None = None
-        self._publish: tuple[np.ndarray, np.ndarray] | None = None  # (cell and room, group)
+        self._publish: tuple[tuple[np.ndarray, np.ndarray], np.ndarray] | None = None
         self._order: np.ndarray | None = None  # last tick's cell-table order (a sort hint)
 
     def endpoint(self, group: int) -> tuple[str, int]:
@@ -164,13 +164,16 @@ class InterestManager:
         outdoor = rooms < 0
         if self.splits is not None:
             self.splits.update(cells[outdoor])
-        where = np.column_stack([cells, rooms])
-        if self._publish is not None and self._publish[0].shape == where.shape:
-            last_where, publish = self._publish
+        where = (cells, rooms)
+        if self._publish is not None and len(self._publish[1]) == len(rooms):
+            (last_cells, last_rooms), publish = self._publish
             if self.splits is not None and len(self.splits.touched):
                 moved = np.arange(len(rooms))
             else:
-                moved = np.flatnonzero((where != last_where).any(axis=1))
+                changed = rooms != last_rooms
+                for axis in range(cells.shape[1]):
+                    changed |= cells[:, axis] != last_cells[:, axis]
+                moved = np.flatnonzero(changed)
             publish = publish.copy()
         else:
             moved, publish = np.arange(len(rooms)), np.zeros(len(rooms), np.int64)

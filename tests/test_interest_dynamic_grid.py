@@ -81,3 +81,17 @@ def test_bad_policies_are_rejected() -> None:
         SplitPolicy(split_at=0)
     with pytest.raises(GridConfigError):
         CellSplits(GridSpec(1.0, dims=3), SplitPolicy())
+
+
+def test_sparse_and_dense_worlds_split_alike() -> None:
+    grid = GridSpec(10.0)
+    near = np.concatenate([np.zeros((45, 2), np.int64), np.ones((3, 2), np.int64)])
+    far = near + np.array([50_000, -70_000])  # a bounding box far too big for a dense count
+    dense, sparse = (CellSplits(grid, SplitPolicy(split_at=10)) for _ in range(2))
+    for _ in range(2):
+        dense.update(near)
+        sparse.update(np.concatenate([near, far]))
+    assert dense.levels.tolist() == [2]
+    assert sorted(sparse.levels.tolist()) == [2, 2]
+    assert grid.cells_of_keys(sparse.keys).tolist() == sorted(
+        [[0, 0], [50_000, -70_000]], key=lambda c: grid.keys(np.array(c)))
