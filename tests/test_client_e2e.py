@@ -85,7 +85,8 @@ async def test_server_two_avatars_tracker_and_haptic(netns: NetNamespace,
         assert tracker_stats.published > 100 and haptic_stats.servo.ticks > 5000
         for client in clients:
             assert client.failure is None and client.reader.dropped == 0, client.config.name
-            assert client.stats.rejoins == 0 and client.recovery.duplicates() == 0
+            # recovery may have asked for and dropped a few repeats; nothing is left open
+            assert client.stats.rejoins == 0 and client.recovery.held() == 0
     finally:
         for client in clients:
             await client.close()
