@@ -366,10 +366,10 @@ class Server:
         outbox, self.pending = self.pending, Outbox()
         decision = self.table.decide()
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
-        interest = self.publisher.interest(self.table)
+        groups = self.publisher.groups(self.table, decision.rows)
         for address, datagrams, n in (
             (o.address, o.datagrams, o.pdus)
-            for o in self.publisher.multicast(self.table, decision, interest.publish_group)
+            for o in self.publisher.multicast(self.table, decision, groups)
         ):
             outbox.multicast.append((address, datagrams, n))
         self.metrics.groups.set(len(outbox.multicast))

@@ -42,8 +42,10 @@ class Outgoing:
 
 def interest_config(cell_size: float, grid_pool: str, room_pool: str, port: int
                     ) -> InterestConfig:
+    """A static grid: the Welcome's group plan has no way yet to tell clients about the
+    dynamic grid's sub-cell pool, so crowded cells are not split."""
     return InterestConfig(grid=GridSpec(cell_size), grid_pool=GroupPool(grid_pool, port),
-                          room_pool=GroupPool(room_pool, port))
+                          room_pool=GroupPool(room_pool, port), splits=None)
 
 
 def group_plan(config: InterestConfig) -> GroupPlan:
@@ -77,17 +79,19 @@ class Publisher:
             self._profile = AwarenessProfile.uniform(n, AURA, FOCUS, NIMBUS)
         return self._profile
 
-    def interest(self, table: EntityTable) -> TickResult:
+    def groups(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
+        """The group each of ``rows`` publishes to. The whole world goes through interest
+        management every tick: it is stateful (incremental groups, crowded cells split by
+        counts), so it must see every entity, not only those that publish."""
         w = table.world
         self.last = self.manager.update(w.position, w.orientation, self._profile_for(w.count))
-        return self.last
+        return self.last.publish_group[rows]
 
     def multicast(self, table: EntityTable, decision: PublishDecision,
-                  publish_group: np.ndarray) -> list[Outgoing]:
-        """Datagrams per group for the rows that publish this tick."""
+                  groups: np.ndarray) -> list[Outgoing]:
+        """Datagrams per group for the rows that publish this tick (``groups`` per row)."""
         if not len(decision.rows):
             return []
-        groups = publish_group[decision.rows]
         order = np.argsort(groups, kind="stable")
         block = encode_entity_states(table.batch(decision.rows[order],
                                                  decision.state.take(order)))
