@@ -16,7 +16,8 @@ from .errors import GeometryError, ShapeMismatchError
 OUTSIDE = -1
 
 
-def _leaf(label: int) -> int:
+def leaf_code(label: int) -> int:
+    """How a child index stores a leaf labelled ``label`` (always negative)."""
     return -(label + 2)
 
 
@@ -86,9 +87,9 @@ class _RoomBuilder:
     def build(self, rlo: np.ndarray, rhi: np.ndarray, ids: np.ndarray) -> int:
         ids = ids[np.all((np.minimum(self.hi[ids], rhi) - np.maximum(self.lo[ids], rlo)) > 0, 1)]
         if len(ids) == 0:
-            return _leaf(OUTSIDE)
+            return leaf_code(OUTSIDE)
         if len(ids) == 1 and np.all(self.lo[ids[0]] <= rlo) and np.all(self.hi[ids[0]] >= rhi):
-            return _leaf(int(ids[0]))
+            return leaf_code(int(ids[0]))
         axis, split = self._choose(rlo, rhi, ids)
         node = len(self.front)
         normal = np.zeros(3)
