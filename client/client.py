@@ -76,7 +76,6 @@ class Client:
         self._welcomed: asyncio.Future[WelcomePdu] | None = None
         self._busy: asyncio.Task[None] | None = None  # a rejoin or a re-sync in progress
         self._next_heartbeat = 0.0
-        self._stopped = asyncio.Event()
         self.last_stop_reason = ""
         self.world: LocalWorld | None = None
         self._world_hash = ""
@@ -121,13 +120,6 @@ class Client:
         if self._control is not None:
             await self._control.aclose()
             self._control = None
-        self._stopped.set()
-
-    async def run_until_failure(self) -> None:
-        """Wait until the client fails (raised here) or is closed."""
-        await self._stopped.wait()
-        if self.failure is not None:
-            raise self.failure
 
     # ---------------------------------------------------------------- what it knows
     @property
@@ -294,7 +286,6 @@ class Client:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None and self.failure is None:
             self.failure = task.exception()
-            self._stopped.set()
 
     async def _pump(self, endpoint: UdpEndpoint | MulticastReceiver, unicast: bool) -> None:
         while True:

@@ -26,7 +26,7 @@ class ClientConfig:
     secret: bytes | None = None
     join_timeout: float = 3.0
     join_retry: float = 0.25
-    snapshot_timeout: float = 5.0
+    snapshot_timeout: float = 10.0
     entity_timeout: float = 12.0
     blend_time: float = 0.25
     view_radius: float = 50.0

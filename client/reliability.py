@@ -147,9 +147,6 @@ class EventRecovery:
     def nacks_sent(self) -> int:
         return sum(s.nacks_sent for s in self.channels.values())
 
-    def positions(self) -> dict[int, int]:
-        return {c: s.released for c, s in self.channels.items() if s.released is not None}
-
     def begin_resync(self) -> None:
         """Hold everything from now on until :meth:`start` with the new snapshot."""
         for state in self.channels.values():

@@ -224,7 +224,3 @@ class RemoteEntities:
         marking, owner = self.facts.lookup(keys)
         return Frame(now, keys, position, orientation, marking, owner,
                      now - self.table.last_update)
-
-    def extrapolated(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        """Plain dead reckoning (no smoothing) of every entity, aligned with ``frame``."""
-        return self.table.extrapolated(now)

@@ -82,6 +82,9 @@ class ClientStats:
             "update_age_mean": float(ages.mean()) if len(ages) else 0.0,
             "update_age_max": float(ages.max()) if len(ages) else 0.0,
             "join_latency": self.join_latency if self.join_latency is not None else -1.0,
+            "snapshot_latency": (self.snapshot_latency
+                                 if self.snapshot_latency is not None else -1.0),
+            "snapshot_entities": float(self.snapshot_entities),
             "dropped": float(sum(self.drops.values())),
             "rejoins": float(self.rejoins),
             "resyncs": float(self.resyncs),

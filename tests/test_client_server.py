@@ -20,8 +20,9 @@ import pytest
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.remote import entity_key
-from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
+from dve.client.remote import SERVER_OWNED, entity_key, key_to_id
+from dve.protocol.pdus import AcknowledgePdu, CreateEntityPdu, RemoveEntityPdu
+from dve.sim.worldfile import load_default_world
 
 from netns import NetNamespace
 
@@ -91,9 +92,24 @@ async def test_observer_sees_avatar_join_move_and_leave(server: subprocess.Popen
             assert seen[0] - start[0] > 1.0  # about 2 m/s for 1 s
             # both clients agree on where the avatar is, within the dead-reckoning threshold
             assert np.linalg.norm(seen - own.position[own.find(key)]) < 0.2
+            # the Mu3D lock: the walker takes a crate; the observer learns the new owner
+            acks: list[AcknowledgePdu] = []
+            walker.listeners.append(
+                lambda pdu: acks.append(pdu) if isinstance(pdu, AcknowledgePdu) else None)
+            loaded = load_default_world()
+            crate = entity_key((1, 1, int(loaded.world.id[
+                loaded.world.row(loaded.bodies["crate-00"])]) + 1))
+            await walker.request_ownership(key_to_id(crate))
+            me = entity_key((walker.welcome.site, walker.welcome.application, 0))
+            await eventually(lambda: observer.frame().owner[observer.frame().find(crate)] == me,
+                             what="ownership announced")
+            await eventually(lambda: bool(acks), what="Acknowledge")  # unicast, unsequenced
+            assert acks[0].response_flag == 1
         finally:
             await walker.close()
         await eventually(lambda: observer.frame().find(key) < 0, what="avatar removed")
+        await eventually(lambda: observer.frame().owner[observer.frame().find(crate)]
+                         == SERVER_OWNED, what="ownership back to the server")
         assert any(isinstance(e, RemoveEntityPdu) and e.receiving_id == avatar for e in events)
         assert observer.reader.dropped == 0 and observer.recovery.duplicates() == 0
 
