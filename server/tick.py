@@ -109,6 +109,11 @@ class TickLoop:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self.stopping.wait(), deadline - now)
                 continue
+            # a late tick still lets the loop run its callbacks (arriving datagrams, signals,
+            # snapshot connections): without this an overloaded server would never yield
+            await asyncio.sleep(0)
+            if self.stopping.is_set():
+                break
             schedule = plan(now, deadline, period)
             started = time.perf_counter()
             self.drain(now)
