@@ -61,8 +61,13 @@ class Session:
         """A Join with a fresh nonce; repeat the *same* bytes on retries (same Welcome back)."""
         self.nonce = secrets.randbits(_NONCE_BITS)
         self.welcome = None
-        return JoinPdu(client_name=self.name, nonce=self.nonce,
+        join = JoinPdu(client_name=self.name, nonce=self.nonce,
                        wants_avatar=self.wants_avatar, multicast=self.multicast).encode()
+        if self.secret is None:
+            return join
+        # with a shared secret even the Join proves it: empty token, counter 0, a valid mac
+        mac = auth_mac(self.secret, b"", 0, join)
+        return join + AuthTrailerPdu(session_token=b"", counter=0, mac=mac).encode()
 
     def accept_welcome(self, welcome: WelcomePdu, now: float) -> bool:
         """Take a Welcome that answers our Join; False for another client's or a stale one."""

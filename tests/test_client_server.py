@@ -20,6 +20,7 @@ import pytest
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
+from dve.client.errors import ServerTimeout
 from dve.client.remote import SERVER_OWNED, entity_key, key_to_id
 from dve.protocol.pdus import AcknowledgePdu, CreateEntityPdu, RemoveEntityPdu
 from dve.sim.worldfile import load_default_world
@@ -189,3 +190,20 @@ def test_cli_tracker_plays_bvh_and_reads_stdin(server: subprocess.Popen, netns: 
     assert float(fields["rejected_lines"]) == 1 and float(fields["published"]) > 20
     # the hands never report and the head's last line is long past: all are lost by the end
     assert float(fields["lost_reports"]) > 0
+
+
+async def test_shared_secret_admits_only_the_right_key(netns: NetNamespace,
+                                                       tmp_path: Path) -> None:
+    log = (tmp_path / "server.log").open("ab")
+    process = netns.popen([sys.executable, "-m", "dve", "server", "--metrics-port", "0",
+                           "--secret", "s3cret-key-1"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        async with Client(config(name="keyed", secret=b"s3cret-key-1")) as keyed:
+            await eventually(lambda: keyed.session.rtt is not None, what="heartbeat echo")
+            assert len(keyed.frame()) > 0
+            with pytest.raises(ServerTimeout):
+                async with Client(ClientConfig(name="wrong", secret=b"wrong-key-1",
+                                               join_timeout=1.0)):
+                    pass
+    finally:
+        stop(process)
