@@ -37,7 +37,7 @@ def _rejects(reason: str) -> float:
 
 async def test_hmac_replay_token_and_rate_limits(netns) -> None:
     with run_server(netns, "--tick-hz", "30", "--secret", SECRET.decode(),
-                    "--metrics-port", "9300"):
+                    "--metrics-port", "9300", env={"DVE_RATE_PDUS": "50"}):
         async with TestClient.connect("ok", secret=SECRET) as good, \
                 TestClient.connect("bad", secret=b"wrong secret!") as bad:
             welcome = await good.join()
@@ -52,7 +52,8 @@ async def test_hmac_replay_token_and_rate_limits(netns) -> None:
                              beat):  # no trailer at all
                 await good.send_raw(datagram)
                 await asyncio.sleep(0.05)
-            # a burst from one session (4000 PDUs at once) is throttled; the session survives
+            # a burst from one session (4000 PDUs, the limit is 50/s) is throttled; the session
+            # survives
             flood = [sign(beat, token, good.counter + 1 + j, SECRET) for j in range(2000)]
             for i in range(0, 2000, 250):
                 await good.control.send(flood[i:i + 250], CONTROL)
@@ -68,7 +69,7 @@ async def test_hmac_replay_token_and_rate_limits(netns) -> None:
                                                   "missing_trailer", "rate_limited")})
     assert counts["replay"] >= 1 and counts["bad_mac"] >= 2 and counts["unknown_token"] == 1
     assert counts["missing_trailer"] == 1  # the bare Heartbeat
-    assert counts["rate_limited"] > 500
+    assert counts["rate_limited"] > 1000
 
 
 def _malformed(rng: np.random.Generator, n: int) -> list[bytes]:
