@@ -69,13 +69,14 @@ class CellSplits:
         ``split_at`` entities (the only ones whose level can change)."""
         if len(cells) == 0:
             return self.keys, np.zeros(len(self.keys), np.int64)
-        lo = cells.min(axis=0)
-        shape = cells.max(axis=0) - lo + 1
+        cx, cy = np.ascontiguousarray(cells[:, 0]), np.ascontiguousarray(cells[:, 1])
+        lo = np.array([cx.min(), cy.min()])
+        shape = np.array([cx.max(), cy.max()]) - lo + 1
         if shape[0] * shape[1] > 4 * len(cells) + 4096:  # sparse world: sort instead
             keys, counts = np.unique(self.grid.keys(cells), return_counts=True)
             interesting = (counts > self.policy.split_at) | np.isin(keys, self.keys)
             return keys[interesting], counts[interesting]
-        dense = np.bincount((cells[:, 0] - lo[0]) * shape[1] + (cells[:, 1] - lo[1]),
+        dense = np.bincount((cx - lo[0]) * shape[1] + (cy - lo[1]),
                             minlength=int(shape[0] * shape[1]))
         full = np.flatnonzero(dense > self.policy.split_at)
         full_cells = np.column_stack([full // shape[1] + lo[0], full % shape[1] + lo[1]])

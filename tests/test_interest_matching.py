@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from dve.interest_mgmt.awareness import AwarenessProfile, Medium, ground_cone
 from dve.interest_mgmt.budget import RateLod, UpdateScheduler
 from dve.interest_mgmt.building import grid_building
-from dve.interest_mgmt.cell_table import build_cell_table, expand
+from dve.interest_mgmt.cell_table import build_cell_table, expand, fit_grid
 from dve.interest_mgmt.csr import csr_from_sorted_rows
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.keysets import HysteresisMembership
@@ -23,25 +23,34 @@ from dve.interest_mgmt.sightlines import RoomPortals, trace_wedges
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31), st.floats(0.5, 8.0), st.floats(1.0, 6.0), st.floats(0.0, 30.0),
-       st.floats(0.0, 50.0), st.floats(0.0, np.pi))
-def test_ranges_cover_disc_and_sector(seed: int, cell: float, aspect: float, sphere: float,
-                                      visual: float, half_angle: float) -> None:
+       st.floats(0.0, 50.0), st.floats(0.0, np.pi), st.floats(0.0, 3.0), st.floats(0.0, 0.3))
+def test_spans_cover_disc_and_sector_within_the_skin(
+        seed: int, cell: float, aspect: float, sphere: float, visual: float, half_angle: float,
+        skin: float, turn: float) -> None:
     rng = np.random.default_rng(seed)
     xy = rng.uniform(-60, 60, (3000, 2))
-    table = build_cell_table(xy, np.full(len(xy), -1), 0, cell, cell * aspect)
-    centre = rng.uniform(-70, 70, (20, 2))
-    heading = rng.uniform(-np.pi, np.pi, 20)
-    owner, first, count = table.interest_ranges(
-        centre, np.full(20, sphere), np.full(20, visual), heading, np.full(20, half_angle))
+    outdoor = np.full(len(xy), -1)
+    grid = fit_grid(xy, outdoor < 0, cell, cell * aspect)
+    table = build_cell_table(xy, outdoor, 0, grid)
+    m = 20
+    anchor = rng.uniform(-70, 70, (m, 2))
+    heading = rng.uniform(-np.pi, np.pi, m)
+    spans = grid.spans(anchor, np.full(m, sphere), np.full(m, visual), heading,
+                       np.full(m, half_angle + turn), skin)
+    owner, first, count = table.resolve(spans)
     got = {(int(o), int(e)) for o, e in zip(np.repeat(owner, count),
                                               table.order[expand(first, count)], strict=True)}
+    # the observer has since moved by up to the skin and turned by up to the angular skin
+    step = rng.normal(size=(m, 2))
+    centre = anchor + step / np.linalg.norm(step, axis=1)[:, None] * rng.uniform(0, skin, (m, 1))
+    now = heading + rng.uniform(-turn, turn, m)
     rel = xy[None] - centre[:, None]
     dist = np.hypot(rel[..., 0], rel[..., 1])
-    off = np.abs((np.arctan2(rel[..., 1], rel[..., 0]) - heading[:, None] + np.pi)
+    off = np.abs((np.arctan2(rel[..., 1], rel[..., 0]) - now[:, None] + np.pi)
                  % (2 * np.pi) - np.pi)
     want = (dist <= sphere) | ((dist <= visual) & (off <= half_angle))
     assert {(int(o), int(e)) for o, e in np.argwhere(want)} <= got
-    assert len(got) < 20 * len(xy)  # and the ranges are not simply everything
+    assert len(got) < m * len(xy)  # and the spans are not simply everything
 
 
 @settings(max_examples=100, deadline=None)
@@ -181,3 +190,25 @@ def test_planar_scene_levels_equal_the_oracle_bit_for_bit() -> None:
     moved = manager.update(pos, q, profile).publish_group
     assert np.array_equal(moved, manager.config.grid_pool.group_of_cells(
         manager.config.grid.cells_of(pos)))
+
+
+def test_reused_spans_keep_recall_while_walking_and_turning() -> None:
+    rng = np.random.default_rng(8)
+    n = 600
+    pos = rng.uniform(0, 150, (n, 3))
+    pos[:, 2] = 1.7
+    yaw = rng.uniform(0, 2 * np.pi, n)
+    profile = AwarenessProfile.uniform(n, (1, 3, 5, 1.5), (40, 20, 25, 1.5), (40, 15, 25, 1),
+                                       45.0)
+    subs = np.arange(0, n, 3)
+    manager = InterestManager(InterestConfig(grid=GridSpec(20.0)), None, subs)
+    oracle = AwarenessOracle(None)
+    for _ in range(12):
+        pos[:, :2] += rng.normal(0, 0.4, (n, 2))  # some walk past the skin, most do not
+        yaw += rng.normal(0, 0.05, n)
+        q = np.column_stack([np.zeros(n), np.zeros(n), np.sin(yaw / 2), np.cos(yaw / 2)])
+        got = manager.update(pos, q, profile).relevant
+        want, _ = oracle.compute(pos, q, profile, subs)
+        order = np.lexsort((got.indices, got.row_ids()))
+        assert np.array_equal(got.offsets, want.offsets)
+        assert np.array_equal(got.indices[order], want.indices)
