@@ -145,7 +145,7 @@ async def test_tracked_avatar_follows_the_path_fake_server(netns: NetNamespace) 
 
 
 @pytest.mark.netns
-async def test_tracked_avatar_moves_on_the_real_server(netns: NetNamespace,
+async def test_tracked_avatar_follows_the_path_real_server(netns: NetNamespace,
                                                        tmp_path: Path) -> None:
     log = (tmp_path / "server.log").open("ab")
     server = netns.popen([sys.executable, "-m", "dve", "server", "--metrics-port", "0"],
@@ -155,9 +155,12 @@ async def test_tracked_avatar_moves_on_the_real_server(netns: NetNamespace,
         async with Client(replace(config, name="observer")) as observer, \
                 Client(replace(config, name="tracked", wants_avatar=True)) as tracked:
             key = tracked.avatar_key
-            published, _, check = path_checker(observer, key, window=0.5)
+            published, errors, check = path_checker(observer, key, window=0.5)
             await run_tracker(tracked, SyntheticSource(radius=2.0), rate=120.0, duration=3.0,
                               on_publish=check)
+            # the server re-publishes when dead reckoning strays 1 m (the DIS default);
+            # smoothing and a tick of latency add a little on top
+            assert np.percentile(errors, 95) < 1.0 + 0.3, f"p95 {np.percentile(errors, 95):.2f}"
             start, end = published[0][1], published[-1][1]
             await asyncio.sleep(1.5)
             frame = observer.frame()
