@@ -35,6 +35,8 @@ from .snapshot import LateJoinService, SnapshotError, restore_latest, snapshot_n
 from .tick import TickLoop
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
+#: How long shutdown waits for a periodic snapshot still being written.
+SHUTDOWN_WRITE_WAIT_S = 1.0
 #: Kernel receive buffer for the control port: absorbs bursts while a tick computes
 #: (the kernel caps it at net.core.rmem_max).
 CONTROL_RECV_BUFFER = 4 << 20
@@ -82,6 +84,7 @@ class Daemon:
                      bodies=restored.bodies)
         self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
         self.loop: TickLoop | None = None
+        self._writing: asyncio.Future[Path] | None = None
 
     def write_snapshot(self) -> Path | None:
         folder = self.settings.snapshot_dir
@@ -93,17 +96,29 @@ class Daemon:
         return path
 
     def _periodic_snapshot(self) -> Callable[[float], None]:
+        """Every ``snapshot_interval``: the bytes are taken between two ticks (consistent),
+        the write and fsync run in a thread so a slow disk never stalls the tick."""
         last = [time.monotonic()]
+        folder = self.settings.snapshot_dir
+
+        def written(future: asyncio.Future[Path]) -> None:
+            exc = future.exception()
+            if exc is None:
+                self.server.metrics.disk_snapshots.inc()
+                return
+            self.server.metrics.reject("snapshot_write_failed")
+            self.log.error("snapshot_write_failed", error=str(exc))
 
         def job(now: float) -> None:
-            if now - last[0] < self.server.settings.snapshot_interval:
+            if folder is None or now - last[0] < self.server.settings.snapshot_interval:
                 return
+            if self._writing is not None and not self._writing.done():
+                return  # the previous write is still going: skip, never pile up
             last[0] = now
-            try:
-                self.write_snapshot()
-            except OSError as exc:
-                self.server.metrics.reject("snapshot_write_failed")
-                self.log.error("snapshot_write_failed", error=str(exc))
+            data, name = self.server.disk_snapshot(), snapshot_name(self.server.world)
+            self._writing = asyncio.get_running_loop().run_in_executor(
+                None, write_atomic, Path(folder), name, data, self.settings.snapshot_keep)
+            self._writing.add_done_callback(written)
 
         return job
 
@@ -155,6 +170,8 @@ class Daemon:
             started = time.monotonic()
             server.stop_freeze()
             await tick.send(server.pending)
+            if self._writing is not None:
+                await asyncio.wait([self._writing], timeout=SHUTDOWN_WRITE_WAIT_S)
             try:
                 path = self.write_snapshot()
             except OSError as exc:

@@ -27,7 +27,7 @@ async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
     folder = tmp_path / "snapshots"
     body = load_default_world().bodies["crate-05"]
     crate = EntityId(1, 1, body + 1)
-    args = ("--tick-hz", "30", "--snapshot-dir", str(folder))
+    args = ("--tick-hz", "30", "--snapshot-dir", str(folder), "--snapshot-interval", "1")
     with run_server(netns, *args) as first:
         async with TestClient.connect("mover") as mover:
             welcome = await mover.join(wants_avatar=False)
@@ -42,12 +42,16 @@ async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
             assert (await mover.reply(AcknowledgePdu)).response_flag == 1
             await mover.wait_for(lambda: abs(mover.states[tuple(crate)].location.x - PLACE[0])
                                  < 0.05, what="the crate at its new place")
+            # periodic snapshots appear while it runs (atomic: no temporary file left over)
+            await mover.wait_for(lambda: len(snapshot_files(folder)) >= 2, timeout=6.0,
+                                 what="periodic snapshots")
             code, took = first.stop()
             await mover.wait_for(lambda: mover.events.of_type(StopFreezePdu), what="Stop/Freeze")
         assert code == 0 and took < 2.0, first.log()[-2000:]
         last_sequence = max(mover.events.by_sequence)
         assert max(mover.events.by_sequence.items())[1].__class__ is StopFreezePdu
     (newest, *_) = snapshot_files(folder)
+    assert len(snapshot_files(folder)) <= 3 and not list(folder.glob(".*"))  # keeps 3
     saved = read_snapshot(newest)
     assert saved["sequences"][0] == last_sequence  # the final snapshot follows Stop/Freeze
     with run_server(netns, *args, "--restore") as second:
