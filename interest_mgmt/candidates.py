@@ -32,29 +32,33 @@ def near_pairs(positions: np.ndarray, order: np.ndarray, flat: np.ndarray, row: 
     ``observer_pos``, ``forward``, ``cone_cos`` (float64), ``sphere`` and ``visual`` (radii)
     and ``self_at`` (the observer's own position in ``order``) are per observer row.
     """
-    def offset(axis: int) -> np.ndarray:
-        delta = np.ascontiguousarray(positions[:, axis])[order][flat]
-        delta -= observer_pos[:, axis][row]
-        return delta
-
-    dx = offset(0)
-    d2 = dx * dx
-    along = dx * np.ascontiguousarray(forward[:, 0])[row]
+    # few buffers of the candidates' length, reused through ``out=``: this loop touches
+    # ~40k candidates per tick, and fresh temporaries cost page faults and cache misses
+    k = len(flat)
+    delta, scratch = np.empty(k), np.empty(k)
+    d2, along = np.empty(k), np.zeros(k)
     z = positions[:, 2]
     planar = len(z) > 0 and z.min() == z.max()  # then z offsets are exactly 0
-    for axis in (1,) if planar else (1, 2):
-        delta = offset(axis)
-        along += delta * np.ascontiguousarray(forward[:, axis])[row]
-        delta *= delta
-        d2 += delta
-    d = np.sqrt(d2)
+    for axis in (0, 1) if planar else (0, 1, 2):
+        np.take(np.ascontiguousarray(positions[order, axis]), flat, out=delta)
+        delta -= np.take(np.ascontiguousarray(observer_pos[:, axis]), row, out=scratch)
+        np.take(np.ascontiguousarray(forward[:, axis]), row, out=scratch)
+        scratch *= delta
+        along += scratch  # 0 + x·fx is exactly x·fx: same rounding as the oracle's sum
+        if axis == 0:
+            np.multiply(delta, delta, out=d2)
+        else:
+            delta *= delta
+            d2 += delta
+    d = np.sqrt(d2, out=delta)
     slack = 1e-6 * (1.0 + float(visual.max(initial=0.0)))
-    bound = cone_cos[row]
+    bound = np.take(cone_cos, row, out=scratch)
     bound *= d
     bound -= slack
-    near = along >= bound
-    near &= (visual * visual)[row] > d2
-    near |= (sphere * sphere)[row] > d2
-    near &= flat != self_at[row]  # nobody is a candidate of itself
+    near = np.greater_equal(along, bound)
+    test = np.empty(k, bool)
+    near &= np.greater(np.take(visual * visual, row, out=scratch), d2, out=test)
+    near |= np.greater(np.take(sphere * sphere, row, out=scratch), d2, out=test)
+    near &= np.not_equal(flat, np.take(self_at, row), out=test)  # nobody is its own candidate
     hit = np.flatnonzero(near)
     return NearPairs(hit, d2[hit], along[hit])
