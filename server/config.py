@@ -49,7 +49,7 @@ class ServerSettings:
     recovery_window: int = 4096
     max_inbound_per_tick: int = 1024
     max_datagram: int = 8192
-    max_collision_events: int = 256  # Collision PDUs per tick; the rest are counted
+    max_collision_events: int = 64  # Collision PDUs per tick; the rest are counted
     max_avatar_speed: float = 6.0
     dr_position_threshold: float = 1.0  # m (DIS default)
     dr_orientation_threshold: float = 3.0  # degrees (DIS default)
