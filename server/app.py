@@ -363,7 +363,7 @@ class Server:
         for found in events:
             self._collisions(found)
         self._cull()
-        outbox, self.pending = self.pending, Outbox()
+        outbox = self.take_pending()
         decision = self.table.decide()
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
         groups = self.publisher.groups(self.table, decision.rows)
@@ -435,6 +435,15 @@ class Server:
     def disk_snapshot(self) -> bytes:
         return disk_snapshot(self.world, self.world_hash,
                              {SESSION_CHANNEL: self.events.last_sequence})
+
+    def take_pending(self) -> Outbox:
+        """The queued datagrams, with the events copied by unicast to every client that
+        cannot receive multicast (the relay covers the session group too)."""
+        outbox, self.pending = self.pending, Outbox()
+        if outbox.events:
+            outbox.unicast.extend((s.address, list(outbox.events)) for s in self.sessions
+                                  if not s.multicast)
+        return outbox
 
     def stop_freeze(self) -> None:
         """Announce shutdown on the session group (an event: sequenced like the others)."""

@@ -169,7 +169,7 @@ class Daemon:
         finally:
             started = time.monotonic()
             server.stop_freeze()
-            await tick.send(server.pending)
+            await tick.send(server.take_pending())
             if self._writing is not None:
                 await asyncio.wait([self._writing], timeout=SHUTDOWN_WRITE_WAIT_S)
             try:

@@ -74,4 +74,7 @@ async def test_unicast_relay_for_a_client_without_multicast(netns) -> None:
             await relay.wait_for(lambda: mine in relay.states and theirs in relay.states,
                                  what="relayed avatars")
             assert relay.receiver is None
-            await asyncio.sleep(0)
+            # the session group's events come by unicast as well
+            await relay.wait_for(lambda: theirs in {tuple(p.receiving_id) for p in
+                                                    relay.events.of_type(CreateEntityPdu)},
+                                 what="the watcher's Create Entity, relayed")
