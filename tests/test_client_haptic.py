@@ -1,7 +1,13 @@
 """The haptic client: servo timing logic, local force along the surface normal, blending with
-ForceFeedback, and HapticState/ForceFeedback traffic with a fake server."""
+ForceFeedback, HapticState/ForceFeedback traffic with a fake server, and a tool pushing a
+ball in the real server's world."""
 
 from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +24,7 @@ from dve.client.haptic import (
     run_haptic,
 )
 from dve.client.haptic_devices import VirtualDevice, press_path
+from dve.client.remote import entity_key
 from dve.client.servo import ServoLoop
 from dve.sim.haptics_device import Material
 from dve.sim.worldfile import load_default_world
@@ -142,3 +149,35 @@ async def test_haptic_state_out_and_force_feedback_in(netns: NetNamespace) -> No
             assert max(heights) - min(heights) > 0.02  # the tool stroked (press path)
     finally:
         await server.close(stop_freeze=False)
+
+
+@pytest.mark.netns
+async def test_tool_pushes_a_ball_the_observer_sees_move(netns: NetNamespace,
+                                                         tmp_path) -> None:
+    # A ball, not a crate: the default world's crates weigh 75 kg on friction 0.5 (368 N to
+    # slide) and the server's coupling pulls at most 40 N; a 15 kg ball rolls.
+    log = (tmp_path / "server.log").open("ab")
+    server = netns.popen([sys.executable, "-m", "dve", "server", "--metrics-port", "0"],
+                         stdout=log, stderr=subprocess.STDOUT)
+    try:
+        config = ClientConfig(join_timeout=40.0, snapshot_timeout=20.0)
+        async with Client(config) as observer, \
+                Client(replace(config, name="hand", wants_avatar=True)) as hand:
+            loaded = load_default_world()
+            ball = loaded.world.row(loaded.bodies["ball-08"])
+            key = entity_key((1, 1, int(loaded.world.id[ball]) + 1))
+            before = observer.frame().position[observer.frame().find(key)].copy()
+            x, y, z = (float(v) for v in loaded.world.position[ball])
+            radius = float(loaded.world.shape_dims[ball][0])
+            # from 10 cm beside the ball's -x side, 30 cm into it over 1.5 s, then hold
+            device = VirtualDevice(lambda t: (x - radius - 0.1 + 0.2 * min(t, 1.5), y, z))
+            stats = await run_haptic(hand, device, HapticSettings(), duration=2.5)
+            await asyncio.sleep(0.5)
+            frame = observer.frame()
+            after = frame.position[frame.find(key)]
+            assert after[0] - before[0] > 0.05, (before, after)  # pushed along +x
+            assert stats.contacts > 0 and stats.peak_local_force > 0.5  # felt it locally
+            assert stats.feedbacks > 0  # and the server reported the coupling's pull
+    finally:
+        server.terminate()
+        server.wait(10)
