@@ -13,9 +13,12 @@ rooms with doorways, walls opaque) with 1,024 entities; a crowd that walks into 
 * multicast groups in use, group joins + leaves per client per second (after the first tick);
 * messages per client per second if every relevant pair were sent every tick (what culling
   alone gives, before rate LOD), to show how much of the reduction each part earns;
-* matching time per tick (InterestManager.update; median and best) against the oracle in the
-  same run. The machine is shared: the median is the target figure, the best shows the cost
-  without interference.
+* matching time per tick (InterestManager.update; median and best wall time, and the median
+  CPU time of the thread) against the oracle in the same run. The machine is shared: the wall
+  median is the target figure; the best and the CPU time show the cost without other
+  processes taking the CPU.
+
+The manager runs with its defaults (dynamic grid on: crowded cells split into sub-cell groups).
 
 Usage: ``python bench/bench_interest.py [--quick] [--json PATH]``
 """
@@ -106,7 +109,7 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
               else sc.budget_updates_per_tick * ESPDU_BYTES)
     sched = UpdateScheduler(sc.n, RateLod(0.5, 4), np.full(sc.n, MAX_INTERVAL), ESPDU_BYTES,
                             budget)
-    t_match, t_oracle = [], []
+    t_match, t_oracle, cpu_match = [], [], []
     sent_total = sent_true = relevant_total = 0
     recall_hits = recall_all = prec_hits = prec_all = deliv_hits = 0
     group_changes = 0
@@ -115,9 +118,10 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
     for tick in range(sc.ticks):
         _walk(rng, pos, vel, sc)
         gc.disable()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         res = manager.update(pos, q, profile)
         t_match.append(time.perf_counter() - t0)
+        cpu_match.append(time.thread_time() - c0)
         gc.enable()
         send = sched.schedule(tick, res.relevant)
         relevant_total += len(res.relevant.indices)
@@ -167,6 +171,8 @@ def run(sc: Scenario, seed: int = 0) -> dict[str, float]:
         "joins_leaves_per_client_s": group_changes / len(subs) / max(seconds - 1 / RATE_HZ, 1e-9),
         "match_ms": match_ms,
         "match_best_ms": min(steady) * 1e3,
+        "match_cpu_ms": statistics.median(cpu_match[1:] if len(cpu_match) > 1 else cpu_match)
+        * 1e3,
         "oracle_ms": oracle_ms,
         "oracle_best_ms": min(t_oracle) * 1e3,
         "speedup_x": oracle_ms / match_ms,
@@ -210,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
             "culled_full_rate_reduction_x": "cull-only x",
             "multicast_msgs_per_client_s": "mcast msgs/s", "groups_in_use": "groups",
             "joins_leaves_per_client_s": "join+leave/s", "match_ms": "match ms",
-            "match_best_ms": "match best", "oracle_ms": "oracle ms", "speedup_x": "speedup x"}
+            "match_best_ms": "match best", "match_cpu_ms": "match cpu",
+            "oracle_ms": "oracle ms", "speedup_x": "speedup x"}
     print(f"{'scenario':<12}" + "".join(f"{c:>13}" for c in cols.values()))
     for name, r in results.items():
         print(f"{name:<12}" + "".join(f"{r[c]:>13.3f}" for c in cols))

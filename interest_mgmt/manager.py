@@ -2,14 +2,22 @@
 
 Per tick, :meth:`InterestManager.update` takes the entity state (struct of arrays) and returns
 per-subscriber relevant entities with awareness levels (CSR), group joins and leaves, and the
-group every entity publishes to. Matching is grid-hashed: entities are sorted once by a *slot
-key* (their grid cell outdoors, their room indoors); each subscriber owns a list of slot keys
-(its 5×5 cells, or the rooms its room can see or hear); ``searchsorted`` turns keys into ranges
-of the sorted array and :func:`expand_ranges` into candidates, so the work is
-O(N log N + candidates) with no per-entity or per-subscriber Python loop.
+group every entity publishes to. Matching is grid-hashed, with no per-entity or per-subscriber
+Python loop, in O(N log N + candidates):
 
-Global group ids: ``[0, grid_pool.size)`` are grid groups, ``grid_pool.size + g`` is room
-group ``g`` of ``room_pool`` (room ``i`` uses ``i mod room_pool.size``).
+* entities are counting-sorted into a fine cell table (outdoors) and per-room slots (indoors),
+  see :mod:`.cell_table`;
+* an outdoor subscriber covers its all-around disc and its view sector with one run of cells
+  per cell row (spans cached until it moves or turns past a skin); an indoor one covers the
+  rooms it may hear and the rooms its own wedges of sight reach (:mod:`.sightlines`);
+* a cheap exact-arithmetic cut (:mod:`.candidates`) drops far pairs, then the per-medium
+  levels and aura bits (:func:`.awareness.awareness_levels`) decide, bit-identical to the
+  oracle; indoors, vision also needs the target's direction inside one of the wedges.
+
+Group ids: ``[0, grid_pool.size)`` are grid groups, ``grid_pool.size + g`` is room group ``g`` of
+``room_pool`` (room ``i`` uses ``i mod room_pool.size``), and from ``grid_pool.size +
+room_pool.size`` on come the sub-cell groups of the dynamic grid (:mod:`.dynamic_grid`).
+Membership is recomputed only for subscribers whose cell range, room or nearby splits changed.
 """
 
 from __future__ import annotations
