@@ -65,7 +65,7 @@ class InterestConfig:
     splits: SplitPolicy | None = field(default_factory=SplitPolicy)  # None: a static grid
     match_cell: float | None = None  # matching cell width (m); None = widest focus / 16
     match_row_aspect: float = 4.0  # matching row height / cell width
-    span_skin: float = 2.0  # m a subscriber may move before its cell spans are recomputed
+    span_skin: float = 1.0  # m a subscriber may move before its cell spans are recomputed
     span_turn: float = 0.1  # rad it may turn (or widen its view) before that
 
 
