@@ -112,7 +112,11 @@ async def test_observer_sees_avatar_join_move_and_leave(server: subprocess.Popen
         await eventually(lambda: observer.frame().owner[observer.frame().find(crate)]
                          == SERVER_OWNED, what="ownership back to the server")
         assert any(isinstance(e, RemoveEntityPdu) and e.receiving_id == avatar for e in events)
-        assert observer.reader.dropped == 0 and observer.recovery.duplicates() == 0
+        assert observer.reader.dropped == 0 and observer.recovery.held() == 0
+        # each event once, even where recovery fetched a repeat (a loaded machine is slow to
+        # answer a Nack, so it may be asked twice; the second copy is dropped)
+        assert sum(isinstance(e, CreateEntityPdu) and e.receiving_id == avatar
+                   for e in events) == 1
 
 
 async def test_rejoin_after_server_restart(netns: NetNamespace, tmp_path: Path) -> None:
