@@ -33,6 +33,7 @@ from dve.server.snapshot import (
     snapshot_name,
     write_atomic,
 )
+from dve.server.status import format_status
 from dve.server.tick import plan
 
 # --------------------------------------------------------------------------- settings
@@ -310,3 +311,9 @@ def test_client_input_beyond_the_world_is_refused(world_source) -> None:
     far = TrackerSensor(sensor=0, position=(1e9, 0, 0), orientation=(0, 0, 0, 1), timestamp=0.0)
     with pytest.raises(OutOfWorld):
         server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar, sensors=(far,)))
+
+
+def test_status_lines_put_the_known_stats_first() -> None:
+    lines = format_status({"zeta": 1.0, "tick_p99_ms": 3.25, "tick_hz": 60.0})
+    assert [line.split()[0] for line in lines] == ["tick_hz", "tick_p99_ms", "zeta"]
+    assert lines[1].split()[1] == "3.25"
