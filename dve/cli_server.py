@@ -22,6 +22,7 @@ import click
 @click.option("--snapshot-port", type=int, help="Late-join snapshot port (TCP).")
 @click.option("--metrics-port", type=int, help="Prometheus port (0 = off).")
 @click.option("--timeout", type=float, help="Seconds of silence before a client is dropped.")
+@click.option("--max-clients", type=int, help="Joins beyond this many clients are refused.")
 @click.option("--heartbeat-interval", type=float, help="Heartbeat period told to clients.")
 @click.option("--recovery-window", type=int, help="Event PDUs kept for Nack recovery.")
 @click.option("--dr-heartbeat", type=float, help="Seconds between updates of an idle entity.")

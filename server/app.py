@@ -57,7 +57,7 @@ from .metrics import ServerMetrics
 from .ownership import Ownership
 from .publishing import Publisher, group_plan, interest_config
 from .reliability import SESSION_CHANNEL, EventChannel
-from .sessions import Session, SessionTable
+from .sessions import Session, SessionLimitError, SessionTable
 from .snapshot import disk_snapshot, late_join_frames
 
 #: DIS Acknowledge flag for Transfer Ownership, and response flags.
@@ -160,6 +160,8 @@ class Server:
         if existing is not None and existing.welcome is not None:
             return existing.welcome
         s = self.settings
+        if len(self.sessions) >= s.max_clients:
+            raise SessionLimitError(f"{s.max_clients} clients already joined")
         session = self.sessions.create(nonce, name, address, multicast, now,
                                        RateLimit(s.rate_pdus, s.rate_bytes, now))
         avatar_entity = None

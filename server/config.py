@@ -44,6 +44,7 @@ class ServerSettings:
     cell_size: float = 25.0
     grid_pool: str = "239.255.1.0/24"
     room_pool: str = "239.255.2.0/24"
+    max_clients: int = 256  # Joins beyond this are refused (server_full)
     heartbeat_interval: float = 1.0
     timeout: float = 12.0
     recovery_window: int = 4096
@@ -84,6 +85,7 @@ RELOADABLE = frozenset(
         "rate_bytes",
         "max_inbound_per_tick",
         "max_collision_events",
+        "max_clients",
         "snapshot_interval",
     }
 )
@@ -131,7 +133,7 @@ def _validate(s: ServerSettings) -> None:
         _check(value > 0, name, f"must be positive, got {value}")
     _check(s.timeout > s.heartbeat_interval, "timeout",
            f"must exceed heartbeat_interval {s.heartbeat_interval}, got {s.timeout}")
-    for name in ("recovery_window", "max_inbound_per_tick", "snapshot_keep"):
+    for name in ("recovery_window", "max_inbound_per_tick", "snapshot_keep", "max_clients"):
         value = getattr(s, name)
         _check(value >= 1, name, f"must be at least 1, got {value}")
     _check(s.max_collision_events >= 0, "max_collision_events", "must not be negative")

@@ -26,6 +26,7 @@ from dve.server.app import OutOfWorld, Server, load_server_world
 from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
 from dve.server.reliability import EventChannel
+from dve.server.sessions import SessionLimitError
 from dve.server.snapshot import (
     SnapshotError,
     restore_latest,
@@ -317,3 +318,12 @@ def test_status_lines_put_the_known_stats_first() -> None:
     lines = format_status({"zeta": 1.0, "tick_p99_ms": 3.25, "tick_hz": 60.0})
     assert [line.split()[0] for line in lines] == ["tick_hz", "tick_p99_ms", "zeta"]
     assert lines[1].split()[1] == "3.25"
+
+
+def test_joins_beyond_max_clients_are_refused(world_source) -> None:
+    server = _server(world_source, max_clients=2)
+    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    with pytest.raises(SessionLimitError):
+        server.join(3, "c", ("127.0.0.1", 3), True, True, 0.0)
+    assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.1).nonce == 1  # a repeat is fine
