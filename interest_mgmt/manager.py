@@ -65,6 +65,7 @@ class InterestConfig:
     splits: SplitPolicy | None = field(default_factory=SplitPolicy)  # None: a static grid
     match_cell: float | None = None  # matching cell width (m); None = widest focus / 16
     match_row_aspect: float = 4.0  # matching row height / cell width
+    match_chunk: int = 1 << 14  # candidates per chunk (working arrays stay in cache)
     span_skin: float = 1.0  # m a subscriber may move before its cell spans are recomputed
     span_turn: float = 0.1  # rad it may turn (or widen its view) before that
 
@@ -290,14 +291,32 @@ class InterestManager:
                         self._span_cache.grid if self._span_cache is not None else None)
         table = build_cell_table(positions[:, :2], rooms, self.n_rooms, grid, self._order)
         self._order = table.order
-        sphere, visual, cone_cos, cone64 = radii
+        sphere, visual, cone_cos, _ = radii
         forward = forward_vectors(np.asarray(orientations)[subs])
         owner, first, count, wedges = self._ranges(positions, rooms, table, sphere, visual,
                                                    forward, cone_cos)
+        self_at = table.position_of(subs)
+        # candidates in chunks small enough for their working arrays to stay in cache
+        ends = np.cumsum(count)
+        cuts = np.searchsorted(ends, np.arange(self.config.match_chunk, int(ends[-1]) if len(
+            ends) else 0, self.config.match_chunk), side="right")
+        parts = [self._match_chunk(positions, rooms, profile, table, forward, radii, self_at,
+                                   wedges, owner[a:b], first[a:b], count[a:b])
+                 for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(count)], strict=True)]
+        row, ent, level, aura = (np.concatenate(c) for c in zip(*parts, strict=True))
+        return csr_from_sorted_rows(row, ent, len(subs), level), aura
+
+    def _match_chunk(self, positions: np.ndarray, rooms: np.ndarray, profile: AwarenessProfile,
+                     table: CellTable, forward: np.ndarray, radii: tuple[np.ndarray, ...],
+                     self_at: np.ndarray, wedges: Wedges | None, owner: np.ndarray,
+                     first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(row, entity, levels, aura bits) of the perceived pairs among some ranges."""
+        subs = self.subscribers
+        sphere, visual, _, cone64 = radii
         flat = expand(first, count)
         row = np.repeat(owner, count)
         near = near_pairs(positions, table.order, flat, row, positions[subs], forward, cone64,
-                          sphere, visual, table.position_of(subs))
+                          sphere, visual, self_at)
         row, ent = row[near.hit], table.order[flat[near.hit]]
         observer = subs[row]
         level, aura = awareness_levels(np.sqrt(near.d2).astype(np.float32), near.along,
@@ -310,10 +329,9 @@ class InterestManager:
             level[indoor], aura[indoor] = level_in, aura_in
         perceived = (level > 0).view(np.uint32).ravel() | aura
         if perceived.all():
-            return csr_from_sorted_rows(row, ent, len(subs), level), aura
+            return row, ent, level, aura
         keep = np.flatnonzero(perceived)
-        return (csr_from_sorted_rows(row[keep], ent[keep], len(subs),
-                                     np.take(level, keep, axis=0)), aura[keep])
+        return row[keep], ent[keep], np.take(level, keep, axis=0), aura[keep]
 
     def _indoor_gate(self, positions: np.ndarray, rooms: np.ndarray, row: np.ndarray,
                      ent: np.ndarray, level: np.ndarray, wedges: Wedges) -> np.ndarray:
