@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -23,7 +24,7 @@ from dve.client.haptic import (
     device_profile,
     run_haptic,
 )
-from dve.client.haptic_devices import VirtualDevice, press_path
+from dve.client.haptic_devices import UdpBridgeDevice, VirtualDevice, press_path
 from dve.client.remote import entity_key
 from dve.client.servo import ServoLoop
 from dve.sim.haptics_device import Material
@@ -181,3 +182,30 @@ async def test_tool_pushes_a_ball_the_observer_sees_move(netns: NetNamespace,
     finally:
         server.terminate()
         server.wait(10)
+
+
+@pytest.mark.netns
+def test_udp_bridge_device(netns: NetNamespace) -> None:
+    import socket
+
+    device = UdpBridgeDevice(0)
+    port = device.sock.getsockname()[1]
+    bridge = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    bridge.settimeout(2.0)
+    try:
+        assert device.read(0.0).position == (0.0, 0.0, 0.0)  # nothing yet: rest pose
+        bridge.sendto(b"P 0.1 0.2 0.3", ("127.0.0.1", port))
+        bridge.sendto(b"P 0.2 0.2 0.3 0 0 0 1 10", ("127.0.0.1", port))
+        bridge.sendto(b"P nan 0 0", ("127.0.0.1", port))
+        deadline = time.monotonic() + 2.0
+        while device.read(1.0).position != (0.2, 0.2, 0.3) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        state = device.read(1.0)
+        assert state.position == (0.2, 0.2, 0.3) and state.buttons == (True, False)
+        assert device.rejected == 1
+        device.write((1.0, -2.0, 0.5))
+        reply, _ = bridge.recvfrom(100)
+        assert reply.split() == [b"F", b"1.00000", b"-2.00000", b"0.50000"]
+    finally:
+        bridge.close()
+        device.close()

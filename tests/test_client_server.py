@@ -177,7 +177,7 @@ def test_cli_client_no_server_names_the_address(netns: NetNamespace) -> None:
     assert "no Welcome from 127.0.0.1:3999 within 0.5 s" in done.stderr
 
 
-def test_cli_tracker_plays_bvh_and_reads_stdin(server: subprocess.Popen, netns: NetNamespace
+def test_cli_tracker_bvh_stdin_and_haptic(server: subprocess.Popen, netns: NetNamespace
                                                ) -> None:
     bvh = Path(__file__).parent / "data" / "client_walk.bvh"
     common = ["--duration", "1.5", "--join-timeout", str(START_S)]
@@ -194,6 +194,13 @@ def test_cli_tracker_plays_bvh_and_reads_stdin(server: subprocess.Popen, netns: 
     assert float(fields["rejected_lines"]) == 1 and float(fields["published"]) > 20
     # the hands never report and the head's last line is long past: all are lost by the end
     assert float(fields["lost_reports"]) > 0
+    # dve haptic with no options: the virtual tool presses a crate of the server's world
+    done = netns.run([sys.executable, "-m", "dve", "haptic", *common], timeout=START_S + 20)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("servo ")
+    fields = dict(item.split("=") for item in done.stdout.splitlines()[-1].split())
+    assert float(fields["published"]) > 20 and float(fields["contacts"]) > 0
+    assert float(fields["peak_local_n"]) == pytest.approx(3.3)  # Touch's peak force
 
 
 async def test_shared_secret_admits_only_the_right_key(netns: NetNamespace,
