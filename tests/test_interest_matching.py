@@ -185,6 +185,10 @@ def test_planar_scene_levels_equal_the_oracle_bit_for_bit() -> None:
     assert np.array_equal(got.relevant.indices[order], want.indices)
     assert np.array_equal(got.relevant.values[order], want.values)
     assert np.array_equal(got.aura[order], want_aura)
+    tiny_chunks = InterestManager(InterestConfig(grid=GridSpec(20.0), match_chunk=64), None,
+                                  subs).update(pos, q, profile)
+    assert np.array_equal(tiny_chunks.relevant.indices, got.relevant.indices)
+    assert np.array_equal(tiny_chunks.relevant.values, got.relevant.values)
     # entities that cross a cell border publish to their new cell's group
     pos[:, :2] += rng.uniform(-3, 3, (n, 2))
     moved = manager.update(pos, q, profile).publish_group
