@@ -62,8 +62,9 @@ def make_source(options: TrackerOptions) -> Source:
     return LineSource(sensors=options.sensors)
 
 
-async def _feed_udp(source: LineSource, port: int, host: str, clock: Callable[[], float]
-                    ) -> None:
+async def feed_udp(source: LineSource, port: int, host: str, clock: Callable[[], float]
+                   ) -> None:
+    """Feed the datagrams of lines arriving on ``host:port`` into ``source`` until cancelled."""
     async with await UdpEndpoint.open(port, host) as endpoint:
         while True:
             try:
@@ -75,7 +76,8 @@ async def _feed_udp(source: LineSource, port: int, host: str, clock: Callable[[]
             source.feed(data.decode("utf-8", "replace"), clock())
 
 
-async def _feed_stdin(source: LineSource, clock: Callable[[], float]) -> None:
+async def feed_stdin(source: LineSource, clock: Callable[[], float]) -> None:
+    """Feed stdin's lines into ``source`` until end of input."""
     loop = asyncio.get_running_loop()
     reader = asyncio.StreamReader()
     await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
@@ -90,10 +92,10 @@ async def _main(options: TrackerOptions, out: Callable[[str], None]) -> dict[str
         if isinstance(source, LineSource):
             if options.source == "udp":
                 port = _port(options.argument)
-                feeder = asyncio.create_task(_feed_udp(source, port, options.config.interface,
+                feeder = asyncio.create_task(feed_udp(source, port, options.config.interface,
                                                        client.clock))
             else:
-                feeder = asyncio.create_task(_feed_stdin(source, client.clock))
+                feeder = asyncio.create_task(feed_stdin(source, client.clock))
         try:
             stats = await run_tracker(client, source, rate=options.rate,
                                       duration=options.duration, settings=options.filters,

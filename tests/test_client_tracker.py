@@ -4,6 +4,7 @@ tracker's avatar seen by an observer through the real server."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import subprocess
 import sys
 from dataclasses import replace
@@ -189,3 +190,26 @@ def test_deepmimic_walk_clip_or_a_clear_error() -> None:
     assert np.all(hands[:, 2] < head[0, 2] - 0.3)
     with pytest.raises(BvhError, match="no DeepMimic clip"):
         load_deepmimic("moonwalk")
+
+
+@pytest.mark.netns
+async def test_udp_line_source_feeds_reports(netns: NetNamespace) -> None:
+    from dve.client.tracker_app import feed_udp
+    from dve.protocol.transport import UdpEndpoint
+
+    source = LineSource(sensors=1)
+    feeder = asyncio.create_task(feed_udp(source, 3990, "127.0.0.1", lambda: 5.0))
+    try:
+        async with await UdpEndpoint.open() as bridge:
+            for _ in range(100):  # until the feeder's socket is bound and has read a line
+                await bridge.send([b"T 0 1 2 3 0 0 0 1\nB 0 1\n"], ("127.0.0.1", 3990))
+                await asyncio.sleep(0.01)
+                if source.fresh[0]:
+                    break
+        sample = source.sample(5.0)
+        assert sample.valid.tolist() == [True] and np.allclose(sample.position[0], [1, 2, 3])
+        assert sample.buttons == (True,) and source.stamp[0] == 5.0
+    finally:
+        feeder.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await feeder
