@@ -96,11 +96,10 @@ def _check_within(vector: tuple[float, ...], what: str) -> None:
         raise OutOfWorld(f"{what} {tuple(vector)} beyond {WORLD_LIMIT} m")
 
 
-def load_server_world(path: str | None) -> tuple[LoadedWorld, str, bytes]:
-    """The world, its SHA-256 hash and the file's bytes (the embedded one without a path)."""
+def load_server_world(path: str | None) -> tuple[LoadedWorld, str]:
+    """The world and the SHA-256 of its file's bytes (the embedded world without a path)."""
     loaded = load_default_world() if path is None else load_world(path)
-    raw = Path(loaded.source).read_bytes()
-    return loaded, hashlib.sha256(raw).hexdigest(), raw
+    return loaded, hashlib.sha256(Path(loaded.source).read_bytes()).hexdigest()
 
 
 class Server:
@@ -294,19 +293,20 @@ class Server:
     def transfer(self, session: Session, pdu: TransferOwnershipPdu) -> AcknowledgePdu:
         """Grant, refuse or take back ownership (the Mu3D lock)."""
         body = self.table.body_of(pdu.transfer_entity_id)
-        ok = False
+        ok, why = False, "unknown_entity" if body is None else "bad_transfer_type"
         if body is not None and pdu.transfer_type == TRANSFER_REQUEST:
-            ok = self.ownership.request(body, session.site).granted
+            grant = self.ownership.request(body, session.site)
+            ok, why = grant.granted, grant.reason
             if ok and body not in session.owned:
                 session.owned.add(body)
                 self._announce_owner(body, self.client_id(session))
         elif body is not None and pdu.transfer_type == TRANSFER_RELEASE:
-            ok = self.ownership.release(body, session.site)
+            ok, why = self.ownership.release(body, session.site), "not_the_owner"
             if ok:
                 session.owned.discard(body)
                 self._announce_owner(body, self.server_id)
         if not ok:
-            self.metrics.reject("ownership_refused")
+            self.metrics.reject(f"ownership_{why}")
         return AcknowledgePdu(header=self._header(), originating_id=self.server_id,
                               receiving_id=self.client_id(session),
                               acknowledge_flag=ACK_TRANSFER,

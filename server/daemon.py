@@ -75,7 +75,7 @@ class Daemon:
         self.settings = settings
         self.log = log
         self.reload_sources = reload_sources
-        loaded, world_hash, _ = load_server_world(settings.world)
+        loaded, world_hash = load_server_world(settings.world)
         first_sequence = 1
         if settings.restore and settings.snapshot_dir:
             restored = restore_latest(loaded.world, world_hash, Path(settings.snapshot_dir))

@@ -45,9 +45,6 @@ class EventLog:
         if self.logger.isEnabledFor(level):
             self.logger.log(level, event, extra={"fields": fields})
 
-    def debug(self, event: str, **fields: Any) -> None:
-        self._log(logging.DEBUG, event, fields)
-
     def info(self, event: str, **fields: Any) -> None:
         self._log(logging.INFO, event, fields)
 

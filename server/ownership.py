@@ -28,9 +28,6 @@ class Ownership:
     def __init__(self, world: World) -> None:
         self.world = world
 
-    def owner_of(self, body: int) -> int:
-        return int(self.world.owner[self.world.row(body)])
-
     def request(self, body: int, site: int) -> Grant:
         row = self.world.row(body)
         if self.world.kind[row] != BodyKind.DYNAMIC:

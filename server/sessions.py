@@ -39,8 +39,6 @@ class Session:
     limit: RateLimit
     welcome: WelcomePdu | None = None
     counter: int = 0  # last AuthTrailer counter accepted
-    desired_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    yaw_rate: float = 0.0
     owned: set[int] = field(default_factory=set)  # world ids of objects it owns
     hands: dict[int, int] = field(default_factory=dict)  # tracker sensor -> hand body
 

@@ -62,7 +62,7 @@ class TickLoop:
         self.handler = handler
         self.stopping = asyncio.Event()
         self._last_housekeeping = time.monotonic()
-        self._socket_dropped = 0
+        self._socket_dropped = self._socket_errors = 0
         self.on_housekeeping: list[Callable[[float], None]] = []
 
     def drain(self, now: float) -> int:
@@ -138,8 +138,10 @@ class TickLoop:
         for session in self.server.expire(now):
             self.log.info("client_timed_out", site=session.site, name=session.name)
         self.server.metrics.update_rates(now)
-        dropped = self.control.dropped
+        dropped, errors = self.control.dropped, self.control.errors
         self.server.metrics.inbound_dropped.inc(dropped - self._socket_dropped)
-        self._socket_dropped = dropped
+        if errors > self._socket_errors:
+            self.server.metrics.reject("socket_error", errors - self._socket_errors)
+        self._socket_dropped, self._socket_errors = dropped, errors
         for job in self.on_housekeeping:
             job(now)

@@ -150,8 +150,8 @@ def world_source():
 
 
 def _server(world_source, **changes) -> Server:
-    _, world_hash, _ = world_source
-    loaded, _, _ = load_server_world(None)
+    _, world_hash = world_source
+    loaded, _ = load_server_world(None)
     return Server(ServerSettings(**changes), loaded, world_hash)
 
 
@@ -226,7 +226,7 @@ def test_disk_snapshot_round_trip_and_atomic_files(world_source, tmp_path) -> No
         server.world.time += 1.0
         write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
     assert len(snapshot_files(tmp_path)) == 3 and not list(tmp_path.glob(".*tmp"))
-    fresh, world_hash, _ = load_server_world(None)
+    fresh, world_hash = load_server_world(None)
     restored = restore_latest(fresh.world, world_hash, tmp_path)
     assert restored.time == server.world.time
     assert np.allclose(fresh.world.position, moved)
@@ -238,34 +238,34 @@ def test_unreadable_newest_snapshot_falls_back_to_an_older_one(world_source, tmp
     server = _server(world_source)
     write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
     (tmp_path / "snapshot-999999999999999.dvesnap").write_bytes(b"\x00garbage")
-    fresh, world_hash, _ = load_server_world(None)
+    fresh, world_hash = load_server_world(None)
     assert restore_latest(fresh.world, world_hash, tmp_path).time == 0.0
 
 
 # --------------------------------------------------------------------------- devices
 
 
-def test_haptic_tool_pushes_a_crate_and_gets_force_feedback(world_source) -> None:
+def test_haptic_tool_pushes_a_ball_and_gets_force_feedback(world_source) -> None:
     server = _server(world_source)
     welcome = server.join(1, "h", ("127.0.0.1", 9), False, True, 0.0)
     session = server.sessions.get(welcome.session_token)
-    crate = server.loaded.bodies["crate-00"]
-    start = server.world.position[server.world.row(crate)].copy()
+    ball = server.loaded.bodies["ball-08"]  # r = 0.15 m, resting on the hall floor
+    start = server.world.position[server.world.row(ball)].copy()
     feedback = []
-    for i in range(60):  # the tool tip moves from beside the crate into it, along +x
-        tip = (start[0] - 0.5 + 0.01 * i, start[1], start[2])
+    for i in range(60):  # the tool tip moves from beside the ball into it, along +x
+        tip = (start[0] - 0.4 + 0.01 * i, start[1], start[2])
         server.haptic_state(session, HapticStatePdu(
             entity_id=EntityId(2, 1, 1), tool_position=tip, tool_orientation=(0, 0, 0, 1),
             tool_velocity=(0.6, 0, 0), commanded_force=(0, 0, 0), timestamp=i / 60))
         for address, datagrams in server.tick().unicast:
             feedback += [p for d in datagrams for p in decode_datagram(d)
                          if isinstance(p, ForceFeedbackPdu) and address == ("127.0.0.1", 9)]
-    assert feedback, "no ForceFeedback while the tool pressed into the crate"
-    last = feedback[-1]
-    assert last.entity_id == EntityId(2, 1, 1) and last.force[0] > 0.0  # pulled into the crate
-    assert last.contact_normal[0] > 0.5  # the crate face the tool touches faces -x
-    assert np.linalg.norm(last.force) <= 40.0 + 1e-6
-    assert server.world.position[server.world.row(crate)][0] > start[0] + 1e-3  # pushed
+    assert feedback, "no ForceFeedback while the tool pressed into the ball"
+    first = feedback[0]
+    assert first.entity_id == EntityId(2, 1, 1) and first.force[0] > 0.0  # towards the ball
+    assert first.contact_normal[0] > 0.5  # from the tool to the ball: +x
+    assert all(np.linalg.norm(f.force) <= 40.0 + 1e-6 for f in feedback)
+    assert server.world.position[server.world.row(ball)][0] > start[0] + 0.05  # pushed
     server.leave(session, "leave")
     assert server.table.publisher.count == server.world.count
 
