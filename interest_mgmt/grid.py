@@ -9,6 +9,7 @@ axis, the cells ``floor(u - R) .. floor(u + R)``. For an integer radius ``r`` th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -16,6 +17,15 @@ from .errors import GridConfigError, ShapeMismatchError
 
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+@lru_cache(maxsize=16)
+def _block(width: int, dims: int) -> np.ndarray:
+    """Offsets of a ``width``^dims block of cells, (width^dims, dims); cached (read-only)."""
+    block = np.stack(np.meshgrid(*[np.arange(width)] * dims, indexing="ij"), axis=-1)
+    block = block.reshape(-1, dims)
+    block.flags.writeable = False
+    return block
 
 
 @dataclass(frozen=True)
@@ -71,10 +81,6 @@ class GridSpec:
             raise GridConfigError(f"radius must not be negative, got {radius}")
         lo = np.floor(units - radius).astype(np.int64)
         hi = np.floor(units + radius).astype(np.int64)
-        width = int(np.floor(2 * radius)) + 2
-        offsets = np.stack(
-            np.meshgrid(*[np.arange(width)] * self.dims, indexing="ij"), axis=-1
-        ).reshape(-1, self.dims)
-        cells = lo[:, None, :] + offsets[None, :, :]
+        cells = lo[:, None, :] + _block(int(np.floor(2 * radius)) + 2, self.dims)[None]
         valid = np.all(cells <= hi[:, None, :], axis=-1)
         return cells, valid

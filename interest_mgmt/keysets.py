@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .csr import Csr, csr_from_sorted_rows
+from .csr import Csr, csr_from_sorted_rows, expand_ranges
 
 
 @dataclass(frozen=True)
@@ -42,11 +42,11 @@ class HysteresisMembership:
         """
         if rows is None:
             current, others = self.keys, self.keys[:0]
-        else:
-            mask = np.zeros(self.n_subscribers, bool)
-            mask[rows] = True
-            touched = mask[self.keys // self.n_groups]
-            current, others = self.keys[touched], self.keys[~touched]
+        else:  # keys are sorted by subscriber: each row's keys are one run
+            lo = np.searchsorted(self.keys, rows * self.n_groups)
+            hi = np.searchsorted(self.keys, (rows + 1) * self.n_groups)
+            at, _ = expand_ranges(lo, hi - lo)
+            current, others = self.keys[at], np.delete(self.keys, at)
         kept = np.intersect1d(current, keep, assume_unique=True)
         new = np.union1d(want, kept)
         joins = np.setdiff1d(new, current, assume_unique=True)
