@@ -7,6 +7,7 @@ call, which is what the benchmark and the unit tests drive.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -82,9 +83,16 @@ class Outbox:
     multicast: list[tuple[Address, list[bytes], int]] = field(default_factory=list)
     unicast: list[tuple[Address, list[bytes]]] = field(default_factory=list)
     events: list[bytes] = field(default_factory=list)
+    #: PDUs queued outside ``multicast`` by type (events, replies, relayed), for the metrics
+    kinds: collections.Counter[str] = field(default_factory=collections.Counter)
 
     def reply(self, address: Address, *pdus: AnyPdu) -> None:
         self.unicast.append((address, [b"".join(p.encode() for p in pdus)]))
+        self.kinds.update(type(p).__name__ for p in pdus)
+
+    def event(self, datagram: bytes, pdu: AnyPdu) -> None:
+        self.events.append(datagram)
+        self.kinds[type(pdu).__name__] += 1
 
 
 class OutOfWorld(ValueError):
@@ -150,7 +158,7 @@ class Server:
 
     def emit(self, pdu: AnyPdu) -> None:
         """Sequence an event PDU and queue it for the session group."""
-        self.pending.events.append(self.events.emit(pdu))
+        self.pending.event(self.events.emit(pdu), pdu)
 
     # ------------------------------------------------------------------ sessions
     def join(self, nonce: int, name: str, address: Address, wants_avatar: bool, multicast: bool,
@@ -381,6 +389,7 @@ class Server:
                                           strict=True):
                 if datagrams:
                     outbox.unicast.append((session.address, datagrams))
+                    outbox.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // 144
         return outbox
 
     def _cull(self) -> None:
@@ -443,8 +452,9 @@ class Server:
         cannot receive multicast (the relay covers the session group too)."""
         outbox, self.pending = self.pending, Outbox()
         if outbox.events:
-            outbox.unicast.extend((s.address, list(outbox.events)) for s in self.sessions
-                                  if not s.multicast)
+            relayed = [s.address for s in self.sessions if not s.multicast]
+            outbox.unicast.extend((address, list(outbox.events)) for address in relayed)
+            outbox.kinds["relayed_event"] += len(relayed) * len(outbox.events)
         return outbox
 
     def stop_freeze(self) -> None:

@@ -55,9 +55,7 @@ class ControlHandler:
                          detail=detail[:200])
 
     def handle(self, data: bytes, address: Address, now: float) -> None:
-        metrics = self.server.metrics
-        metrics.bytes_in.inc(len(data))
-        metrics.totals["bytes_in"] += len(data)
+        self.server.metrics.received_bytes(len(data))
         if len(data) > self.server.settings.max_datagram:
             self.reject("oversize", address, now, f"{len(data)} bytes")
             return
@@ -85,7 +83,7 @@ class ControlHandler:
         except ProtocolError as exc:
             self.reject(f"malformed_{type(exc).__name__}", address, now, str(exc))
             return
-        metrics.pdus_in.labels("AuthTrailerPdu").inc()
+        self.server.metrics.received("AuthTrailerPdu")
         for pdu in pdus:
             try:
                 self._dispatch(session, pdu, address, now)
@@ -120,8 +118,7 @@ class ControlHandler:
             raise AuthRejected("needs_session")
 
     def _count_in(self, pdu: AnyPdu) -> None:
-        self.server.metrics.pdus_in.labels(type(pdu).__name__).inc()
-        self.server.metrics.totals["pdus_in"] += 1
+        self.server.metrics.received(type(pdu).__name__)
 
     def _dispatch(self, session: Session, pdu: AnyPdu, address: Address, now: float) -> None:
         server = self.server
@@ -145,6 +142,7 @@ class ControlHandler:
             datagrams, gone = server.nack(pdu.channel, pdu.ranges)
             if datagrams:
                 server.pending.unicast.append((address, datagrams))
+                server.pending.kinds["resent_event"] += len(datagrams)
             if gone is not None:
                 server.pending.reply(address, gone)
         elif isinstance(pdu, LeavePdu):

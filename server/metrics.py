@@ -68,16 +68,20 @@ class ServerMetrics:
         return stop
 
     # ------------------------------------------------------------------ counting
-    def received(self, kind: str, n_pdus: int, n_bytes: int) -> None:
-        self.pdus_in.labels(kind).inc(n_pdus)
+    def received(self, kind: str) -> None:
+        self.pdus_in.labels(kind).inc()
+        self.totals["pdus_in"] += 1
+
+    def received_bytes(self, n_bytes: int) -> None:
         self.bytes_in.inc(n_bytes)
-        self.totals["pdus_in"] += n_pdus
         self.totals["bytes_in"] += n_bytes
 
-    def sent(self, kind: str, n_pdus: int, n_bytes: int) -> None:
+    def sent(self, kind: str, n_pdus: int) -> None:
         self.pdus_out.labels(kind).inc(n_pdus)
-        self.bytes_out.inc(n_bytes)
         self.totals["pdus_out"] += n_pdus
+
+    def sent_bytes(self, n_bytes: int) -> None:
+        self.bytes_out.inc(n_bytes)
         self.totals["bytes_out"] += n_bytes
 
     def reject(self, reason: str, n: int = 1) -> None:

@@ -86,13 +86,16 @@ class TickLoop:
             session_group = self.sender.config.group
             if outbox.events:
                 await self.sender.send(outbox.events, session_group)
-                metrics.sent("event", len(outbox.events), sum(map(len, outbox.events)))
+                metrics.sent_bytes(sum(map(len, outbox.events)))
             for (address, _port), datagrams, n in outbox.multicast:
                 await self.sender.send(datagrams, address)
-                metrics.sent("EntityStatePdu", n, sum(map(len, datagrams)))
+                metrics.sent("EntityStatePdu", n)
+                metrics.sent_bytes(sum(map(len, datagrams)))
             for address, datagrams in outbox.unicast:
                 self.control.send(datagrams, address)
-                metrics.sent("unicast", len(datagrams), sum(map(len, datagrams)))
+                metrics.sent_bytes(sum(map(len, datagrams)))
+            for kind, n in outbox.kinds.items():
+                metrics.sent(kind, n)
         except TransportError as exc:
             metrics.reject("send_error")
             self.log.warning("send_failed", error=str(exc))
