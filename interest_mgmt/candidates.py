@@ -24,23 +24,30 @@ class NearPairs:
     along: np.ndarray
 
 
-def near_pairs(positions: np.ndarray, order: np.ndarray, flat: np.ndarray, row: np.ndarray,
+def sorted_columns(positions: np.ndarray, order: np.ndarray) -> list[np.ndarray]:
+    """Entity coordinates in table order, one contiguous column per axis that varies (a
+    constant z is left out: its offsets are exactly 0)."""
+    z = positions[:, 2]
+    planar = len(z) > 0 and z.min() == z.max()
+    return [np.ascontiguousarray(positions[order, axis]) for axis in range(2 if planar else 3)]
+
+
+def near_pairs(columns: list[np.ndarray], flat: np.ndarray, row: np.ndarray,
                observer_pos: np.ndarray, forward: np.ndarray, cone_cos: np.ndarray,
                sphere: np.ndarray, visual: np.ndarray, self_at: np.ndarray) -> NearPairs:
-    """Cut candidates ``order[flat]`` of observer rows ``row``.
+    """Cut candidates at table positions ``flat`` of observer rows ``row``.
 
-    ``observer_pos``, ``forward``, ``cone_cos`` (float64), ``sphere`` and ``visual`` (radii)
-    and ``self_at`` (the observer's own position in ``order``) are per observer row.
+    ``columns`` come from :func:`sorted_columns`; ``observer_pos``, ``forward``, ``cone_cos``
+    (float64), ``sphere`` and ``visual`` (radii) and ``self_at`` (the observer's own position
+    in the table order) are per observer row.
     """
     # few buffers of the candidates' length, reused through ``out=``: this loop touches
     # ~40k candidates per tick, and fresh temporaries cost page faults and cache misses
     k = len(flat)
     delta, scratch = np.empty(k), np.empty(k)
     d2, along = np.empty(k), np.zeros(k)
-    z = positions[:, 2]
-    planar = len(z) > 0 and z.min() == z.max()  # then z offsets are exactly 0
-    for axis in (0, 1) if planar else (0, 1, 2):
-        np.take(np.ascontiguousarray(positions[order, axis]), flat, out=delta)
+    for axis, column in enumerate(columns):
+        np.take(column, flat, out=delta)
         delta -= np.take(np.ascontiguousarray(observer_pos[:, axis]), row, out=scratch)
         np.take(np.ascontiguousarray(forward[:, axis]), row, out=scratch)
         scratch *= delta

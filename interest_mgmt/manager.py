@@ -36,7 +36,7 @@ from .awareness import (
     ground_cone,
 )
 from .building import Building
-from .candidates import near_pairs
+from .candidates import near_pairs, sorted_columns
 from .cell_table import CellTable, Spans, TableGrid, build_cell_table, expand, fit_grid
 from .csr import Csr, csr_from_sorted_rows, expand_ranges
 from .dynamic_grid import CellSplits, SplitPolicy
@@ -296,18 +296,22 @@ class InterestManager:
         owner, first, count, wedges = self._ranges(positions, rooms, table, sphere, visual,
                                                    forward, cone_cos)
         self_at = table.position_of(subs)
+        columns = sorted_columns(positions, table.order)
+        observer_pos = positions[subs]
         # candidates in chunks small enough for their working arrays to stay in cache
         ends = np.cumsum(count)
         cuts = np.searchsorted(ends, np.arange(self.config.match_chunk, int(ends[-1]) if len(
             ends) else 0, self.config.match_chunk), side="right")
-        parts = [self._match_chunk(positions, rooms, profile, table, forward, radii, self_at,
-                                   wedges, owner[a:b], first[a:b], count[a:b])
+        parts = [self._match_chunk(positions, rooms, profile, table, columns, observer_pos,
+                                   forward, radii, self_at, wedges, owner[a:b], first[a:b],
+                                   count[a:b])
                  for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(count)], strict=True)]
         row, ent, level, aura = (np.concatenate(c) for c in zip(*parts, strict=True))
         return csr_from_sorted_rows(row, ent, len(subs), level), aura
 
     def _match_chunk(self, positions: np.ndarray, rooms: np.ndarray, profile: AwarenessProfile,
-                     table: CellTable, forward: np.ndarray, radii: tuple[np.ndarray, ...],
+                     table: CellTable, columns: list[np.ndarray], observer_pos: np.ndarray,
+                     forward: np.ndarray, radii: tuple[np.ndarray, ...],
                      self_at: np.ndarray, wedges: Wedges | None, owner: np.ndarray,
                      first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, ...]:
         """(row, entity, levels, aura bits) of the perceived pairs among some ranges."""
@@ -315,8 +319,8 @@ class InterestManager:
         sphere, visual, _, cone64 = radii
         flat = expand(first, count)
         row = np.repeat(owner, count)
-        near = near_pairs(positions, table.order, flat, row, positions[subs], forward, cone64,
-                          sphere, visual, self_at)
+        near = near_pairs(columns, flat, row, observer_pos, forward, cone64, sphere, visual,
+                          self_at)
         row, ent = row[near.hit], table.order[flat[near.hit]]
         observer = subs[row]
         level, aura = awareness_levels(np.sqrt(near.d2).astype(np.float32), near.along,
