@@ -56,14 +56,15 @@ async def test_late_joiner_gets_a_consistent_snapshot_then_the_stream(netns) -> 
                 welcome = await late.join()  # joined the session group before the snapshot
                 header, states = await late_join_snapshot(welcome.session_token)
                 await _churn(3)
-                await late.wait_for(lambda: len(late.events.of_type(RemoveEntityPdu)) >= 3,
-                                    what="live events after the snapshot")
+                seq = header["channels"][0]
+                await late.wait_for(lambda: sum(isinstance(p, RemoveEntityPdu) and s > seq
+                                                for s, p in late.events.by_sequence.items())
+                                    >= 3, what="live events after the snapshot")
         assert header["v"] == 1 and header["entities"] == len(states)
         assert header["world_hash"] == welcome.world_hash
         ids = {tuple(s.entity_id) for s in states}
         assert len(ids) == len(states) == 56 + 2  # the world plus both avatars
         assert tuple(welcome.avatar) in ids
-        seq = header["channels"][0]
         after = sorted(s for s in late.events.by_sequence if s > seq)
         # no gap and no duplicate from the snapshot's sequence on
         assert after == list(range(seq + 1, seq + 1 + len(after))) and len(after) >= 6
