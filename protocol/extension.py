@@ -16,6 +16,7 @@ field's type hint (finite floats, list limits from ``field(metadata={"max_len": 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import struct
 import typing
 from collections.abc import Callable
@@ -124,11 +125,36 @@ class ExtensionPdu:
                 f"this build reads {cls.SCHEMA_VERSION}"
             )
         try:
-            pdu = cls(**check_fields(body, cls, json=False, path=cls.__name__, skip=("header",)))
-        except (PlainDataError, EncodeError) as exc:
+            kwargs = check_fields(body, cls, json=False, path=cls.__name__, skip=("header",))
+        except PlainDataError as exc:
             raise SchemaMismatch(str(exc)) from exc
-        object.__setattr__(pdu, "header", header)
-        return pdu
+        return _assemble(cls, header, kwargs)
+
+
+def _assemble(cls: type[ExtensionPdu], header: PduHeader, kwargs: dict[str, Any]) -> ExtensionPdu:
+    """Build a decoded PDU without validating again: ``check_fields`` just did, and the
+    header and size came off the wire (``__post_init__`` would repeat all of it)."""
+    pdu = object.__new__(cls)
+    object.__setattr__(pdu, "header", header)
+    for name, default in _defaults(cls):
+        if name in kwargs:
+            value = kwargs[name]
+        elif isinstance(default, dataclasses.Field):
+            value = default.default_factory()  # type: ignore[misc]
+        else:
+            value = default
+        object.__setattr__(pdu, name, value)
+    return pdu
+
+
+@functools.cache
+def _defaults(cls: type[ExtensionPdu]) -> tuple[tuple[str, Any], ...]:
+    """Each body field with its default value (or its field, when it has a factory)."""
+    return tuple(
+        (f.name, f if f.default is dataclasses.MISSING else f.default)
+        for f in dataclasses.fields(cls)
+        if f.name != "header"
+    )
 
 
 def extension_pdu(pdu_type: int, version: int = 1) -> Callable[[T], T]:

@@ -2,15 +2,24 @@
 
 One converter serves both the extension PDUs' msgpack schema and the ``dve pdu`` JSON
 form, so what a user writes in JSON is checked by exactly the rules the wire uses.
+
+Converters are built once per (type, JSON or not) and cached: resolving type hints and
+dispatching on them for every value cost about a millisecond per TrackerState PDU, too
+much for a 120 Hz device stream. A converter is a closure ``(value, path) -> typed``;
+``path`` names the field for error messages only.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
+from collections.abc import Callable
 from typing import Any, Union
+
+Converter = Callable[[Any, str], Any]
 
 
 class PlainDataError(ValueError):
@@ -52,52 +61,7 @@ def to_plain(value: Any, *, json: bool = False) -> Any:
 
 def from_plain(value: Any, hint: Any, *, json: bool = False, path: str = "") -> Any:
     """Plain data to the typed value ``hint`` describes, or :class:`PlainDataError`."""
-    origin = typing.get_origin(hint)
-    if hint is Any:
-        return value
-    if origin is Union or origin is types.UnionType:
-        return _from_union(value, typing.get_args(hint), json, path)
-    if hint is type(None):
-        if value is not None:
-            raise PlainDataError(path, f"expected nothing (null), got {type(value).__name__}")
-        return None
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise PlainDataError(path, f"expected a boolean, got {type(value).__name__}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise PlainDataError(path, f"expected an integer, got {type(value).__name__}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise PlainDataError(path, f"expected a number, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise PlainDataError(path, "NaN or infinity is not allowed")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise PlainDataError(path, f"expected a string, got {type(value).__name__}")
-        return value
-    if hint is bytes:
-        return _from_bytes(value, json, path)
-    if _is_namedtuple(hint):
-        return _from_namedtuple(value, hint, json, path)
-    if dataclasses.is_dataclass(hint):
-        return hint(**check_fields(value, hint, json=json, path=path))
-    if origin in (tuple, list):
-        return _from_sequence(value, hint, origin, json, path)
-    if origin is dict:
-        key_hint, value_hint = typing.get_args(hint)
-        if not isinstance(value, dict):
-            raise PlainDataError(path, f"expected a map, got {type(value).__name__}")
-        return {
-            from_plain(k, key_hint, json=json, path=f"{path}.<key>"): from_plain(
-                v, value_hint, json=json, path=f"{path}.{k}"
-            )
-            for k, v in value.items()
-        }
-    raise TypeError(f"no plain-data rule for type {hint!r}")
+    return converter(hint, json)(value, path)
 
 
 def check_fields(
@@ -107,87 +71,204 @@ def check_fields(
 
     Unknown and missing fields are errors; ``field(metadata={"max_len": N})`` caps lists.
     """
-    if not isinstance(value, dict):
-        raise PlainDataError(path, f"expected a map, got {type(value).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
-    unknown = set(value) - set(fields)
-    if unknown:
-        raise PlainDataError(path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}")
-    kwargs: dict[str, Any] = {}
-    for name, field in fields.items():
-        where = f"{path}.{name}" if path else name
-        if name not in value:
-            has_default = field.default is not dataclasses.MISSING
-            if not has_default and field.default_factory is dataclasses.MISSING:
-                raise PlainDataError(where, "missing")
-            continue
-        item = from_plain(value[name], hints[name], json=json, path=where)
-        max_len = field.metadata.get("max_len")
-        if max_len is not None and len(item) > max_len:
-            raise PlainDataError(where, f"{len(item)} items, at most {max_len} allowed")
-        kwargs[name] = item
-    return kwargs
+    return _fields_converter(cls, json, skip)(value, path)
 
 
-def _from_union(value: Any, options: tuple[Any, ...], json: bool, path: str) -> Any:
-    errors: list[str] = []
-    for option in options:
-        try:
-            return from_plain(value, option, json=json, path=path)
-        except PlainDataError as exc:
-            errors.append(str(exc))
-    raise PlainDataError(path, "fits none of: " + "; ".join(errors))
+@functools.cache
+def converter(hint: Any, json: bool) -> Converter:
+    """The cached converter for one type hint."""
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return lambda value, path: value
+    if origin is Union or origin is types.UnionType:
+        return _union(tuple(converter(option, json) for option in typing.get_args(hint)))
+    if hint in _SCALARS:
+        return _SCALARS[hint]
+    if hint is bytes:
+        return _hex_bytes if json else _raw_bytes
+    if _is_namedtuple(hint):
+        return _namedtuple(hint, json)
+    if dataclasses.is_dataclass(hint):
+        fields = _fields_converter(hint, json, ())
+        return lambda value, path: hint(**fields(value, path))
+    if origin in (tuple, list):
+        return _sequence(hint, origin, json)
+    if origin is dict:
+        key_hint, value_hint = typing.get_args(hint)
+        return _mapping(converter(key_hint, json), converter(value_hint, json))
+    raise TypeError(f"no plain-data rule for type {hint!r}")
 
 
-def _from_bytes(value: Any, json: bool, path: str) -> bytes:
-    if json and isinstance(value, str):
+def _fail(path: str, expected: str, value: Any) -> PlainDataError:
+    return PlainDataError(path, f"expected {expected}, got {type(value).__name__}")
+
+
+def _none(value: Any, path: str) -> None:
+    if value is not None:
+        raise _fail(path, "nothing (null)", value)
+
+
+def _bool(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise _fail(path, "a boolean", value)
+    return value
+
+
+def _int(value: Any, path: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, "an integer", value)
+    return value
+
+
+def _float(value: Any, path: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(path, "a number", value)
+    if not math.isfinite(value):
+        raise PlainDataError(path, "NaN or infinity is not allowed")
+    return float(value)
+
+
+def _str(value: Any, path: str) -> str:
+    if not isinstance(value, str):
+        raise _fail(path, "a string", value)
+    return value
+
+
+_SCALARS: dict[Any, Converter] = {
+    type(None): _none,
+    bool: _bool,
+    int: _int,
+    float: _float,
+    str: _str,
+}
+
+
+def _raw_bytes(value: Any, path: str) -> bytes:
+    if isinstance(value, bytes):
+        return value
+    raise _fail(path, "bytes", value)
+
+
+def _hex_bytes(value: Any, path: str) -> bytes:
+    if isinstance(value, str):
         try:
             return bytes.fromhex(value)
         except ValueError as exc:
             raise PlainDataError(path, "expected hex digits") from exc
-    if isinstance(value, bytes):
-        return value
-    raise PlainDataError(path, f"expected bytes, got {type(value).__name__}")
+    return _raw_bytes(value, path)
 
 
-def _from_namedtuple(value: Any, hint: Any, json: bool, path: str) -> Any:
+def _union(options: tuple[Converter, ...]) -> Converter:
+    def convert(value: Any, path: str) -> Any:
+        errors: list[str] = []
+        for option in options:
+            try:
+                return option(value, path)
+            except PlainDataError as exc:
+                errors.append(str(exc))
+        raise PlainDataError(path, "fits none of: " + "; ".join(errors))
+
+    return convert
+
+
+def _namedtuple(hint: Any, json: bool) -> Converter:
     hints = typing.get_type_hints(hint)
     names = hint._fields
-    if isinstance(value, dict):
-        unknown = set(value) - set(names)
-        if unknown:
-            raise PlainDataError(path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}")
-        items = {
-            k: from_plain(v, hints[k], json=json, path=f"{path}.{k}") for k, v in value.items()
-        }
-        try:
-            return hint(**items)
-        except TypeError as exc:
-            raise PlainDataError(path, str(exc)) from exc
-    if not isinstance(value, list | tuple):
-        raise PlainDataError(path, f"expected a {hint.__name__} (list or map)")
-    if len(value) != len(names):
-        raise PlainDataError(
-            path, f"expected {len(names)} values for {hint.__name__}, got {len(value)}"
-        )
-    return hint._make(
-        from_plain(v, hints[k], json=json, path=f"{path}.{k}")
-        for k, v in zip(names, value, strict=True)
-    )
+    items = tuple((name, converter(hints[name], json)) for name in names)
+    make = hint._make
+
+    def convert(value: Any, path: str) -> Any:
+        if isinstance(value, dict):
+            unknown = set(value) - set(names)
+            if unknown:
+                raise PlainDataError(
+                    path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}"
+                )
+            by_name = dict(items)
+            typed = {k: by_name[k](v, f"{path}.{k}") for k, v in value.items()}
+            try:
+                return hint(**typed)
+            except TypeError as exc:
+                raise PlainDataError(path, str(exc)) from exc
+        if not isinstance(value, list | tuple):
+            raise PlainDataError(path, f"expected a {hint.__name__} (list or map)")
+        if len(value) != len(names):
+            raise PlainDataError(
+                path, f"expected {len(names)} values for {hint.__name__}, got {len(value)}"
+            )
+        return make(conv(v, f"{path}.{name}") for (name, conv), v in zip(items, value, strict=True))
+
+    return convert
 
 
-def _from_sequence(value: Any, hint: Any, origin: Any, json: bool, path: str) -> Any:
-    if not isinstance(value, list | tuple):
-        raise PlainDataError(path, f"expected a list, got {type(value).__name__}")
+def _sequence(hint: Any, origin: Any, json: bool) -> Converter:
     args = typing.get_args(hint)
     if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
-        if len(value) != len(args):
-            raise PlainDataError(path, f"expected {len(args)} values, got {len(value)}")
-        return tuple(
-            from_plain(v, a, json=json, path=f"{path}[{i}]")
-            for i, (v, a) in enumerate(zip(value, args, strict=True))
+        parts = tuple(converter(arg, json) for arg in args)
+
+        def fixed(value: Any, path: str) -> tuple[Any, ...]:
+            if not isinstance(value, list | tuple):
+                raise _fail(path, "a list", value)
+            if len(value) != len(parts):
+                raise PlainDataError(path, f"expected {len(parts)} values, got {len(value)}")
+            return tuple(
+                conv(v, f"{path}[{i}]")
+                for i, (conv, v) in enumerate(zip(parts, value, strict=True))
+            )
+
+        return fixed
+    item = converter(args[0], json) if args else converter(Any, json)
+    make = tuple if origin is tuple else list
+
+    def varying(value: Any, path: str) -> Any:
+        if not isinstance(value, list | tuple):
+            raise _fail(path, "a list", value)
+        return make(item(v, f"{path}[{i}]") for i, v in enumerate(value))
+
+    return varying
+
+
+def _mapping(key: Converter, item: Converter) -> Converter:
+    def convert(value: Any, path: str) -> dict[Any, Any]:
+        if not isinstance(value, dict):
+            raise _fail(path, "a map", value)
+        return {key(k, f"{path}.<key>"): item(v, f"{path}.{k}") for k, v in value.items()}
+
+    return convert
+
+
+@functools.cache
+def _fields_converter(cls: Any, json: bool, skip: tuple[str, ...]) -> Converter:
+    hints = typing.get_type_hints(cls)
+    table = tuple(
+        (
+            f.name,
+            converter(hints[f.name], json),
+            f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING,
+            f.metadata.get("max_len"),
         )
-    item_hint = args[0] if args else Any
-    items = [from_plain(v, item_hint, json=json, path=f"{path}[{i}]") for i, v in enumerate(value)]
-    return tuple(items) if origin is tuple else items
+        for f in dataclasses.fields(cls)
+        if f.name not in skip
+    )
+    known = frozenset(name for name, *_ in table)
+
+    def convert(value: Any, path: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise _fail(path, "a map", value)
+        if not known.issuperset(value):
+            unknown = set(value) - known
+            raise PlainDataError(path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}")
+        kwargs: dict[str, Any] = {}
+        for name, conv, optional, max_len in table:
+            if name not in value:
+                if not optional:
+                    raise PlainDataError(f"{path}.{name}" if path else name, "missing")
+                continue
+            where = f"{path}.{name}" if path else name
+            item = conv(value[name], where)
+            if max_len is not None and len(item) > max_len:
+                raise PlainDataError(where, f"{len(item)} items, at most {max_len} allowed")
+            kwargs[name] = item
+        return kwargs
+
+    return convert
