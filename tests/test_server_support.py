@@ -98,6 +98,7 @@ def run_server(ns: NetNamespace, *args: str, env: dict[str, str] | None = None
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait(5)
+        print(f"--- server log (exit {process.returncode}) ---\n{log.read_text()[-4000:]}")
         log.unlink(missing_ok=True)
 
 
