@@ -55,9 +55,10 @@ class ExtensionPdu:
     header: PduHeader = field(default_factory=PduHeader, compare=False)
 
     def __post_init__(self) -> None:
+        plain = self.body()
         try:
             checked = check_fields(
-                self.body(), type(self), json=False, path=type(self).__name__, skip=("header",)
+                plain, type(self), json=False, path=type(self).__name__, skip=("header",)
             )
         except PlainDataError as exc:
             raise EncodeError(str(exc)) from exc
@@ -65,7 +66,7 @@ class ExtensionPdu:
             object.__setattr__(self, name, value)
         try:
             HEADER.pack(*PduHeader._make(self.header))
-            body = self._pack_body()
+            body = self._pack_body(plain)
         except (struct.error, OverflowError, UnicodeEncodeError, TypeError, ValueError) as exc:
             raise EncodeError(f"{type(self).__name__}: {exc}") from exc
         size = HEADER_SIZE + len(body)
@@ -84,8 +85,9 @@ class ExtensionPdu:
             if f.name != "header"
         }
 
-    def _pack_body(self) -> bytes:
-        return msgpack.packb({"v": self.SCHEMA_VERSION, **self.body()}, use_bin_type=True)
+    def _pack_body(self, plain: dict[str, Any] | None = None) -> bytes:
+        body = self.body() if plain is None else plain
+        return msgpack.packb({"v": self.SCHEMA_VERSION, **body}, use_bin_type=True)
 
     def encode(self) -> bytes:
         body = self._pack_body()

@@ -40,6 +40,9 @@ def to_plain(value: Any, *, json: bool = False) -> Any:
     NamedTuples become lists (compact on the wire) or, for JSON, maps with their field
     names; bytes stay bytes, or become hex strings for JSON.
     """
+    kind = type(value)
+    if kind in _LEAVES:
+        return value
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {
             f.name: to_plain(getattr(value, f.name), json=json) for f in dataclasses.fields(value)
@@ -57,6 +60,10 @@ def to_plain(value: Any, *, json: bool = False) -> Any:
     if isinstance(value, int) and not isinstance(value, bool):
         return int(value)  # IntEnum members travel as plain numbers
     return value
+
+
+#: Types that are plain data already (checked first: they are most of the leaves).
+_LEAVES = frozenset({float, str, bool, type(None), int})
 
 
 def from_plain(value: Any, hint: Any, *, json: bool = False, path: str = "") -> Any:
