@@ -137,6 +137,8 @@ class Server:
         self.relay_bodies = np.zeros(0, np.int64)
         self.relay_sessions: list[Session] = []
         self.pending = Outbox()
+        #: Where the late-join snapshot is served (the daemon sets the bound port).
+        self.world_url = f"tcp://{settings.iface}:{settings.snapshot_port}"
         self._request_id = 0
         self._count_entities()
 
@@ -186,7 +188,7 @@ class Server:
             nonce=nonce, session_token=session.token, site=session.site,
             application=session.application, avatar=avatar_entity,
             group_plan=group_plan(self.interest), world_hash=self.world_hash,
-            world_url=f"tcp://{s.iface}:{s.snapshot_port}", simulation_time=self.world.time,
+            world_url=self.world_url, simulation_time=self.world.time,
             heartbeat_interval=s.heartbeat_interval, timeout=s.timeout,
         )
         self._count_entities()

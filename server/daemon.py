@@ -155,6 +155,7 @@ class Daemon:
             running.add_signal_handler(signum, tick.stopping.set)
         running.add_signal_handler(signal.SIGHUP, self.reload)
         snapshot_port = tcp.sockets[0].getsockname()[1]
+        server.world_url = f"tcp://{s.iface}:{snapshot_port}"
         where = {"control": f"udp://{s.iface}:{control.local_address[1]}",
                  "session_group": f"{s.group_base}:{s.port}",
                  "snapshots": f"tcp://{s.iface}:{snapshot_port}",
