@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from dve.interest_mgmt.awareness import AwarenessProfile, Medium, ground_cone
 from dve.interest_mgmt.budget import RateLod, UpdateScheduler
-from dve.interest_mgmt.building import grid_building
+from dve.interest_mgmt.building import build_building, grid_building
 from dve.interest_mgmt.cell_table import build_cell_table, expand, fit_grid
 from dve.interest_mgmt.csr import csr_from_sorted_rows
 from dve.interest_mgmt.grid import GridSpec
@@ -216,3 +216,34 @@ def test_reused_spans_keep_recall_while_walking_and_turning() -> None:
         order = np.lexsort((got.indices, got.row_ids()))
         assert np.array_equal(got.offsets, want.offsets)
         assert np.array_equal(got.indices[order], want.indices)
+
+
+def test_floor_hole_opens_the_room_above_and_its_pvs() -> None:
+    # ground floor: lobby | office; upstairs: gallery above the lobby (floor hole), loft beside
+    names = ["lobby", "office", "gallery", "loft"]
+    lo = np.array([[0, 0, 0], [10.2, 0, 0], [0, 0, 3.2], [10.2, 0, 3.2]], float)
+    hi = lo + np.array([10.0, 10.0, 3.0])
+    portals = [
+        ("door", "lobby", "office", np.array([10.1, 5.0, 1.1]), np.array([1.0, 0, 0]), 1.2, 2.2),
+        ("hole", "lobby", "gallery", np.array([5.0, 5.0, 3.1]), np.array([0, 0, 1.0]), 4.0, 4.0),
+        ("arch", "gallery", "loft", np.array([10.1, 5.0, 4.3]), np.array([1.0, 0, 0]), 1.2, 2.2),
+    ]
+    building = build_building(names, lo, hi, portals)
+    rng = np.random.default_rng(11)
+    n = 400
+    room = rng.integers(0, 4, n)
+    pos = lo[room] + rng.uniform(0.05, 0.95, (n, 3)) * (hi[room] - lo[room])
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    profile = AwarenessProfile.uniform(n, (1, 3, 5, 1.5), (30, 20, 25, 1.5), (30, 15, 25, 1))
+    subs = np.flatnonzero(room == 0)[:60]  # eyes in the lobby, under the hole
+    got = InterestManager(InterestConfig(grid=GridSpec(20.0)), building, subs).update(
+        pos, q, profile).relevant
+    want, _ = AwarenessOracle(building).compute(pos, q, profile, subs)
+    got_keys, want_keys = got.row_ids() * n + got.indices, want.row_ids() * n + want.indices
+    assert np.isin(want_keys, got_keys).all()
+    order = np.argsort(got_keys)
+    matched = got.values[order][np.searchsorted(got_keys[order], want_keys)]
+    assert (matched >= want.values - 1e-6).all()  # vision through the hole is not cut
+    seen_above = (room[want.indices] >= 2) & (want.values[:, Medium.VISUAL] > 0)
+    assert seen_above.any()  # the oracle does see upstairs through the hole
