@@ -398,6 +398,10 @@ class Server:
         """Remove server-owned bodies that left the world or went non-finite (a sim fault
         must not stop publishing for everyone)."""
         w = self.world
+        extent = max(np.abs(w.position).max(initial=0.0), np.abs(w.linear_velocity).max(
+            initial=0.0))
+        if extent <= WORLD_LIMIT and np.isfinite(w.orientation.sum()):
+            return  # the common case: one reduction per column, no per-row masks
         bad = ~(np.abs(w.position) <= WORLD_LIMIT).all(axis=1)
         bad |= ~(np.abs(w.linear_velocity) <= WORLD_LIMIT).all(axis=1)
         bad |= ~np.isfinite(w.orientation).all(axis=1)

@@ -66,6 +66,13 @@ class Publisher:
         self.manager = InterestManager(config, building, self.subscribers)
         self._profile: AwarenessProfile | None = None
         self.last: TickResult | None = None
+        self._endpoints: dict[int, tuple[str, int]] = {}  # group -> (address, port)
+
+    def _endpoint(self, group: int) -> tuple[str, int]:
+        address = self._endpoints.get(group)
+        if address is None:
+            address = self._endpoints[group] = self.manager.endpoint(group)
+        return address
 
     def set_subscribers(self, rows: np.ndarray) -> None:
         """Avatar rows of the clients that need relaying (rebuilt when the set changes)."""
@@ -102,7 +109,7 @@ class Publisher:
         for group, start, end in zip(sorted_groups[starts].tolist(), starts.tolist(),
                                      ends.tolist(), strict=True):
             part = block[start * ESPDU_SIZE:end * ESPDU_SIZE]
-            out.append(Outgoing(self.manager.endpoint(group),
+            out.append(Outgoing(self._endpoint(group),
                                 bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start))
         return out
 
