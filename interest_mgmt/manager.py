@@ -394,7 +394,7 @@ class InterestManager:
                                       np.unique(np.concatenate(keep)), rows)
 
     def _grid_keys(self, units: np.ndarray, rows: np.ndarray, radius: float) -> np.ndarray:
-        if self.splits is None:
+        if self.splits is None or len(self.splits.keys) == 0:  # no cell split: plain grid
             return region_group_keys(self.config.grid, self.config.grid_pool, self.membership,
                                      units, rows, radius)
         owner, groups = self.splits.region_groups(units, radius, self.config.grid_pool,
