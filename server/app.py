@@ -32,6 +32,7 @@ from dve.protocol.pdus import (
     CreateEntityPdu,
     EntityStatePdu,
     RemoveEntityPdu,
+    SignalPdu,
     StopFreezePdu,
     TransferOwnershipPdu,
 )
@@ -285,6 +286,14 @@ class Server:
                                      pdu.tool_position, pdu.tool_orientation)
         if created is not None:
             self._announce_created(created)
+
+    def chat(self, session: Session, pdu: SignalPdu) -> bool:
+        """Announce a client's Signal (text chat) unchanged as an event, if it speaks as its
+        own avatar."""
+        if session.avatar is None or self.table.body_of(pdu.entity_id) != session.avatar:
+            return False
+        self.emit(pdu)
+        return True
 
     def owned_state(self, session: Session, pdu: EntityStatePdu) -> bool:
         """Apply an Entity State PDU for an object the client owns; False if it does not."""

@@ -23,7 +23,7 @@ from dve.protocol.extension import (
     StatusRequestPdu,
     TrackerStatePdu,
 )
-from dve.protocol.pdus import EntityStatePdu, TransferOwnershipPdu
+from dve.protocol.pdus import EntityStatePdu, SignalPdu, TransferOwnershipPdu
 from dve.protocol.transport import Address
 from dve.sim.errors import SimError
 
@@ -145,6 +145,9 @@ class ControlHandler:
                 server.pending.kinds["resent_event"] += len(datagrams)
             if gone is not None:
                 server.pending.reply(address, gone)
+        elif isinstance(pdu, SignalPdu):
+            if not server.chat(session, pdu):
+                self.reject("not_owner", address, now, "Signal from another entity")
         elif isinstance(pdu, LeavePdu):
             server.leave(session, "leave")
         elif isinstance(pdu, StatusRequestPdu):

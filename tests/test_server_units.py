@@ -20,7 +20,7 @@ from dve.protocol.extension import (
     TrackerSensor,
     TrackerStatePdu,
 )
-from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu
+from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu, SignalPdu
 from dve.protocol.records import EntityId
 from dve.server.app import OutOfWorld, Server, load_server_world
 from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
@@ -327,3 +327,15 @@ def test_joins_beyond_max_clients_are_refused(world_source) -> None:
     with pytest.raises(SessionLimitError):
         server.join(3, "c", ("127.0.0.1", 3), True, True, 0.0)
     assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.1).nonce == 1  # a repeat is fine
+
+
+def test_chat_signal_is_announced_unchanged_only_from_the_own_avatar(world_source) -> None:
+    server = _server(world_source)
+    a = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    b = server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    session = server.sessions.get(a.session_token)
+    line = SignalPdu(entity_id=a.avatar, encoding_scheme=0x4000, data=b"hallo")
+    assert server.chat(session, line)
+    assert not server.chat(session, line.replace(entity_id=b.avatar))
+    events = [decode_datagram(e)[1] for e in server.tick().events]
+    assert [e for e in events if isinstance(e, SignalPdu)] == [line]
