@@ -33,11 +33,10 @@ from .awareness import (
     awareness_levels,
     forward_vectors,
     gate_radii,
-    ground_cone,
 )
 from .building import Building
 from .candidates import near_pairs, sorted_columns
-from .cell_table import CellTable, Spans, TableGrid, build_cell_table, expand, fit_grid
+from .cell_table import CellTable, Spans, build_cell_table, expand, fit_grid
 from .csr import Csr, csr_from_sorted_rows, expand_ranges
 from .dynamic_grid import CellSplits, SplitPolicy
 from .errors import GridConfigError, ShapeMismatchError
@@ -47,6 +46,7 @@ from .groups import GroupPool
 from .keysets import HysteresisMembership, MembershipChanges
 from .pvs import compute_pvs, hop_reach
 from .sightlines import RoomPortals, Wedges, trace_wedges
+from .span_cache import SpanCache
 
 _SEE, _HEAR = np.uint8(1), np.uint8(2)
 
@@ -91,18 +91,6 @@ class Visibility:
         return cls(pvs, hear, csr_from_sorted_rows(rows, cols, building.n_rooms))
 
 
-@dataclass
-class _SpanCache:
-    """Cell spans of every subscriber and where (and facing where) they were computed."""
-
-    grid: TableGrid
-    sphere: np.ndarray  # the radii they were computed for (the cached radii array itself)
-    anchor: np.ndarray
-    heading: np.ndarray
-    half: np.ndarray
-    spans: Spans
-
-
 @dataclass(frozen=True)
 class TickResult:
     """What one tick of interest management decides."""
@@ -135,7 +123,7 @@ class InterestManager:
         self._radii: tuple[AwarenessProfile, tuple[np.ndarray, ...]] | None = None
         self._publish: tuple[tuple[np.ndarray, np.ndarray], np.ndarray] | None = None
         self._order: np.ndarray | None = None  # last tick's cell-table order (a sort hint)
-        self._span_cache: _SpanCache | None = None
+        self._span_cache = SpanCache(config.span_skin, config.span_turn)
 
     def endpoint(self, group: int) -> tuple[str, int]:
         """(address, port) of a global group id."""
@@ -220,7 +208,8 @@ class InterestManager:
         outdoors, rooms seen or heard indoors (and the indoor subscribers' wedges of sight)."""
         sub_room = rooms[self.subscribers]
         out_rows = np.flatnonzero(sub_room < 0)
-        spans = self._spans(table.grid, positions, sphere, visual, forward, cone_cos)
+        spans = self._span_cache.spans(table.grid, positions[self.subscribers, :2], sphere,
+                                       visual, forward, cone_cos)
         owner, first, count = table.resolve(Spans(spans.first_cell[out_rows],
                                                   spans.end_cell[out_rows], spans.valid[out_rows]))
         owner = out_rows[owner]
@@ -243,52 +232,12 @@ class InterestManager:
         return (owner[order], np.concatenate([first, in_first])[order],
                 np.concatenate([count, in_count])[order], wedges)
 
-    def _spans(self, grid: TableGrid, positions: np.ndarray, sphere: np.ndarray,
-               visual: np.ndarray, forward: np.ndarray, cone_cos: np.ndarray) -> Spans:
-        """Every subscriber's cell spans, recomputed only for those that moved more than the
-        skin or turned more than the angular skin since theirs were computed (spans are grown
-        by both, so they stay a superset until then), or when the grid or radii changed."""
-        skin, turn = self.config.span_skin, self.config.span_turn
-        xy = positions[self.subscribers, :2]
-        heading, half = ground_cone(forward, cone_cos)
-        cache = self._span_cache
-        if cache is None or cache.grid is not grid or cache.sphere is not sphere:
-            stale = np.arange(len(xy))
-        else:
-            moved = np.hypot(xy[:, 0] - cache.anchor[:, 0], xy[:, 1] - cache.anchor[:, 1])
-            turned = np.abs((heading - cache.heading + np.pi) % (2 * np.pi) - np.pi)
-            turned += np.maximum(half - cache.half, 0.0)
-            stale = np.flatnonzero((moved > skin) | (turned > turn))
-            if len(stale) == 0:
-                return cache.spans
-        fresh = grid.spans(xy[stale], sphere[stale], visual[stale], heading[stale],
-                           half[stale] + turn, skin)
-        if cache is None or len(stale) == len(xy) or (
-                fresh.valid.shape[1] > cache.spans.valid.shape[1]):
-            if len(stale) < len(xy):  # rows must line up: start over for everyone
-                return self._spans_from_scratch(grid, xy, sphere, visual, heading, half)
-            self._span_cache = _SpanCache(grid, sphere, xy, heading, half, fresh)
-            return fresh
-        fresh = fresh.widen(cache.spans.valid.shape[1])
-        for name in ("first_cell", "end_cell", "valid"):
-            getattr(cache.spans, name)[stale] = getattr(fresh, name)
-        cache.anchor[stale], cache.heading[stale], cache.half[stale] = (
-            xy[stale], heading[stale], half[stale])
-        return cache.spans
-
-    def _spans_from_scratch(self, grid: TableGrid, xy: np.ndarray, sphere: np.ndarray,
-                            visual: np.ndarray, heading: np.ndarray, half: np.ndarray) -> Spans:
-        skin, turn = self.config.span_skin, self.config.span_turn
-        fresh = grid.spans(xy, sphere, visual, heading, half + turn, skin)
-        self._span_cache = _SpanCache(grid, sphere, xy, heading, half, fresh)
-        return fresh
-
     def _match(self, positions: np.ndarray, orientations: np.ndarray, profile: AwarenessProfile,
                rooms: np.ndarray, radii: tuple[np.ndarray, ...]) -> tuple[Csr, np.ndarray]:
         subs = self.subscribers
         cell = self.config.match_cell or max(float(profile.focus.max()), 1e-3) / 16
         grid = fit_grid(positions[:, :2], rooms < 0, cell, cell * self.config.match_row_aspect,
-                        self._span_cache.grid if self._span_cache is not None else None)
+                        self._span_cache.grid)
         table = build_cell_table(positions[:, :2], rooms, self.n_rooms, grid, self._order)
         self._order = table.order
         sphere, visual, cone_cos, _ = radii
