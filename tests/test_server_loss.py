@@ -175,7 +175,8 @@ async def test_events_recovered_and_positions_heal_under_20_percent_loss(netns) 
                 assert lossy.resent  # some events came only through recovery
                 await lossy.heartbeat_for(3.5)  # several DR heartbeats heal lost states
                 _, truth_states = await late_join_snapshot(truth_welcome.session_token)
-            assert relay.dropped > 50
+            assert relay.dropped >= 20
+            assert 0.1 < relay.dropped / (relay.dropped + relay.passed) < 0.3
         errors = []
         # Entities at rest: a moving, bouncing ball whose last update was lost is off until
         # its next update, which is what heartbeats bound but cannot make zero.
