@@ -257,10 +257,10 @@ class DeadReckoningPublisher:
         ori_err = angle_between(believed_q, orientation)
         age = now - self.published.time
         reasons = np.zeros(self.count, np.uint8)
-        reasons[pos_err > self.position_threshold] |= PublishReason.POSITION
-        reasons[ori_err > self.orientation_threshold] |= PublishReason.ORIENTATION
-        reasons[age >= self.heartbeat] |= PublishReason.HEARTBEAT
-        reasons[jump] |= PublishReason.DISCONTINUITY
+        reasons[pos_err > self.position_threshold] |= np.uint8(PublishReason.POSITION)
+        reasons[ori_err > self.orientation_threshold] |= np.uint8(PublishReason.ORIENTATION)
+        reasons[age >= self.heartbeat] |= np.uint8(PublishReason.HEARTBEAT)
+        reasons[jump] |= np.uint8(PublishReason.DISCONTINUITY)
 
         self._score_shadows(now, position, orientation, age)
         rows = np.flatnonzero(reasons)
