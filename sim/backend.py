@@ -1,10 +1,15 @@
 """Compute backends: numpy (the reference) and OpenCL (heavy kernels on a device).
 
-``select_backend("auto")`` picks OpenCL only when an OpenCL *GPU* is present (a CPU device
-such as PoCL runs the kernels correctly but not faster than numpy); ``"numpy"`` and
-``"opencl"`` force a choice. The OpenCL backend runs the contact solver's whole sub-step
-loop on the device, sphere-sphere contacts and the position integration; the other stages
-stay on numpy. Results agree with numpy to round-off (see tests), not bit for bit.
+``select_backend("auto")`` picks OpenCL only when an OpenCL *GPU* with double precision
+is present (a CPU device such as PoCL runs the kernels correctly but not faster than
+numpy) and falls back to numpy when there is none or it cannot be set up; ``"numpy"`` and
+``"opencl"`` force a choice, and a forced ``"opencl"`` that cannot run raises
+:class:`BackendError`. The OpenCL backend offers device twins of the contact solver's
+sub-step loop, the broad-phase grid pairs (``self_pairs``), sphere-sphere, sphere-box,
+box-plane and box-box contacts and the position integration; a step runs each one that
+``collision``, ``solver`` and ``integrate`` hand to the backend. Results agree with numpy
+to round-off (tolerances in tests/test_sim_backend.py), not bit for bit; broad-phase pairs
+are identical.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ def _opencl_devices(gpu_only: bool) -> list[Any]:
                     continue
                 if device.double_fp_config:
                     found.append(device)
-    except cl.Error:
+    except cl.Error:  # no ICD loader / no platform (PLATFORM_NOT_FOUND_KHR)
         return []
     return found
 
@@ -51,20 +56,25 @@ def select_backend(name: str = "auto") -> NumpyBackend | Any:
     if not devices:
         if name == "auto":
             return NumpyBackend()
-        raise BackendError("no OpenCL device with double precision found")
+        raise BackendError("no OpenCL device with double precision found "
+                           "(is pyopencl installed with an ICD such as PoCL?)")
+    import pyopencl as cl
+
     from .opencl_backend import OpenCLBackend
 
-    return OpenCLBackend(devices[0])
+    try:
+        return OpenCLBackend(devices[0])
+    except cl.Error as exc:  # context or kernel build failed on this device
+        if name == "auto":
+            return NumpyBackend()
+        raise BackendError(f"OpenCL device {devices[0].name!r} cannot run the kernels: "
+                           f"{exc}") from exc
 
 
-def kernel_source() -> str:
-    """The OpenCL C source shipped in ``sim/data``."""
-    return (resources.files("dve.sim") / "data" / "solver_kernels.cl").read_text()
+def kernel_source(name: str) -> str:
+    """The OpenCL C source ``name`` shipped in ``sim/data``."""
+    return (resources.files("dve.sim") / "data" / name).read_text()
 
 
 def as_f64(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
-
-
-def as_i32(x: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(x, dtype=np.int32)
