@@ -15,6 +15,7 @@ import numpy as np
 
 from . import opencl_boxes, opencl_broadphase
 from .backend import as_f64, kernel_source
+from .broadphase import StaticGrid
 from .contacts import Contacts
 
 _PROGRAMS = ("solver_kernels.cl", "broadphase_kernels.cl", "box_kernels.cl")
@@ -40,6 +41,7 @@ class OpenCLBackend:
         limit = min(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
                                                device) for kernel in self.k.values())
         self.group_size = 1 << (min(limit, _MAX_GROUP).bit_length() - 1)
+        self._static: opencl_broadphase.StaticUpload | None = None
 
     # -- buffer helpers shared by the kernel modules ------------------------------------
 
@@ -81,6 +83,13 @@ class OpenCLBackend:
                    cell: float) -> tuple[np.ndarray, np.ndarray]:
         """``broadphase.self_pairs`` on the device: the same pairs in the same order."""
         return opencl_broadphase.self_pairs(self, lo, hi, cell)
+
+    def static_pairs(self, grid: StaticGrid, lo: np.ndarray,
+                     hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``grid.query(lo, hi)`` on the device; the grid is uploaded once while it lives."""
+        if self._static is None or self._static.grid is not grid:
+            self._static = opencl_broadphase.StaticUpload(self, grid)
+        return opencl_broadphase.static_pairs(self, self._static, lo, hi)
 
     def sphere_box(self, a: np.ndarray, b: np.ndarray, pos: np.ndarray, rot: np.ndarray,
                    dims: np.ndarray, margin: np.ndarray) -> Contacts:

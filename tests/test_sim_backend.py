@@ -2,8 +2,8 @@
 
 Tolerances (OpenCL double precision against numpy, both IEEE binary64):
 
-* broad phase: identical pairs in identical order (integer work plus correctly rounded
-  ``floor(x / cell)``);
+* broad phase (movers among themselves and against the static grid): identical pairs in
+  identical order (integer work plus correctly rounded ``floor(x / cell)``);
 * sphere-box, box-plane and box-box contacts: the same contact rows and feature codes,
   points, normals and depths within ``ATOL_CONTACT`` = 1e-10 m. The one allowed
   difference is a manifold reduction tie: when two clipped points span exactly the same
@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 from dve.sim import BodyKind, StepConfig, World, opencl_backend, quat, shapes, step
 from dve.sim import backend as backend_module
 from dve.sim.backend import NumpyBackend, _opencl_devices, select_backend
-from dve.sim.broadphase import self_pairs
+from dve.sim.broadphase import StaticGrid, self_pairs
 from dve.sim.contacts import Contacts
 from dve.sim.errors import BackendError
 from dve.sim.narrow_box import box_box, box_closest, box_plane
@@ -103,6 +103,21 @@ def test_grid_pairs_large_scene(device: OpenCLBackend) -> None:
     got_i, got_j = device.self_pairs(lo, hi, 0.2)
     entries = np.prod(np.floor(hi / 0.2) - np.floor(lo / 0.2) + 1, axis=1).sum()
     assert entries > device.group_size**2 and ref_i.shape[0] > 5000
+    assert np.array_equal(ref_i, got_i) and np.array_equal(ref_j, got_j)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), movers=st.integers(0, 60), cell=st.sampled_from([0.5, 1.0]))
+def test_static_grid_pairs_equal_numpy(device: OpenCLBackend, seed: int, movers: int,
+                                       cell: float) -> None:
+    rng = np.random.default_rng(seed)
+    lo_s, hi_s = _boxes(rng, 30, 3.0, (0.05, 1.0))
+    lo_s[0], hi_s[0] = (-40.0, -40.0, -1.0), (40.0, 40.0, -0.5)  # too big for the grid
+    grid = StaticGrid.build(1, cell, np.arange(30), lo_s, hi_s)
+    assert grid.large.shape[0] == 1
+    lo, hi = _boxes(rng, movers, 3.0, (0.05, 0.8))
+    ref_i, ref_j = grid.query(lo, hi)
+    got_i, got_j = device.static_pairs(grid, lo, hi)
     assert np.array_equal(ref_i, got_i) and np.array_equal(ref_j, got_j)
 
 

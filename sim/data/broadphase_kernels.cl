@@ -117,3 +117,35 @@ __kernel void scan_add(__global int *data, __global const int *block_offset, int
     int g = get_global_id(0);
     if (g < n) data[g] += block_offset[get_group_id(0)];
 }
+
+// Movers' entries (in body order, unsorted) against the sorted entries of the static grid
+// (broadphase.StaticGrid.query): binary search for the first equal key, then the run.
+__kernel void static_pairs(__global const long *key, __global const int *body,
+                           __global const long *skey, __global const int *sbody, int sn,
+                           __global const double *lo, __global const double *hi,
+                           __global const double *slo, __global const double *shi,
+                           double cell, __global int *count, __global const int *offset,
+                           __global int *out_i, __global int *out_j, int entries,
+                           int write) {
+    int e = get_global_id(0);
+    if (e >= entries) return;
+    long ke = key[e];
+    int be = body[e], first = 0, last = sn, found = 0, o = write ? offset[e] : 0;
+    while (first < last) {
+        int mid = first + (last - first) / 2;
+        if (skey[mid] < ke) first = mid + 1; else last = mid;
+    }
+    for (int f = first; f < sn && skey[f] == ke; ++f) {
+        int s = sbody[f];
+        bool keep = true;
+        for (int k = 0; k < 3 && keep; ++k) {
+            double li = lo[3 * be + k], ls = slo[3 * s + k];
+            keep = li <= shi[3 * s + k] && ls <= hi[3 * be + k]
+                   && (long)floor(fmax(li, ls) / cell) == key_coord(ke, k);
+        }
+        if (!keep) continue;
+        if (write) { out_i[o + found] = be; out_j[o + found] = s; }
+        ++found;
+    }
+    if (!write) count[e] = found;
+}
