@@ -12,7 +12,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from client_fake_server import FakeServer
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
@@ -30,6 +29,7 @@ from dve.client.servo import ServoLoop
 from dve.sim.haptics_device import Material
 from dve.sim.worldfile import load_default_world
 
+from client_fake_server import FakeServer
 from netns import NetNamespace
 
 

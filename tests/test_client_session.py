@@ -11,7 +11,6 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from client_fake_server import FakeServer
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
@@ -20,6 +19,7 @@ from dve.client.remote import entity_key
 from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu, SignalPdu
 from dve.protocol.records import EntityId
 
+from client_fake_server import FakeServer
 from netns import NetNamespace
 
 pytestmark = pytest.mark.netns

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from client_fake_server import FakeServer
 
 from dve.client.bvh import BvhError, load_bvh, parse_bvh
 from dve.client.client import Client
@@ -22,6 +21,7 @@ from dve.client.tracker import FilterSettings, TrackerFilter, run_tracker
 from dve.client.tracker_sources import BvhSource, LineSource, SyntheticSource, TrackerSample
 from dve.sim import quat
 
+from client_fake_server import FakeServer
 from netns import NetNamespace
 
 BVH = Path(__file__).parent / "data" / "client_walk.bvh"

@@ -13,7 +13,6 @@ import pickle
 import struct
 from typing import Any
 
-import pdu_strategies as ps
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -60,6 +59,8 @@ from dve.protocol.records import (
     Vector3Double,
     Vector3Float,
 )
+
+import pdu_strategies as ps
 
 SETTINGS = ps.hypothesis_settings(max_examples=60)
 

@@ -14,8 +14,6 @@ import msgpack
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from pdu_strategies import entity_ids, hypothesis_settings, tuples_of
-from pdu_strategies import plain_headers as headers
 
 from dve.protocol import errors
 from dve.protocol.codec import decode, decode_datagram, encode
@@ -46,6 +44,9 @@ from dve.protocol.extension import (
 from dve.protocol.header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader
 from dve.protocol.pdus import STANDARD_PDUS
 from dve.protocol.records import EntityId
+
+from pdu_strategies import entity_ids, hypothesis_settings, tuples_of
+from pdu_strategies import plain_headers as headers
 
 SETTINGS = hypothesis_settings(max_examples=40)
 

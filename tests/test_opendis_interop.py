@@ -22,7 +22,6 @@ import io
 import struct
 from typing import Any
 
-import pdu_strategies as ps
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -48,6 +47,8 @@ from dve.protocol.records import (
     VariableParameter,
     Vector3Float,
 )
+
+import pdu_strategies as ps
 
 opendis = pytest.importorskip("opendis")
 from opendis import dis7  # noqa: E402

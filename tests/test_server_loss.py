@@ -16,7 +16,6 @@ from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
-from test_server_support import SESSION_GROUP, TestClient, late_join_snapshot, run_server
 
 from dve.interest_mgmt.building import building_from_world
 from dve.interest_mgmt.manager import InterestManager
@@ -27,6 +26,8 @@ from dve.protocol.transport import MulticastConfig, MulticastReceiver, Multicast
 from dve.server.publishing import interest_config
 from dve.sim import load_default_world
 from dve.sim.dead_reckoning import extrapolate_euler
+
+from test_server_support import SESSION_GROUP, TestClient, late_join_snapshot, run_server
 
 pytestmark = pytest.mark.netns
 LOSS = 0.2

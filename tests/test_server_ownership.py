@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import pytest
-from test_server_support import TestClient, run_server
 
 from dve.protocol.pdus import AcknowledgePdu, EntityStatePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId, Vector3Double
 from dve.sim import load_default_world
+
+from test_server_support import TestClient, run_server
 
 pytestmark = pytest.mark.netns
 SERVER = (1, 1, 0)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import pytest
-from test_server_support import TestClient, late_join_snapshot, run_server
 
 from dve.protocol.pdus import AcknowledgePdu, StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId, Vector3Double, Vector3Float
 from dve.server.snapshot import read_snapshot, snapshot_files
 from dve.sim import load_default_world
+
+from test_server_support import TestClient, late_join_snapshot, run_server
 
 pytestmark = pytest.mark.netns
 PLACE = (4.5, 6.5, 0.25)  # free floor in the hall

@@ -5,10 +5,11 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from test_server_support import TestClient, late_join_snapshot, run_server
 
 from dve.protocol.extension import GonePdu, LeavePdu
 from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
+
+from test_server_support import TestClient, late_join_snapshot, run_server
 
 pytestmark = pytest.mark.netns
 ARGS = ("--tick-hz", "30", "--recovery-window", "64")

@@ -10,7 +10,6 @@ import urllib.request
 
 import numpy as np
 import pytest
-from test_server_support import CONTROL, TestClient, run_server
 
 from dve.protocol.codec import decode_datagram
 from dve.protocol.extension import (
@@ -21,6 +20,8 @@ from dve.protocol.extension import (
 )
 from dve.protocol.transport import UdpEndpoint
 from dve.server.auth import sign
+
+from test_server_support import CONTROL, TestClient, run_server
 
 pytestmark = pytest.mark.netns
 SECRET = b"correct horse battery"

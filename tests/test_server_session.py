@@ -5,10 +5,11 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from test_server_support import TestClient, run_server
 
 from dve.protocol.extension import AvatarControlPdu, LeavePdu, StatusRequestPdu
 from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
+
+from test_server_support import TestClient, run_server
 
 pytestmark = pytest.mark.netns
 FAST = ("--tick-hz", "30", "--timeout", "1.5", "--heartbeat-interval", "0.5")

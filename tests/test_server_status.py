@@ -10,9 +10,10 @@ import sys
 import urllib.request
 
 import pytest
-from test_server_support import TestClient, run_server
 
 from dve.protocol.extension import HeartbeatPdu
+
+from test_server_support import TestClient, run_server
 
 pytestmark = pytest.mark.netns
 

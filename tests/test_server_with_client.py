@@ -8,12 +8,13 @@ import time
 
 import numpy as np
 import pytest
-from test_server_support import run_server
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
 from dve.client.remote import entity_key
 from dve.protocol.pdus import SignalPdu
+
+from test_server_support import run_server
 
 pytestmark = pytest.mark.netns
 
