@@ -1,11 +1,12 @@
 """Rigid-body benchmark: dve.sim against PyBullet and MuJoCo on the same settled piles.
 
 Scenes: spheres (radius 0.5 m) and boxes dropped into a walled box, dt = 1/240 s. The pile
-is built on a lattice with horizontal jitter (so it really piles), settled once in dve,
-and the *same* settled state is loaded into every engine. Each engine then runs a short
-untimed warm-up and ``--steps`` timed steps; we report the median ms per step, touching
-contacts per step, the deepest penetration and the relative energy drift over the timed
-steps. Sleeping is disabled everywhere so nobody wins by not simulating. Peers use their
+is built on a lattice with horizontal jitter (so it really piles), settled once in dve
+(with a coarse 60 Hz step and sleeping on, which only makes settling cheap), and the *same*
+settled poses are loaded into every engine at rest. Each engine then runs a short untimed
+warm-up at 240 Hz and 50 timed steps; we report the median ms per step, touching contacts
+per step, the deepest penetration and the relative energy drift over the timed steps.
+Sleeping is disabled everywhere while timing, so nobody wins by not simulating. Peers use their
 best setting for resting piles: PyBullet's default sequential-impulse solver, MuJoCo's CG
 solver (the default Newton solver is far slower on piles).
 
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dve.sim import BodyKind, StepConfig, World, shapes, step
+from dve.sim import quat as q
 from dve.sim.shapes import ShapeType
 from dve.sim.sleep import SleepConfig
 from dve.sim.solver import SolverConfig
@@ -38,6 +40,8 @@ DENSITY = 1000.0
 FRICTION = 0.5
 DVE_CONFIG = StepConfig(solver=SolverConfig(substeps=2, iterations=3),
                         sleep=SleepConfig(enabled=False))
+SETTLE_DT = 1.0 / 60.0
+SETTLE_CONFIG = StepConfig(solver=SolverConfig(substeps=4, iterations=2))
 
 
 @dataclass
@@ -94,13 +98,23 @@ def dve_world(scene: Scene, pos: np.ndarray, quat: np.ndarray) -> World:
 
 
 def settle(scene: Scene, seconds: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Drop the lattice in dve and return the settled poses and the wall time it took."""
+    """Drop the lattice in dve and return the settled poses and the wall time it took.
+
+    Settling only has to produce a resting pile, so it runs at 60 Hz with sleeping on
+    (bodies at rest drop out of the solve); the timed runs use 240 Hz without sleeping.
+    """
     pos = lattice(scene)
     quat = np.tile([0.0, 0.0, 0.0, 1.0], (scene.count, 1))
     w = dve_world(scene, pos, quat)
     start = time.perf_counter()
-    for _ in range(round(seconds / DT)):
-        step(w, DT, DVE_CONFIG)
+    steps = round(seconds / SETTLE_DT)
+    for k in range(steps):
+        step(w, SETTLE_DT, SETTLE_CONFIG)
+        if (k + 1) % 30 == 0 or k + 1 == steps:
+            awake = int(np.count_nonzero(w.awake & (w.kind == BodyKind.DYNAMIC)))
+            print(f"  settling {scene.name}: {(k + 1) * SETTLE_DT:.1f}/{seconds:.1f} s, "
+                  f"{awake} awake, {time.perf_counter() - start:.0f} s wall", file=sys.stderr,
+                  flush=True)
     dyn = w.kind == BodyKind.DYNAMIC
     return w.position[dyn].copy(), w.orientation[dyn].copy(), time.perf_counter() - start
 
@@ -121,20 +135,24 @@ def energy(mass: np.ndarray, inertia: np.ndarray, z: np.ndarray, v: np.ndarray,
 
 
 def timed(steps: int, warmup: int, advance: Callable[[], None],
-          measure: Callable[[], tuple[int, float, float]]) -> Run:
-    """Warm up, then time ``steps`` steps; ``measure`` -> (contacts, penetration, energy)."""
+          touching: Callable[[], tuple[int, float]], total_energy: Callable[[], float]) -> Run:
+    """Warm up, then time ``steps`` steps.
+
+    ``touching`` -> (touching contacts, deepest penetration) after every step; the energy
+    is read only before and after the timed steps (it costs a full state read-out).
+    """
     for _ in range(warmup):
         advance()
     times, contacts, pen = [], [], 0.0
-    e0 = measure()[2]
+    e0 = total_energy()
     for _ in range(steps):
         t = time.perf_counter()
         advance()
         times.append((time.perf_counter() - t) * 1e3)
-        c, p, _ = measure()
+        c, p = touching()
         contacts.append(c)
         pen = max(pen, p)
-    e1 = measure()[2]
+    e1 = total_energy()
     return Run(statistics.median(times), float(np.mean(contacts)), pen,
                (e1 - e0) / abs(e0) if e0 else 0.0)
 
@@ -147,17 +165,19 @@ def run_dve(scene: Scene, pos: np.ndarray, quat: np.ndarray, steps: int, warmup:
     def advance() -> None:
         last["r"] = step(w, DT, DVE_CONFIG)
 
-    def measure() -> tuple[int, float, float]:
-        from dve.sim import quat as q
+    def touching() -> tuple[int, float]:
         r = last.get("r")
-        touching = 0 if r is None else r.active_contacts  # type: ignore[attr-defined]
-        depth = 0.0 if r is None or not len(r.contacts) else float(  # type: ignore[attr-defined]
-            max(r.contacts.depth.max(), 0.0))  # type: ignore[attr-defined]
-        w_body = q.rotate(q.conjugate(w.orientation[dyn]), w.angular_velocity[dyn])
-        return touching, depth, energy(w.mass[dyn], w.inertia[dyn], w.position[dyn, 2],
-                                       w.linear_velocity[dyn], w_body)
+        if r is None or not len(r.contacts):  # type: ignore[attr-defined]
+            return 0, 0.0
+        return (r.active_contacts,  # type: ignore[attr-defined]
+                float(max(r.contacts.depth.max(), 0.0)))  # type: ignore[attr-defined]
 
-    return timed(steps, warmup, advance, measure)
+    def total_energy() -> float:
+        w_body = q.rotate(q.conjugate(w.orientation[dyn]), w.angular_velocity[dyn])
+        return energy(w.mass[dyn], w.inertia[dyn], w.position[dyn, 2], w.linear_velocity[dyn],
+                      w_body)
+
+    return timed(steps, warmup, advance, touching, total_energy)
 
 
 # ------------------------------------------------------------------ PyBullet
@@ -196,21 +216,19 @@ def run_pybullet(scene: Scene, pos: np.ndarray, quat: np.ndarray, steps: int,
         masses = np.full(len(ids), mass)
         inertias = np.tile(inertia, (len(ids), 1))
 
-        def measure() -> tuple[int, float, float]:
-            cps = p.getContactPoints(physicsClientId=cid)
-            touching = [c[8] for c in cps if c[8] <= 0.0]
-            z, v, wb = [], [], []
-            for b in ids:
-                xyz, orn = p.getBasePositionAndOrientation(b, physicsClientId=cid)
-                lin, ang = p.getBaseVelocity(b, physicsClientId=cid)
-                from dve.sim import quat as q
-                z.append(xyz[2])
-                v.append(lin)
-                wb.append(q.rotate(q.conjugate(np.array(orn)), np.array(ang)))
-            return (len(touching), -min(touching, default=0.0),
-                    energy(masses, inertias, np.array(z), np.array(v), np.array(wb)))
+        def touching() -> tuple[int, float]:
+            dist = [c[8] for c in p.getContactPoints(physicsClientId=cid) if c[8] <= 0.0]
+            return len(dist), -min(dist, default=0.0)
 
-        return timed(steps, warmup, lambda: p.stepSimulation(physicsClientId=cid), measure)
+        def total_energy() -> float:
+            state = [p.getBasePositionAndOrientation(b, physicsClientId=cid)
+                     + p.getBaseVelocity(b, physicsClientId=cid) for b in ids]
+            xyz, orn, lin, ang = (np.array([s[k] for s in state]) for k in range(4))
+            w_body = q.rotate(q.conjugate(orn), ang)
+            return energy(masses, inertias, xyz[:, 2], lin, w_body)
+
+        return timed(steps, warmup, lambda: p.stepSimulation(physicsClientId=cid), touching,
+                     total_energy)
     finally:
         p.disconnect(cid)
 
@@ -241,14 +259,15 @@ def run_mujoco(scene: Scene, pos: np.ndarray, quat: np.ndarray, steps: int,
     mass = model.body_mass[1:]
     inertia = model.body_inertia[1:]
 
-    def measure() -> tuple[int, float, float]:
-        n = data.ncon
-        dist = data.contact.dist[:n] if n else np.zeros(0)
-        qv = data.qvel.reshape(-1, 6)
-        return (int(np.count_nonzero(dist <= 0.0)), float(max(-dist.min(initial=0.0), 0.0)),
-                energy(mass, inertia, data.qpos.reshape(-1, 7)[:, 2], qv[:, :3], qv[:, 3:]))
+    def touching() -> tuple[int, float]:
+        dist = data.contact.dist[:data.ncon]
+        return int(np.count_nonzero(dist <= 0.0)), float(max(-dist.min(initial=0.0), 0.0))
 
-    return timed(steps, warmup, lambda: mujoco.mj_step(model, data), measure)
+    def total_energy() -> float:
+        qv = data.qvel.reshape(-1, 6)
+        return energy(mass, inertia, data.qpos.reshape(-1, 7)[:, 2], qv[:, :3], qv[:, 3:])
+
+    return timed(steps, warmup, lambda: mujoco.mj_step(model, data), touching, total_energy)
 
 
 # ------------------------------------------------------------------ main
@@ -264,11 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.quick:
         scenes = [Scene("spheres_200", "sphere", 200), Scene("boxes_100", "box", 100)]
-        settle_s, steps, warmup = 0.25, 20, 10
+        settle_s, steps, warmup = 0.5, 20, 5
     else:
         scenes = [Scene("spheres_1000", "sphere", 1000), Scene("spheres_10000", "sphere", 10000),
                   Scene("boxes_1000", "box", 1000)]
-        settle_s, steps, warmup = 2.0, 50, 48
+        settle_s, steps, warmup = 3.0, 50, 20
     if args.scenes:
         scenes = [s for s in scenes if s.name in args.scenes]
     metrics: dict[str, float] = {}
@@ -278,13 +297,18 @@ def main(argv: list[str] | None = None) -> int:
     for scene in scenes:
         pos, quat, settle_wall = settle(scene, settle_s)
         metrics[f"{scene.name}.settle_wall_s"] = round(settle_wall, 2)
-        results = {"dve": run_dve(scene, pos, quat, steps, warmup)}
-        if not args.no_peers:
-            for name, fn in PEERS.items():
-                try:
-                    results[name] = fn(scene, pos, quat, steps, warmup)
-                except ImportError as exc:
-                    print(f"  {name} unavailable: {exc}", file=sys.stderr)
+        engines = {"dve": run_dve} | ({} if args.no_peers else PEERS)
+        results = {}
+        for name, fn in engines.items():
+            began = time.perf_counter()
+            try:
+                results[name] = fn(scene, pos, quat, steps, warmup)
+            except ImportError as exc:
+                print(f"  {name} unavailable: {exc}", file=sys.stderr)
+                continue
+            print(f"  {scene.name} in {name}: {results[name].ms:.1f} ms/step "
+                  f"({time.perf_counter() - began:.0f} s wall incl. setup)", file=sys.stderr,
+                  flush=True)
         ours = results["dve"].ms
         for engine, r in results.items():
             ratio = ours / r.ms if engine != "dve" else 1.0

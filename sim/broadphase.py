@@ -29,8 +29,12 @@ def _keys(c: np.ndarray) -> np.ndarray:
 
 
 def cell_entries(lo: np.ndarray, hi: np.ndarray, cell: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(body index, cell coords, key) for every cell each box overlaps."""
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(body index, cell coords, key, first-cell bits) for every cell each box overlaps.
+
+    Bit ``k`` of the last array is set where the entry's cell is the body's lowest cell
+    along axis ``k``.
+    """
     cmin = np.floor(lo / cell).astype(np.int64)
     span = np.floor(hi / cell).astype(np.int64) - cmin + 1
     count = np.prod(span, axis=1)
@@ -38,8 +42,10 @@ def cell_entries(lo: np.ndarray, hi: np.ndarray, cell: float
     start = np.cumsum(count) - count
     k = np.arange(body.shape[0]) - np.repeat(start, count)
     sx, sy = span[body, 0], span[body, 1]
-    coords = cmin[body] + np.stack((k % sx, (k // sx) % sy, k // (sx * sy)), axis=1)
-    return body, coords, _keys(coords)
+    step = np.stack((k % sx, (k // sx) % sy, k // (sx * sy)), axis=1)
+    first = ((step[:, 0] == 0) | ((step[:, 1] == 0) << 1) | ((step[:, 2] == 0) << 2))
+    coords = cmin[body] + step
+    return body, coords, _keys(coords), first.astype(np.uint8)
 
 
 def _overlap(lo: np.ndarray, hi: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -49,17 +55,20 @@ def _overlap(lo: np.ndarray, hi: np.ndarray, i: np.ndarray, j: np.ndarray,
     return np.all((lo[i] <= hi2[j]) & (lo2[j] <= hi[i]), axis=1)
 
 
-def _owned(lo_i: np.ndarray, lo_j: np.ndarray, coords: np.ndarray, cell: float) -> np.ndarray:
-    """True where this cell holds the low corner of the two boxes' intersection."""
-    corner = np.floor(np.maximum(lo_i, lo_j) / cell).astype(np.int64)
-    return np.all(corner == coords, axis=1)
+def _owned(first_i: np.ndarray, first_j: np.ndarray) -> np.ndarray:
+    """True where this cell holds the low corner of the two boxes' intersection.
+
+    Both boxes overlap the cell, so along each axis the cell is at or above both lowest
+    cells; it holds the corner exactly when it is the lowest cell of one of the two.
+    """
+    return (first_i | first_j) == 7
 
 
 def self_pairs(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """All overlapping pairs ``(i, j)``, ``i != j``, among one set of boxes."""
-    body, coords, keys = cell_entries(lo, hi, cell)
+    body, _, keys, bits = cell_entries(lo, hi, cell)
     order = np.argsort(keys, kind="stable")
-    body, coords, keys = body[order], coords[order], keys[order]
+    body, keys, bits = body[order], keys[order], bits[order]
     n = keys.shape[0]
     if n < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -72,8 +81,9 @@ def self_pairs(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray,
     first = np.repeat(np.arange(n), partners)
     offset = np.arange(first.shape[0]) - np.repeat(np.cumsum(partners) - partners, partners)
     second = first + 1 + offset
-    i, j = body[first], body[second]
-    keep = _overlap(lo, hi, i, j) & _owned(lo[i], lo[j], coords[first], cell)
+    owned = np.nonzero(_owned(bits[first], bits[second]))[0]
+    i, j = body[first[owned]], body[second[owned]]
+    keep = _overlap(lo, hi, i, j)
     return i[keep], j[keep]
 
 
@@ -88,6 +98,7 @@ class StaticGrid:
     hi: np.ndarray
     keys: np.ndarray  # sorted
     entry_body: np.ndarray  # index into rows, aligned with keys
+    bits: np.ndarray  # first-cell bits of the entries (see ``cell_entries``)
     large: np.ndarray  # indices into rows of statics too big for the grid
 
     @staticmethod
@@ -96,21 +107,21 @@ class StaticGrid:
         cells = np.prod(np.floor(hi / cell) - np.floor(lo / cell) + 1, axis=1)
         large = np.nonzero(cells > _LARGE_STATIC_CELLS)[0]
         small = np.nonzero(cells <= _LARGE_STATIC_CELLS)[0]
-        body, _, keys = cell_entries(lo[small], hi[small], cell)
+        body, _, keys, bits = cell_entries(lo[small], hi[small], cell)
         order = np.argsort(keys, kind="stable")
-        return StaticGrid(version, cell, rows, lo, hi, keys[order], small[body[order]], large)
+        return StaticGrid(version, cell, rows, lo, hi, keys[order], small[body[order]],
+                          bits[order], large)
 
     def query(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pairs ``(mover index, static index into rows)`` with overlapping boxes."""
-        body, coords, keys = cell_entries(lo, hi, self.cell)
+        body, _, keys, bits = cell_entries(lo, hi, self.cell)
         left = np.searchsorted(self.keys, keys, side="left")
         count = np.searchsorted(self.keys, keys, side="right") - left
         entry = np.repeat(left, count) + (
             np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
         q = np.repeat(np.arange(keys.shape[0]), count)
         i, j = body[q], self.entry_body[entry]
-        keep = _overlap(lo, hi, i, j, self.lo, self.hi) & _owned(lo[i], self.lo[j], coords[q],
-                                                                 self.cell)
+        keep = _overlap(lo, hi, i, j, self.lo, self.hi) & _owned(bits[q], self.bits[entry])
         i, j = i[keep], j[keep]
         if self.large.shape[0]:
             bi = np.repeat(np.arange(lo.shape[0]), self.large.shape[0])

@@ -3,8 +3,11 @@
 Sequential impulses (projected Gauss-Seidel) with *graph colouring*: contacts are split
 into colours so that no two contacts of one colour share a moving body; a colour is then
 solved as one batch of array operations with exact Gauss-Seidel semantics, and the loop
-runs over solver iterations and colours only. The colouring is itself vectorized (Luby-
-style rounds of local minima of a fixed pseudo-random priority), so it is deterministic.
+runs over solver iterations and colours only. Odd iterations visit the colours in reverse
+(symmetric Gauss-Seidel): a fixed order biases the impulses of a face's contact points
+towards the ones solved last, and a tall stack slowly walks sideways. The colouring is
+itself vectorized (Luby-style rounds of local minima of a fixed pseudo-random priority), so
+it is deterministic.
 Accumulated impulses are clamped (non-negative normal, Coulomb cone for friction) and
 carried to the next step for warm starting.
 
@@ -26,6 +29,8 @@ from . import quat
 from .contacts import Contacts
 from .geometry import dot
 from .world import BodyKind, World
+
+_TINY = 1e-30  # N s: tangent impulses below this count as zero (no overflow in 1/mag)
 
 
 @dataclass(frozen=True)
@@ -88,11 +93,17 @@ def match_previous(pair: np.ndarray, anchor: np.ndarray, cache: SolverCache,
     new = np.repeat(np.arange(m), count)
     old = np.repeat(start, count) + (np.arange(new.shape[0])
                                      - np.repeat(np.cumsum(count) - count, count))
-    d2 = np.einsum("ij,ij->i", anchor[new] - cache.anchor[old], anchor[new] - cache.anchor[old])
-    order = np.lexsort((d2, new))
-    first = np.ones(order.shape[0], dtype=bool)
-    first[1:] = new[order][1:] != new[order][:-1]
-    best = order[first]
+    if new.shape[0] == 0:
+        return out
+    diff = anchor[new] - cache.anchor[old]
+    d2 = np.einsum("ij,ij->i", diff, diff)
+    # Candidates are grouped by contact (``new`` ascending): the first nearest of each group.
+    has = count > 0
+    low = np.minimum.reduceat(d2, (np.cumsum(count) - count)[has])
+    hit = np.flatnonzero(d2 == np.repeat(low, count[has]))
+    first = np.ones(hit.shape[0], dtype=bool)
+    first[1:] = new[hit[1:]] != new[hit[:-1]]
+    best = hit[first]
     ok = d2[best] < tolerance * tolerance
     out[new[best[ok]]] = old[best[ok]]
     return out
@@ -107,24 +118,22 @@ def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _Bodies:
-    """Velocities and inverse mass of the rows taking part in the solve."""
+    """Velocities and inverse mass of the rows taking part in the solve.
+
+    Linear and angular velocity live side by side in one ``(n, 6)`` array ``u`` (``v`` and
+    ``w`` are views of it) so a sweep gathers and scatters both with one index operation.
+    """
 
     def __init__(self, world: World) -> None:
         moving = (world.kind == BodyKind.DYNAMIC) & world.awake
         self.n = world.count
-        self.v = world.linear_velocity.copy()
-        self.w = world.angular_velocity.copy()
+        self.u = np.concatenate((world.linear_velocity, world.angular_velocity), axis=1)
+        self.v = self.u[:, :3]
+        self.w = self.u[:, 3:]
         self.inv_mass = np.where(moving, world.inv_mass, 0.0)
         r = quat.to_matrix(world.orientation)
         inv_i = np.where(moving[:, None], world.inv_inertia, 0.0)
         self.inv_inertia = np.einsum("nij,nj,nkj->nik", r, inv_i, r)
-
-    def apply(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
-              impulse: np.ndarray) -> None:
-        """Add contact impulses (on b, minus on a) to the body velocities."""
-        dv, dw = self.response(a, b, ra, rb, impulse)
-        self.v += dv
-        self.w += dw
 
     def response(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
                  impulse: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +174,12 @@ def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.n
 
 class _Jacobians:
     """Per-contact Jacobian rows for the normal and both tangents, stacked as ``(m, 3, 3)``
-    (contact, direction, xyz), plus the rows pre-multiplied by the inverse inertia."""
+    (contact, direction, xyz), plus the rows pre-multiplied by the inverse inertia.
+
+    ``row`` and ``push`` fuse them over both bodies' ``(v, w)`` into ``(m, 3, 12)``: the
+    relative speed along the three directions is ``row @ [u_a, u_b]`` and an impulse
+    change ``delta`` changes ``[u_a, u_b]`` by ``delta @ push``.
+    """
 
     def __init__(self, bodies: _Bodies, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
                  rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> None:
@@ -174,10 +188,13 @@ class _Jacobians:
         self.cb = np.cross(rb[:, None, :], self.d)
         self.ia = np.einsum("mij,mkj->mki", bodies.inv_inertia[a], self.ca)
         self.ib = np.einsum("mij,mkj->mki", bodies.inv_inertia[b], self.cb)
-        k = (bodies.inv_mass[a][:, None] + bodies.inv_mass[b][:, None]
-             + np.einsum("mkj,mkj->mk", self.ca, self.ia)
+        ma, mb = bodies.inv_mass[a][:, None], bodies.inv_mass[b][:, None]
+        k = (ma + mb + np.einsum("mkj,mkj->mk", self.ca, self.ia)
              + np.einsum("mkj,mkj->mk", self.cb, self.ib))
         self.k = np.where(k > 1e-12, 1.0 / np.where(k > 1e-12, k, 1.0), 0.0)
+        self.row = np.concatenate((-self.d, -self.ca, self.d, self.cb), axis=2)
+        self.push = np.concatenate((-self.d * ma[..., None], -self.ia, self.d * mb[..., None],
+                                    self.ib), axis=2)
 
 
 class _Batch:
@@ -187,34 +204,41 @@ class _Batch:
                  rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray,
                  mu: np.ndarray) -> None:
         self.bodies, self.a, self.b, self.mu = bodies, a, b, mu
+        self.ab = np.stack((a, b), axis=1)
         self.j = _Jacobians(bodies, a, b, ra, rb, n, t1, t2)
 
-    def sweep(self, i: np.ndarray, lam: np.ndarray, target: np.ndarray,
+    def warm_start(self, lam: np.ndarray) -> None:
+        """Apply the impulses ``lam`` of every contact at once (sums per body by bincount)."""
+        du = np.einsum("mk,mkj->mj", lam, self.j.push).reshape(-1, 6)
+        idx = self.ab.reshape(-1)
+        u = self.bodies.u
+        for c in range(6):
+            u[:, c] += np.bincount(idx, du[:, c], self.bodies.n)
+
+    def sweep(self, i: slice | np.ndarray, lam: np.ndarray, target: np.ndarray,
               friction: bool = True) -> None:
-        """One Gauss-Seidel update of the contacts ``i`` (no moving body repeats in ``i``)."""
-        bd, j = self.bodies, self.j
-        a, b = self.a[i], self.b[i]
-        va, wa, vb, wb = bd.v[a], bd.w[a], bd.v[b], bd.w[b]
-        d, ca, cb, k = j.d[i], j.ca[i], j.cb[i], j.k[i]
-        speed = (np.einsum("mkj,mj->mk", d, vb - va) + np.einsum("mkj,mj->mk", cb, wb)
-                 - np.einsum("mkj,mj->mk", ca, wa))
-        old = lam[i]
-        new = old - speed * k
-        new[:, 0] = np.maximum(old[:, 0] - (speed[:, 0] - target) * k[:, 0], 0.0)
+        """One Gauss-Seidel update of the contacts ``i`` (no moving body repeats in ``i``).
+
+        Static and sleeping bodies may repeat; their ``push`` rows are zero, so writing
+        their unchanged velocity back more than once is harmless.
+        """
+        u, j = self.bodies.u, self.j
+        ab = self.ab[i]
+        uab = u[ab].reshape(-1, 12)
+        speed = np.einsum("mkj,mj->mk", j.row[i], uab)
+        speed[:, 0] -= target
+        old = lam[i].copy()  # a view when ``i`` is a slice
+        new = old - speed * j.k[i]
+        np.maximum(new[:, 0], 0.0, out=new[:, 0])
         if friction:
-            limit = self.mu[i] * new[:, 0]
-            mag = np.hypot(new[:, 1], new[:, 2])
-            scale = np.where(mag > limit, limit / np.where(mag > 0.0, mag, 1.0), 1.0)
-            new[:, 1:] *= scale[:, None]
+            # Scale the tangent impulse back onto the Coulomb cone (1 inside it).
+            mag = np.maximum(np.hypot(new[:, 1], new[:, 2]), _TINY)
+            new[:, 1:] *= np.minimum(self.mu[i] * new[:, 0] / mag, 1.0)[:, None]
         else:
             new[:, 1:] = old[:, 1:]
         lam[i] = new
-        delta = new - old
-        p = np.einsum("mk,mkj->mj", delta, d)
-        bd.v[a] = va - p * bd.inv_mass[a][:, None]
-        bd.w[a] = wa - np.einsum("mk,mkj->mj", delta, j.ia[i])
-        bd.v[b] = vb + p * bd.inv_mass[b][:, None]
-        bd.w[b] = wb + np.einsum("mk,mkj->mj", delta, j.ib[i])
+        uab += np.einsum("mk,mkj->mj", new - old, j.push[i])
+        u[ab] = uab.reshape(-1, 2, 6)
 
 
 class _Targets:
@@ -239,18 +263,22 @@ class _Targets:
 def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_dv: np.ndarray,
               target: _Targets, h: float, substeps: int, iterations: int
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The numpy sub-step loop: gravity, warm start, colour sweeps, motion."""
-    bodies, j = batch.bodies, batch.j
+    """The numpy sub-step loop: gravity, warm start, colour sweeps, motion.
+
+    Contacts arrive sorted by colour, so each colour is a slice (views, no gathers).
+    """
+    bodies = batch.bodies
+    spans = [slice(int(idx[0]), int(idx[-1]) + 1) for idx in colors]
     total = np.zeros(lam.shape[0])
     disp = np.zeros((bodies.n, 3))
     turn = np.zeros((bodies.n, 3))
     for _ in range(substeps):
         bodies.v += gravity_dv
         goal = target(disp, turn)
-        bodies.apply(batch.a, batch.b, target.ra, target.rb, np.einsum("mk,mkj->mj", lam, j.d))
-        for _ in range(iterations):
-            for idx in colors:
-                batch.sweep(idx, lam, goal[idx])
+        batch.warm_start(lam)
+        for it in range(iterations):
+            for span in (spans if it % 2 == 0 else spans[::-1]):
+                batch.sweep(span, lam, goal[span])
         total += lam[:, 0]
         disp += bodies.v * h
         turn += bodies.w * h
@@ -264,9 +292,17 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     Contacts are detected once per step; each sub-step re-estimates every contact's depth
     from the bodies' motion so far, warm starts from the previous sub-step and runs a few
     colour sweeps. Many short sub-steps converge far better on tall stacks than the same
-    number of iterations in one long step.
+    number of iterations in one long step. Internally the contacts are reordered by colour
+    (``order``); per-contact results are returned in the caller's order.
     """
     bodies = _Bodies(world)
+    moving = bodies.inv_mass > 0.0
+    raw_colors = color_batches(contacts.a, contacts.b, moving)
+    order = np.concatenate(raw_colors) if raw_colors else np.zeros(0, np.int64)
+    ends = np.cumsum([idx.shape[0] for idx in raw_colors]).astype(np.int64)
+    colors = [np.arange(end - idx.shape[0], end) for idx, end in zip(raw_colors, ends,
+                                                                        strict=True)]
+    contacts = contacts.select(order)
     m = len(contacts)
     a, b, n = contacts.a, contacts.b, contacts.normal
     ra = contacts.point - world.position[a]
@@ -275,8 +311,6 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     mu = np.sqrt(world.friction[a] * world.friction[b])
     e = np.maximum(world.restitution[a], world.restitution[b])
     batch = _Batch(bodies, a, b, ra, rb, n, t1, t2, mu)
-    moving = bodies.inv_mass > 0.0
-    colors = color_batches(a, b, moving)
     h = dt / config.substeps
     gravity_dv = np.where(moving[:, None], world.gravity * h, 0.0)
     v_pre = bodies.relative_velocity(a, b, ra, rb)
@@ -317,6 +351,10 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
         impulse = n[sel] * (rest[sel, 0] * (dt - t_hit))[:, None]
         pos_fix, rot_fix = bodies.response(a[sel], b[sel], ra[sel], rb[sel], impulse)
 
-    result = SolveResult(total, v_pre, disp + pos_fix, turn + rot_fix)
-    order = np.argsort(pair, kind="stable")
-    return result, SolverCache(pair[order], anchor[order], lam[order]), bodies
+    normal_impulse = np.empty(m)
+    normal_impulse[order] = total
+    relative_velocity = np.empty((m, 3))
+    relative_velocity[order] = v_pre
+    result = SolveResult(normal_impulse, relative_velocity, disp + pos_fix, turn + rot_fix)
+    by_pair = np.argsort(pair, kind="stable")
+    return result, SolverCache(pair[by_pair], anchor[by_pair], lam[by_pair]), bodies

@@ -8,7 +8,6 @@ import pytest
 from dve.sim import BodyKind, StepConfig, World, load_default_world, shapes, step
 from dve.sim.coupling import Coupling, couple
 from dve.sim.sleep import SleepConfig
-from dve.sim.solver import SolverConfig
 
 NO_SLEEP = StepConfig(sleep=SleepConfig(enabled=False))
 
@@ -23,11 +22,9 @@ def test_stack_of_ten_boxes_stands_for_ten_seconds() -> None:
     for i in range(10):
         w.add_body(shapes.box((0.5, 0.5, 0.5)), (0, 0, 0.5 + i), friction=0.6)
     start = w.position.copy()
-    config = StepConfig(solver=SolverConfig(substeps=16, iterations=2),
-                        sleep=SleepConfig(enabled=False))
     worst = 0.0
-    for _ in range(600):  # 10 s at 60 Hz
-        step(w, 1 / 60, config)
+    for _ in range(600):  # 10 s at 60 Hz with the default solver settings
+        step(w, 1 / 60, NO_SLEEP)
         worst = max(worst, float(np.linalg.norm(w.position - start, axis=1).max()))
     assert worst < 0.01
 
