@@ -48,7 +48,7 @@ def box_closest(pos: np.ndarray, rot: np.ndarray, half: np.ndarray) -> ClosestFn
 def box_plane(a: np.ndarray, b: np.ndarray, pos: np.ndarray, rot: np.ndarray, half: np.ndarray,
               plane_point: np.ndarray, plane_n: np.ndarray, margin: np.ndarray) -> Contacts:
     """Boxes against planes: the corners below the plane (at most four kept)."""
-    corners = pos[:, None] + np.einsum("mij,mkj->mki", rot, _CORNERS[None] * half[:, None])
+    corners = pos[:, None] + (_CORNERS[None] * half[:, None]) @ rot.transpose(0, 2, 1)
     depth = -dot(corners - plane_point[:, None], plane_n[:, None])
     valid = depth > -margin[:, None]
     valid = reduce_manifold(corners, depth, valid, -plane_n)
@@ -74,8 +74,9 @@ def sat_axes(ra: np.ndarray, rb: np.ndarray, ha: np.ndarray, hb: np.ndarray,
     length = np.linalg.norm(axes, axis=2)
     ok = length > 1e-6
     axes = axes / np.where(ok, length, 1.0)[..., None]
-    proj_a = np.abs(np.einsum("mkj,mji->mki", axes, ra)) @ ha[:, :, None]
-    proj_b = np.abs(np.einsum("mkj,mji->mki", axes, rb)) @ hb[:, :, None]
+    # Batched matmul: far faster than the equivalent einsum for stacks of 3x3 products.
+    proj_a = np.abs(axes @ ra) @ ha[:, :, None]
+    proj_b = np.abs(axes @ rb) @ hb[:, :, None]
     dist = np.einsum("mkj,mj->mk", axes, t)
     overlap = proj_a[..., 0] + proj_b[..., 0] - np.abs(dist)
     return axes, np.where(ok, overlap, np.inf), dist

@@ -133,7 +133,7 @@ class _Bodies:
         self.inv_mass = np.where(moving, world.inv_mass, 0.0)
         r = quat.to_matrix(world.orientation)
         inv_i = np.where(moving[:, None], world.inv_inertia, 0.0)
-        self.inv_inertia = np.einsum("nij,nj,nkj->nik", r, inv_i, r)
+        self.inv_inertia = (r * inv_i[:, None, :]) @ r.transpose(0, 2, 1)
 
     def response(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
                  impulse: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,8 +186,9 @@ class _Jacobians:
         self.d = np.stack((n, t1, t2), axis=1)
         self.ca = np.cross(ra[:, None, :], self.d)
         self.cb = np.cross(rb[:, None, :], self.d)
-        self.ia = np.einsum("mij,mkj->mki", bodies.inv_inertia[a], self.ca)
-        self.ib = np.einsum("mij,mkj->mki", bodies.inv_inertia[b], self.cb)
+        # ia[m, k] = I_a^-1 ca[m, k] as a batched matmul (much faster than einsum here).
+        self.ia = self.ca @ bodies.inv_inertia[a].transpose(0, 2, 1)
+        self.ib = self.cb @ bodies.inv_inertia[b].transpose(0, 2, 1)
         ma, mb = bodies.inv_mass[a][:, None], bodies.inv_mass[b][:, None]
         k = (ma + mb + np.einsum("mkj,mkj->mk", self.ca, self.ia)
              + np.einsum("mkj,mkj->mk", self.cb, self.ib))
