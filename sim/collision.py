@@ -5,6 +5,7 @@ shape-pair type (the only loop is over pair *types* and mesh instances, never bo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -52,8 +53,13 @@ class CollisionCache:
         self.static_grid: StaticGrid | None = None
 
 
+def _on_device(backend: Any) -> bool:
+    return backend is not None and backend.name == "opencl"
+
+
 def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionConfig,
-                     cache: CollisionCache) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
+                     cache: CollisionCache, backend: Any = None
+                     ) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
     """Broad phase: row pairs of finite/plane shapes, and per-mesh (row, mesh row, tri)."""
     kind = world.kind
     finite = snap.shape <= B
@@ -65,7 +71,8 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
     statics = np.nonzero(finite & (kind == BodyKind.STATIC))[0]
     cell = config.cell_size or auto_cell_size(lo_m[movers], hi_m[movers])
 
-    i, j = self_pairs(lo_m[movers], hi_m[movers], cell)
+    grid_pairs = backend.self_pairs if _on_device(backend) else self_pairs
+    i, j = grid_pairs(lo_m[movers], hi_m[movers], cell)
     pa, pb = [movers[i]], [movers[j]]
     grid = cache.static_grid
     if grid is None or grid.version != world.static_version or grid.cell != cell \
@@ -73,7 +80,8 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
         grid = StaticGrid.build(world.static_version, cell, statics, lo[statics], hi[statics])
         cache.static_grid = grid
     if statics.shape[0] and movers.shape[0]:
-        i, j = grid.query(lo_m[movers], hi_m[movers])
+        query = partial(backend.static_pairs, grid) if _on_device(backend) else grid.query
+        i, j = query(lo_m[movers], hi_m[movers])
         pa.append(movers[i])
         pb.append(statics[j])
     planes = np.nonzero(snap.shape == P)[0]
@@ -124,7 +132,7 @@ def find_contacts(world: World, dt: float, config: CollisionConfig,
                   cache: CollisionCache, backend: Any = None) -> Contacts:
     """All contacts (including speculative ones within the margin) for this step."""
     snap = Snapshot.of(world)
-    a, b, mesh_pairs = _candidate_pairs(world, snap, dt, config, cache)
+    a, b, mesh_pairs = _candidate_pairs(world, snap, dt, config, cache, backend)
     # Canonical order: lower shape code first, then lower entity id (stable warm starting).
     ids = world.id
     swap = (snap.shape[a] > snap.shape[b]) | ((snap.shape[a] == snap.shape[b]) & (ids[a] > ids[b]))
@@ -150,6 +158,10 @@ def find_contacts(world: World, dt: float, config: CollisionConfig,
             parts.append(round_round(x, y, seg_p[x], seg_q[x], radius[x], seg_p[y], seg_q[y],
                                      radius[y], margin[sel], ends))
     sel = np.nonzero((ta <= C) & (tb == B))[0]
+    if _on_device(backend) and sel.shape[0]:
+        s = sel[ta[sel] == S]
+        parts.append(backend.sphere_box(a[s], b[s], snap.pos, snap.rot, snap.dims, margin[s]))
+        sel = sel[ta[sel] == C]
     if sel.shape[0]:
         x, y = a[sel], b[sel]
         parts.append(round_vs_convex(x, y, seg_p[x], seg_q[x], radius[x], margin[sel],
@@ -161,12 +173,17 @@ def find_contacts(world: World, dt: float, config: CollisionConfig,
         parts.append(round_plane(x, y, seg_p[x], seg_q[x], radius[x], snap.pos[y],
                                  snap.rot[y, :, 2], margin[sel]))
     sel = np.nonzero((ta == B) & (tb == B))[0]
-    if sel.shape[0]:
+    if _on_device(backend) and sel.shape[0]:
+        parts.append(backend.box_box(a[sel], b[sel], snap.pos, snap.rot, snap.dims, margin[sel]))
+    elif sel.shape[0]:
         x, y = a[sel], b[sel]
         parts.append(box_box(x, y, snap.pos[x], snap.rot[x], snap.dims[x], snap.pos[y],
                              snap.rot[y], snap.dims[y], margin[sel]))
     sel = np.nonzero((ta == B) & (tb == P))[0]
-    if sel.shape[0]:
+    if _on_device(backend) and sel.shape[0]:
+        parts.append(backend.box_plane(a[sel], b[sel], snap.pos, snap.rot, snap.dims,
+                                       margin[sel]))
+    elif sel.shape[0]:
         x, y = a[sel], b[sel]
         parts.append(box_plane(x, y, snap.pos[x], snap.rot[x], snap.dims[x], snap.pos[y],
                                snap.rot[y, :, 2], margin[sel]))
