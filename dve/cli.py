@@ -138,13 +138,19 @@ def _write_file(path: str, data: bytes) -> None:
         raise click.ClickException(f"cannot write {path}: {exc.strerror}") from exc
 
 
+def _add_subsystem_commands() -> None:
+    """The server's and the clients' commands live in their own modules (dve/cli_*.py)."""
+    from dve.cli_client import client_command, haptic_command, tracker_command
+    from dve.cli_server import server_command, status_command
+
+    for command in (server_command, status_command, client_command, tracker_command,
+                    haptic_command):
+        cli.add_command(command)
+
+
+_add_subsystem_commands()
+
+
 def main() -> None:
     """Console-script entry point."""
     cli()
-from dve.cli_server import server_command, status_command  # noqa: E402
-
-cli.add_command(server_command)
-cli.add_command(status_command)
-from dve.cli_client import client_command  # noqa: E402
-
-cli.add_command(client_command)

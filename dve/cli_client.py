@@ -1,8 +1,7 @@
 """``dve client``, ``dve tracker``, ``dve haptic``: argument parsing only (``dve.client``
 does the work).
 
-``dve client`` is registered by dve/cli.py; the tracking and haptic commands are added to
-the same group from here, so the client's commands live in one file.
+dve/cli.py registers all three with the top-level group.
 """
 
 from __future__ import annotations
@@ -218,13 +217,3 @@ def haptic_command(device_name: str, driver: str, udp_port: int, tool_path: str,
         settings=HapticSettings(device=device_name, servo_rate=rate, publish_rate=publish_rate,
                                 blend=blend))
     _run(lambda: run_haptic_app(options, out=click.echo))
-
-
-def _register() -> None:
-    from dve.cli import cli
-
-    cli.add_command(tracker_command)
-    cli.add_command(haptic_command)
-
-
-_register()
