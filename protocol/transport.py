@@ -157,20 +157,20 @@ def _ip_mreq(group: str, interface: str) -> bytes:
 
 def join_group(sock: socket.socket, group: str, interface: str = DEFAULT_INTERFACE) -> None:
     """IP_ADD_MEMBERSHIP of ``group`` on the interface with address ``interface``."""
-    group, interface = check_group(group), check_interface(interface)
-    try:
-        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, _ip_mreq(group, interface))
-    except OSError as exc:
-        raise _wrap(exc, f"cannot join {group} on interface {interface}", group) from exc
+    _membership(sock, socket.IP_ADD_MEMBERSHIP, "join", group, interface)
 
 
 def leave_group(sock: socket.socket, group: str, interface: str = DEFAULT_INTERFACE) -> None:
     """IP_DROP_MEMBERSHIP of ``group`` on the interface with address ``interface``."""
+    _membership(sock, socket.IP_DROP_MEMBERSHIP, "leave", group, interface)
+
+
+def _membership(sock: socket.socket, option: int, verb: str, group: str, interface: str) -> None:
     group, interface = check_group(group), check_interface(interface)
     try:
-        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, _ip_mreq(group, interface))
+        sock.setsockopt(socket.IPPROTO_IP, option, _ip_mreq(group, interface))
     except OSError as exc:
-        raise _wrap(exc, f"cannot leave {group} on interface {interface}", group) from exc
+        raise _wrap(exc, f"cannot {verb} {group} on interface {interface}", group) from exc
 
 
 def open_receive_socket(config: MulticastConfig) -> socket.socket:
