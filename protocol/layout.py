@@ -102,20 +102,26 @@ class RecordLayout:
 
     registry: ClassVar[dict[type, RecordLayout]] = {}
 
-    def __init__(self, cls: type, fields: Sequence[tuple[str, Any]]) -> None:
+    def __init__(self, cls: type, fields: Sequence[tuple[str, Any]], packed: bool = False) -> None:
         if tuple(cls._fields) != tuple(name for name, spec in fields if not isinstance(spec, Pad)):
             raise TypeError(f"layout of {cls.__name__} does not list its fields in order")
         self.cls = cls
         self.fields = list(fields)
         self.code = "".join(wire_code(spec) for _, spec in fields)
         self.size = struct.calcsize(">" + self.code)
-        self.width = sum(width(spec) for _, spec in fields)
-        self.float_slots = float_slots(fields)
-        self.raw_slots = raw_slots(fields)
-        self.plain = all(isinstance(spec, Scalar | Pad) for _, spec in fields)
+        self.packed = packed
+        if packed:
+            self._prepare_packing()
+        self.width = 1 if packed else sum(width(spec) for _, spec in fields)
+        self.float_slots = [] if packed else float_slots(fields)
+        self.raw_slots = [] if packed else raw_slots(fields)
+        self.plain = not packed and all(isinstance(spec, Scalar | Pad) for _, spec in fields)
         RecordLayout.registry[cls] = self
         namespace = codegen_namespace(fields)
         namespace[f"_C_{cls.__name__}"] = cls
+        if packed:
+            namespace[f"_U_{cls.__name__}"] = self.unpack_int
+            namespace[f"_K_{cls.__name__}"] = self.pack_int
         self.from_flat: Callable[[tuple], Any] = compile_lambda(
             f"v: {field_expr(cls, 0)}", namespace
         )
@@ -124,11 +130,42 @@ class RecordLayout:
         )
 
 
-def record(*fields: tuple[str, Any]) -> Callable[[type], type]:
+    def _prepare_packing(self) -> None:
+        """Carry the record as one big-endian unsigned integer of its size on the wire.
+
+        One struct field instead of several makes the Entity State codec faster (struct's
+        cost grows with the field count); the parts are split out only when read.
+        """
+        codes = {1: "B", 2: "H", 4: "I", 8: "Q"}
+        if self.size not in codes or not all(
+            isinstance(spec, Scalar) and spec.kind is int and spec.code in "BHIQ"
+            for _, spec in self.fields
+        ):
+            raise TypeError(f"{self.cls.__name__} cannot be packed into one integer")
+        shift = 8 * self.size
+        self.parts: list[tuple[int, int]] = []  # (shift, mask) per field
+        for _, spec in self.fields:
+            shift -= 8 * spec.size
+            self.parts.append((shift, (1 << (8 * spec.size)) - 1))
+        self.code = codes[self.size]
+
+    def unpack_int(self, value: int) -> Any:
+        return _tuple_new(self.cls, tuple((value >> s) & m for s, m in self.parts))
+
+    def pack_int(self, record: Any) -> int:
+        packed = 0
+        for (name, _), (shift, mask), part in zip(self.fields, self.parts, record, strict=True):
+            if not isinstance(part, int) or not 0 <= part <= mask:
+                raise EncodeError(f"{self.cls.__name__}.{name}: {part!r} outside 0..{mask}")
+            packed |= part << shift
+        return packed
+
+
+def record(*fields: tuple[str, Any], packed: bool = False) -> Callable[[type], type]:
     """Class decorator that attaches a wire layout to a NamedTuple record."""
 
     def attach(cls: type) -> type:
-        RecordLayout(cls, fields)
+        RecordLayout(cls, fields, packed)
         return cls
 
     return attach
@@ -160,7 +197,8 @@ def float_slots(
     index = base
     for _, spec in fields:
         if isinstance(spec, type):
-            slots.extend(float_slots(layout_of(spec).fields, index, single_only=single_only))
+            if not layout_of(spec).packed:
+                slots.extend(float_slots(layout_of(spec).fields, index, single_only=single_only))
         elif (
             isinstance(spec, Scalar)
             and spec.kind is float
@@ -177,7 +215,8 @@ def raw_slots(fields: Sequence[tuple[str, Any]], base: int = 0) -> list[tuple[in
     index = base
     for _, spec in fields:
         if isinstance(spec, type):
-            slots.extend(raw_slots(layout_of(spec).fields, index))
+            if not layout_of(spec).packed:
+                slots.extend(raw_slots(layout_of(spec).fields, index))
         elif isinstance(spec, Scalar) and spec.kind is bytes:
             slots.append((index, spec.size))
         index += width(spec)
@@ -202,8 +241,12 @@ def codegen_namespace(fields: Sequence[tuple[str, Any]]) -> dict[str, Any]:
     }
     for _, spec in fields:
         if isinstance(spec, type):
+            inner = layout_of(spec)
             names[f"_C_{spec.__name__}"] = spec
-            names.update(codegen_namespace(layout_of(spec).fields))
+            if inner.packed:
+                names[f"_U_{spec.__name__}"] = inner.unpack_int
+                names[f"_K_{spec.__name__}"] = inner.pack_int
+            names.update(codegen_namespace(inner.fields))
     return names
 
 
@@ -211,6 +254,8 @@ def field_expr(spec: Any, index: int) -> str:
     """Expression for one field's record value from flat values ``v``."""
     if isinstance(spec, type):
         inner = layout_of(spec)
+        if inner.packed:
+            return f"_U_{spec.__name__}(v[{index}])"
         if inner.plain:
             return f"_tn(_C_{spec.__name__}, v[{index}:{index + inner.width}])"
         return f"_tn(_C_{spec.__name__}, ({_field_exprs(inner.fields, index)},))"
@@ -233,6 +278,8 @@ def value_to_flat_expr(spec: Any, expr: str) -> str:
     """Expression (a starred list fragment) flattening a field value ``expr``."""
     if isinstance(spec, type):
         inner = layout_of(spec)
+        if inner.packed:
+            return f"_K_{spec.__name__}({expr})"
         return f"*{expr}" if inner.plain else _to_flat_expr(inner, expr)
     if isinstance(spec, Text):
         return f"_untext({expr}, {spec.length})"

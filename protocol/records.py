@@ -37,6 +37,7 @@ class EventId(NamedTuple):
     ("subcategory", U8),
     ("specific", U8),
     ("extra", U8),
+    packed=True,
 )
 class EntityType(NamedTuple):
     """Entity Type (§6.2.30), the SISO-REF-010 seven-part enumeration."""
