@@ -8,14 +8,11 @@ shared secret is configured (docs/SESSION_PROTOCOL.md, "Authentication").
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import secrets
-import struct
 from collections.abc import Sequence
 
+from dve.protocol.auth import sign
 from dve.protocol.extension import (
-    AuthTrailerPdu,
     HeartbeatPdu,
     JoinPdu,
     LeavePdu,
@@ -24,16 +21,8 @@ from dve.protocol.extension import (
 
 from .errors import ClientError
 
-_MAC_SIZE = 16
-_COUNTER = struct.Struct(">Q")
 #: The nonce is a msgpack integer; 63 bits keep it a plain signed int everywhere.
 _NONCE_BITS = 63
-
-
-def auth_mac(secret: bytes, token: bytes, counter: int, payload: bytes) -> bytes:
-    """First 16 bytes of HMAC-SHA256(secret, token || counter (u64 BE) || payload)."""
-    digest = hmac.new(secret, token + _COUNTER.pack(counter) + payload, hashlib.sha256)
-    return digest.digest()[:_MAC_SIZE]
 
 
 class NotJoined(ClientError):
@@ -66,8 +55,7 @@ class Session:
         if self.secret is None:
             return join
         # with a shared secret even the Join proves it: empty token, counter 0, a valid mac
-        mac = auth_mac(self.secret, b"", 0, join)
-        return join + AuthTrailerPdu(session_token=b"", counter=0, mac=mac).encode()
+        return sign(join, b"", 0, self.secret)
 
     def accept_welcome(self, welcome: WelcomePdu, now: float) -> bool:
         """Take a Welcome that answers our Join; False for another client's or a stale one."""
@@ -96,8 +84,7 @@ class Session:
         payload = b"".join(pdus)
         token = self.token
         self.counter += 1
-        mac = auth_mac(self.secret, token, self.counter, payload) if self.secret else b""
-        return payload + AuthTrailerPdu(session_token=token, counter=self.counter, mac=mac).encode()
+        return sign(payload, token, self.counter, self.secret)
 
     def heartbeat_datagram(self, now: float) -> bytes:
         self.heartbeat_sequence += 1

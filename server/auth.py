@@ -1,22 +1,18 @@
 """Client datagram authentication (AuthTrailer, optional HMAC) and per-client rate limits.
 
-The trailer is the datagram's last PDU: ``session_token``, a strictly increasing ``counter``
-and ``mac`` = first 16 bytes of HMAC-SHA256(secret, token || counter u64 BE || the bytes
-before the trailer). The counter is checked even without a secret, so a replayed datagram
-is dropped either way; with a secret a forged one is too.
+The trailer's rule is in :mod:`dve.protocol.auth`. The counter is checked even without a
+secret, so a replayed datagram is dropped either way; with a secret a forged one is too.
 """
 
 from __future__ import annotations
 
-import hashlib
 import hmac
-import struct
 
+from dve.protocol.auth import compute_mac, sign
 from dve.protocol.codec import decode
 from dve.protocol.extension import EXTENSION_FAMILY, AuthTrailerPdu
 
-MAC_SIZE = 16
-_COUNTER = struct.Struct(">Q")
+__all__ = ["AuthRejected", "RateLimit", "TokenBucket", "sign", "trailer_of", "verify"]
 
 
 class AuthRejected(Exception):
@@ -25,19 +21,6 @@ class AuthRejected(Exception):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
-
-
-def compute_mac(secret: bytes, token: bytes, counter: int, body: bytes | memoryview) -> bytes:
-    """The trailer's mac for the datagram bytes before the trailer."""
-    mac = hmac.new(secret, token + _COUNTER.pack(counter), hashlib.sha256)
-    mac.update(body)
-    return mac.digest()[:MAC_SIZE]
-
-
-def sign(body: bytes, token: bytes, counter: int, secret: bytes | None) -> bytes:
-    """``body`` with its AuthTrailer appended (what a client sends)."""
-    mac = compute_mac(secret, token, counter, body) if secret else b""
-    return body + AuthTrailerPdu(session_token=token, counter=counter, mac=mac).encode()
 
 
 def trailer_of(last_part: memoryview) -> AuthTrailerPdu | None:

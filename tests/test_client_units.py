@@ -17,9 +17,10 @@ from dve.client.membership import CellMembership, pool_of
 from dve.client.receiver import DatagramReader, parse_datagram
 from dve.client.reliability import EventRecovery
 from dve.client.remote import SERVER_OWNED, RemoteEntities, entity_key
-from dve.client.session import Session, auth_mac
+from dve.client.session import Session
 from dve.client.snapshot import SnapshotAssembler, parse_world_url
 from dve.client.stats import RateMeter, extrapolation_error
+from dve.protocol.auth import compute_mac
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.codec import decode_datagram
 from dve.protocol.extension import (
@@ -219,7 +220,7 @@ def test_session_trailer_counter_and_mac() -> None:
         trailer = decode_datagram(datagram)[-1]
         assert isinstance(trailer, AuthTrailerPdu) and trailer.session_token == b"k" * 16
         payload = datagram[: len(datagram) - len(trailer.encode())]
-        assert trailer.mac == auth_mac(b"s3cret", b"k" * 16, trailer.counter, payload)
+        assert trailer.mac == compute_mac(b"s3cret", b"k" * 16, trailer.counter, payload)
         counters.append(trailer.counter)
     assert counters == [1, 2, 3]
     session.accept_heartbeat(HeartbeatPdu(session_token=b"k" * 16, sequence=1, sent_time=1.0),
