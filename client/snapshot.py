@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import struct
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
@@ -19,11 +18,11 @@ import numpy as np
 
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
 from dve.protocol.errors import ProtocolError
+from dve.protocol.frames import FRAME_LENGTH, frame
 
 from .errors import ServerTimeout, SnapshotError
 from .receiver import concat_batches
 
-_LENGTH = struct.Struct(">I")
 #: Refuse frames above this (a corrupt length must not allocate gigabytes).
 MAX_FRAME = 64 << 20
 SNAPSHOT_VERSION = 1
@@ -48,9 +47,6 @@ def parse_world_url(url: str) -> tuple[str, int]:
         raise SnapshotError(f"world URL {url!r} is not tcp://HOST:PORT")
     return parts.hostname, parts.port
 
-
-def frame(payload: bytes) -> bytes:
-    return _LENGTH.pack(len(payload)) + payload
 
 
 class SnapshotAssembler:
@@ -132,7 +128,7 @@ async def _fetch(address: tuple[str, int], token: bytes) -> Snapshot:
         assembler = SnapshotAssembler()
         while not assembler.done:
             try:
-                (length,) = _LENGTH.unpack(await reader.readexactly(_LENGTH.size))
+                (length,) = FRAME_LENGTH.unpack(await reader.readexactly(FRAME_LENGTH.size))
                 if length > MAX_FRAME:
                     raise SnapshotError(f"snapshot frame of {length} bytes above {MAX_FRAME}")
                 assembler.add(await reader.readexactly(length))

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +23,11 @@ import msgpack
 import numpy as np
 
 from dve.protocol.batch import encode_entity_states
+from dve.protocol.frames import FRAME_LENGTH, frame
 from dve.sim import BodyKind, World
 
 from .entities import EntityTable
 
-_FRAME = struct.Struct(">I")
 #: Entity State PDUs per TCP frame.
 FRAME_ENTITIES = 512
 MAX_REQUEST_FRAME = 256
@@ -44,9 +43,6 @@ _SAVED = ("position", "orientation", "linear_velocity", "angular_velocity", "awa
 class SnapshotError(RuntimeError):
     """A disk snapshot cannot be read or does not fit the world."""
 
-
-def frame(payload: bytes) -> bytes:
-    return _FRAME.pack(len(payload)) + payload
 
 
 def late_join_frames(table: EntityTable, world_hash: str, channels: dict[int, int]) -> list[bytes]:
@@ -73,7 +69,7 @@ class LateJoinService:
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
-            length = _FRAME.unpack(await asyncio.wait_for(reader.readexactly(4),
+            length = FRAME_LENGTH.unpack(await asyncio.wait_for(reader.readexactly(4),
                                                           REQUEST_TIMEOUT_S))[0]
             if length > MAX_REQUEST_FRAME:
                 self.on_reject("snapshot_bad_request")
