@@ -62,7 +62,7 @@ ESPDU_DTYPE = np.dtype(
 )
 assert ESPDU_DTYPE.itemsize == ESPDU_SIZE
 _PLAN = WordPlan(ESPDU_DTYPE)
-_ENTITY_TYPE_MAX = np.array([np.iinfo(np.dtype(code)).max for _, code in _ENTITY_TYPE])
+_ENTITY_TYPE_MAX = np.array([np.iinfo(np.dtype(code)).max for _, code in _ENTITY_TYPE], np.uint16)
 
 _FLOAT_COLUMNS = (
     "linear_velocity",
@@ -163,7 +163,9 @@ def _check_ints(batch: EntityStateBatch) -> None:
     _check_int_column("dr_other_parameters", batch.dr_other_parameters, np.dtype(np.uint8))
     for name in ("entity_type", "alternative_entity_type"):
         column = np.asarray(getattr(batch, name))
-        bad = (column < 0) | (column > _ENTITY_TYPE_MAX)
+        if column.dtype.kind == "i":  # negatives become huge: one comparison finds both
+            column = column.view(column.dtype.str.replace("i", "u"))
+        bad = column > _ENTITY_TYPE_MAX
         if bad.any():
             row, part = (int(i) for i in np.argwhere(bad)[0])
             raise EncodeError(
@@ -180,8 +182,8 @@ def _check_ints(batch: EntityStateBatch) -> None:
             raise EncodeError(f"marking longer than 11 bytes in batch row {row}")
 
 
-def encode_entity_states(batch: EntityStateBatch) -> bytes:
-    """The wire bytes of every entity's ESPDU, back to back (``len(batch) * 144`` bytes)."""
+def encode_entity_states(batch: EntityStateBatch) -> bytearray:
+    """Every entity's ESPDU, back to back (``len(batch) * 144`` bytes, written in place)."""
     _check_ints(batch)
     _check_floats(batch)
     columns: dict[str, np.ndarray | int] = {f.name: getattr(batch, f.name) for f in fields(batch)}

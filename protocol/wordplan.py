@@ -1,13 +1,14 @@
 """Move fixed-size big-endian records between struct-of-arrays and bytes in word planes.
 
 Writing N records column by column into a structured array costs one strided pass over
-all N rows per field, about 5 ns a row each whatever the field's size; an Entity State
-PDU has about twenty fields. Here every record is instead seen as ``itemsize / 8``
-big-endian 64-bit words. Encoding ORs each field, shifted into place, into a contiguous
-row of words per word position (a "plane"), all with whole-array integer operations,
-then transposes the planes into records once; decoding is the reverse. The plan is
-compiled from the same structured dtype that documents the wire layout, so the dtype
-stays the one statement of where every field lies.
+all N rows per field, about 4 ns a row each whatever the field's size, because every row
+is its own cache line; an Entity State PDU has about forty numbers. Here every record is
+instead seen as ``itemsize / 8`` big-endian 64-bit words, and a chunk of records as one
+contiguous row of native words per word position (a "plane"). Each number is copied into
+(or out of) its typed slot of its plane, which stays in cache, and the planes are
+transposed into records once per chunk; the transposition also swaps the byte order.
+The plan is compiled from the same structured dtype that documents the wire layout, so the
+dtype stays the one statement of where every field lies.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ _WORD = 8
 #: makes the transposition of a whole block several times faster than one numpy copy.
 _BLOCK_ROWS = 512
 #: Rows per pass over the elements: the planes of 16,384 records (2.4 MiB for an ESPDU)
-#: stay in the outer caches while all fields are shifted in or out, instead of every field
+#: stay in the outer caches while all fields are copied in or out, instead of every field
 #: streaming the whole block through memory (measured 2.7x faster for 100k ESPDUs).
 _CHUNK_ROWS = 16384
 
@@ -46,14 +47,6 @@ class _ByteRun:
     column: str
     offset: int
     size: int
-
-    @property
-    def first_word(self) -> int:
-        return self.offset // _WORD
-
-    @property
-    def words(self) -> int:
-        return -(-(self.offset % _WORD + self.size) // _WORD)
 
 
 class WordPlan:
@@ -99,54 +92,39 @@ class WordPlan:
         within = offset % _WORD
         if within + dtype.itemsize > _WORD:
             raise ValueError(f"{column} at byte {offset} straddles a 64-bit word")
+        if within % dtype.itemsize:
+            raise ValueError(f"{column} at byte {offset} is not aligned to its size")
         shift = (_WORD - within - dtype.itemsize) * 8
         element = _Element(column, index, offset // _WORD, shift, dtype.itemsize, dtype.kind)
         self.elements.append(element)
 
-    def encode(self, columns: Mapping[str, np.ndarray | int], n: int) -> bytes:
+    def encode(self, columns: Mapping[str, np.ndarray | int], n: int) -> bytearray:
         """Records from columns: arrays of ``n`` rows, or one integer for a constant field."""
-        constants = [0] * self.n_words
-        arrays: list[tuple[_Element, np.ndarray]] = []
+        planes = np.zeros((self.n_words, min(n, _CHUNK_ROWS)), np.uint64)
+        arrays: list[tuple[np.ndarray, np.ndarray]] = []
         for el in self.elements:
             value = columns[el.column]
+            view = _element_view(planes, el)
             if isinstance(value, int | np.integer):
-                item = int(value)
-                constants[el.word] |= (item & ((1 << (8 * el.size)) - 1)) << el.shift
+                view[:] = int(value) & ((1 << (8 * el.size)) - 1)
             else:
-                arrays.append((el, _as_bits(value if el.index is None else value[:, el.index], el)))
-        raws = [
-            (run, np.ascontiguousarray(columns[run.column]).view(np.uint8).reshape(n, run.size))
+                arrays.append((view, value if el.index is None else value[:, el.index]))
+        out = bytearray(n * self.dtype.itemsize)  # written in place: no copy at the end
+        records = np.frombuffer(out, ">u8").reshape(n, self.n_words)
+        runs = [
+            (_run_view(out, run, self.dtype.itemsize),
+             np.ascontiguousarray(columns[run.column]).view(f"V{run.size}").reshape(n))
             for run in self.byte_runs
         ]
-        records = np.empty((n, self.n_words), ">u8")
-        planes = np.empty((self.n_words, _CHUNK_ROWS), np.uint64)
-        scratch = np.empty(_CHUNK_ROWS, np.uint64)
         for start in range(0, n, _CHUNK_ROWS):
             stop = min(start + _CHUNK_ROWS, n)
-            chunk = planes[:, : stop - start]
-            for word, constant in enumerate(constants):
-                chunk[word] = constant
-            spare = scratch[: stop - start]
-            for el, bits in arrays:
-                plane = chunk[el.word]
-                if el.shift:
-                    np.left_shift(bits[start:stop], np.uint64(el.shift), out=spare, dtype=np.uint64)
-                    np.bitwise_or(plane, spare, out=plane)
-                else:
-                    np.bitwise_or(plane, bits[start:stop], out=plane, dtype=np.uint64)
-            for run, raw in raws:
-                self._or_bytes(chunk, run, raw[start:stop])
-            _planes_to_records(records[start:stop], chunk)
-        return records.tobytes()
-
-    @staticmethod
-    def _or_bytes(chunk: np.ndarray, run: _ByteRun, raw: np.ndarray) -> None:
-        padded = np.zeros((len(raw), run.words * _WORD), np.uint8)
-        start = run.offset % _WORD
-        padded[:, start : start + run.size] = raw
-        words = padded.view(">u8")
-        for i in range(run.words):
-            chunk[run.first_word + i] |= words[:, i]
+            rows = stop - start
+            for view, column in arrays:
+                np.copyto(view[:rows], column[start:stop], casting="unsafe")
+            _planes_to_records(records[start:stop], planes[:, :rows])
+            for target, raw in runs:
+                target[start:stop] = raw[start:stop]
+        return out
 
     def decode(self, block: bytes | memoryview) -> dict[str, np.ndarray]:
         """Native-endian columns of every field; multi-item columns come column-major."""
@@ -157,33 +135,41 @@ class WordPlan:
             for name, shape in self.shapes.items()
             if self.native[name].kind not in "SV"
         }
+        planes = np.empty((self.n_words, min(n, _CHUNK_ROWS)), np.uint64)
         targets = [
-            (el, out[el.column] if el.index is None else out[el.column][:, el.index])
+            (_element_view(planes, el), out[el.column] if el.index is None
+             else out[el.column][:, el.index])
             for el in self.elements
         ]
-        planes = np.empty((self.n_words, _CHUNK_ROWS), np.uint64)
-        scratch = np.empty(_CHUNK_ROWS, np.uint64)
         for start in range(0, n, _CHUNK_ROWS):
             stop = min(start + _CHUNK_ROWS, n)
-            chunk = planes[:, : stop - start]
-            _records_to_planes(chunk, records[start:stop])
-            spare = scratch[: stop - start]
-            for el, column in targets:
-                target = column[start:stop]
-                bits = chunk[el.word]
-                if el.shift:
-                    bits = np.right_shift(bits, np.uint64(el.shift), out=spare)
-                if target.dtype.itemsize == el.size:
-                    # same width: reinterpret the target as unsigned; the cast keeps low bytes
-                    np.copyto(target.view(_UNSIGNED[el.size]), bits, casting="unsafe")
-                else:  # a wider integer column: the element's bits alone, sign-extended
-                    narrow = bits.astype(_UNSIGNED[el.size])
-                    np.copyto(target, narrow.view(_SIGNED[el.size]) if el.kind == "i" else narrow)
-        raw = records.view(np.uint8).reshape(n, self.dtype.itemsize)
+            rows = stop - start
+            _records_to_planes(planes[:, :rows], records[start:stop])
+            for view, column in targets:
+                np.copyto(column[start:stop], view[:rows], casting="unsafe")
         for run in self.byte_runs:
-            data = np.ascontiguousarray(raw[:, run.offset : run.offset + run.size])
-            out[run.column] = data.view(self.native[run.column]).reshape(n)
+            data = _run_view(block, run, self.dtype.itemsize).copy()
+            out[run.column] = data.view(self.native[run.column])
         return out
+
+
+def _run_view(buffer: bytes | bytearray | memoryview, run: _ByteRun, itemsize: int) -> np.ndarray:
+    """The run's bytes in every record as one opaque item a record: one memcpy per row."""
+    n = len(buffer) // itemsize
+    if not n:
+        return np.empty(0, f"V{run.size}")
+    return np.ndarray((n,), f"V{run.size}", buffer, run.offset, (itemsize,))
+
+
+def _element_view(planes: np.ndarray, el: _Element) -> np.ndarray:
+    """The element's slot in every plane row, typed as the element.
+
+    Planes hold native (little-endian) words that become big-endian on transposition, so
+    a field ``shift`` bits up its word is the ``shift / 8 / size``-th item of its size.
+    """
+    typed = planes.view(np.dtype(f"{el.kind}{el.size}"))
+    per_word = _WORD // el.size
+    return typed.reshape(len(planes), -1, per_word)[el.word, :, el.shift // (8 * el.size)]
 
 
 def _planes_to_records(records: np.ndarray, planes: np.ndarray) -> None:
@@ -196,17 +182,3 @@ def _records_to_planes(planes: np.ndarray, records: np.ndarray) -> None:
     """``planes[...] = records.T`` in row blocks small enough to stay in cache."""
     for start in range(0, len(records), _BLOCK_ROWS):
         planes[:, start : start + _BLOCK_ROWS] = records[start : start + _BLOCK_ROWS].T
-
-
-_UNSIGNED = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
-_SIGNED = {1: np.int8, 2: np.int16, 4: np.int32, 8: np.int64}
-_FLOAT = {4: np.float32, 8: np.float64}
-
-
-def _as_bits(values: np.ndarray, el: _Element) -> np.ndarray:
-    """The element's wire bits as unsigned integers (floats by their IEEE bit pattern)."""
-    if el.kind == "f":
-        return values.astype(_FLOAT[el.size], copy=False).view(_UNSIGNED[el.size])
-    if el.kind == "i":
-        return values.astype(_SIGNED[el.size], copy=False).view(_UNSIGNED[el.size])
-    return values.astype(_UNSIGNED[el.size], copy=False)

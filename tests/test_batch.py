@@ -172,7 +172,7 @@ def assert_same_batch(got: EntityStateBatch, want: EntityStateBatch) -> None:
 def test_batch_bytes_equal_scalar_bytes(batch: EntityStateBatch) -> None:
     block = encode_entity_states(batch)
     pdus = [row_pdu(batch, i) for i in range(len(batch))]
-    assert isinstance(block, bytes)
+    assert isinstance(block, bytearray)  # written in place, never copied
     assert len(block) == ESPDU_SIZE * len(batch)
     assert block == b"".join(encode(p) for p in pdus)
 
