@@ -141,10 +141,12 @@ def _write_file(path: str, data: bytes) -> None:
 def _add_subsystem_commands() -> None:
     """The server's and the clients' commands live in their own modules (dve/cli_*.py)."""
     from dve.cli_client import client_command, haptic_command, tracker_command
+    from dve.cli_demo import demo_command
     from dve.cli_server import server_command, status_command
+    from dve.cli_view import view_command
 
     for command in (server_command, status_command, client_command, tracker_command,
-                    haptic_command):
+                    haptic_command, demo_command, view_command):
         cli.add_command(command)
 
 

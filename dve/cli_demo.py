@@ -1,0 +1,45 @@
+"""``dve demo``: argument parsing only (``dve.client.demo`` runs it)."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import click
+
+
+@click.command("demo")
+@click.option("--duration", type=click.FloatRange(min=0.0, min_open=True),
+              help="Stop after this many seconds (default: until Ctrl-C).")
+@click.option("--bots", type=click.IntRange(0, 32), default=3, show_default=True,
+              help="Bot avatars (wandering and circling).")
+@click.option("--http-port", type=click.IntRange(1, 65535), default=8080, show_default=True,
+              help="The browser viewer's port on 127.0.0.1.")
+@click.option("--out", type=click.Path(file_okay=False), metavar="DIR",
+              help="Logs, snapshots and the recording (default: ./dve-demo-DATE-TIME).")
+def demo_command(duration: float | None, bots: int, http_port: int, out: str | None) -> None:
+    """Run the server, bots, a tracker and a haptic client on this machine, with a live
+    dashboard. Nothing leaves the host (loopback multicast, TTL 0, free ports).
+
+    Exit codes: 0 when every process ran and stopped cleanly, 1 when one failed.
+    """
+    from dve.client.demo import DemoError, DemoOptions, run_demo
+    from dve.client.errors import ClientError
+
+    folder = Path(out) if out else Path(f"dve-demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    options = DemoOptions(out=folder, duration=duration, bots=bots, http_port=http_port,
+                          live=sys.stdout.isatty())
+    try:
+        summary = run_demo(options, click.echo, dict(os.environ))
+    except DemoError as exc:
+        raise click.ClickException(str(exc)) from exc
+    except ClientError as exc:
+        raise click.ClickException(f"the dashboard's observer failed: {exc}") from exc
+    for line in summary.lines():
+        click.echo(line)
+    if summary.failed:
+        names = ", ".join(f"{c.name} ({c.outcome()})" for c in summary.failed)
+        raise click.ClickException(f"{len(summary.failed)} process(es) failed: {names}; "
+                                   f"see {folder / 'logs'}")
