@@ -1,0 +1,54 @@
+"""A newcomer's first run, following the README literally: a copy of the checkout, the
+set-up section's install command in it (a fresh venv, one install), then the README's
+``dve demo`` with ``--duration 10`` in a private network namespace. It exits 0 and its
+summary shows every client connected and PDUs flowing.
+
+Slow (a whole install); the install runs outside the namespace, which has no network."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+from netns import NetNamespace
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL_TIMEOUT_S = 900
+DEMO_S = 10
+_NOT_THE_CHECKOUT = shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info",
+                                           "__pycache__", ".*_cache", ".hypothesis",
+                                           "dve-demo-*")
+
+
+def readme_setup_commands() -> list[str]:
+    """The lines of the first shell block of the README's set-up section, comments cut."""
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Set-up on a fresh machine", 1)[1].split("\n## ", 1)[0]
+    block = section.split("```sh\n", 1)[1].split("```", 1)[0]
+    return [line.split("#", 1)[0].strip() for line in block.splitlines() if line.strip()]
+
+
+def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -> None:
+    install, demo = readme_setup_commands()
+    assert "pip install" in install and shlex.split(demo)[-1] == "demo"
+    checkout = tmp_path / "dve"
+    shutil.copytree(ROOT, checkout, ignore=_NOT_THE_CHECKOUT)
+    installed = subprocess.run(["bash", "-c", install], cwd=checkout, capture_output=True,
+                               text=True, timeout=INSTALL_TIMEOUT_S)
+    assert installed.returncode == 0, installed.stdout[-3000:] + installed.stderr[-3000:]
+
+    out = tmp_path / "demo"
+    ran = netns_outside.run([*shlex.split(demo), "--duration", str(DEMO_S), "--out", str(out)],
+                            cwd=checkout, timeout=DEMO_S + 150, stdin=subprocess.DEVNULL)
+    shown = ran.stdout + ran.stderr
+    assert ran.returncode == 0, shown[-4000:]
+    connected = re.search(r"^clients connected: (\d+) of (\d+)", ran.stdout, re.MULTILINE)
+    assert connected and int(connected[1]) == int(connected[2]) >= 6, shown[-4000:]
+    flowing = re.search(r"^PDUs flowing: yes, server out (\d+)/s.* received (\d+) PDUs",
+                        ran.stdout, re.MULTILINE)
+    assert flowing and int(flowing[1]) > 0 and int(flowing[2]) > 0, shown[-4000:]
+    assert "Traceback" not in shown
+    assert (out / "logs" / "server.log").read_text().count(" error ") == 0
