@@ -74,6 +74,8 @@ class SolveResult:
     relative_velocity: np.ndarray  # before the solve, b relative to a, at the contact
     displacement: np.ndarray  # (n, 3) per body over the step (incl. time-of-impact fix)
     rotation: np.ndarray  # (n, 3) per body: rotation vector over the step
+    linear_velocity: np.ndarray  # (n, 3) per body at the end of the step
+    angular_velocity: np.ndarray  # (n, 3)
 
 
 def pair_keys(ids_a: np.ndarray, ids_b: np.ndarray) -> np.ndarray:
@@ -118,21 +120,23 @@ def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _Bodies:
-    """Velocities and inverse mass of the rows taking part in the solve.
+    """Velocities and inverse mass of the rows taking part in the solve (``rows`` of the
+    world, in that order: the bodies touched by a contact).
 
     Linear and angular velocity live side by side in one ``(n, 6)`` array ``u`` (``v`` and
     ``w`` are views of it) so a sweep gathers and scatters both with one index operation.
     """
 
-    def __init__(self, world: World) -> None:
-        moving = (world.kind == BodyKind.DYNAMIC) & world.awake
-        self.n = world.count
-        self.u = np.concatenate((world.linear_velocity, world.angular_velocity), axis=1)
+    def __init__(self, world: World, rows: np.ndarray) -> None:
+        moving = ((world.kind == BodyKind.DYNAMIC) & world.awake)[rows]
+        self.n = rows.shape[0]
+        self.u = np.concatenate((world.linear_velocity[rows], world.angular_velocity[rows]),
+                                axis=1)
         self.v = self.u[:, :3]
         self.w = self.u[:, 3:]
-        self.inv_mass = np.where(moving, world.inv_mass, 0.0)
-        r = quat.to_matrix(world.orientation)
-        inv_i = np.where(moving[:, None], world.inv_inertia, 0.0)
+        self.inv_mass = np.where(moving, world.inv_mass[rows], 0.0)
+        r = quat.to_matrix(world.orientation[rows])
+        inv_i = np.where(moving[:, None], world.inv_inertia[rows], 0.0)
         self.inv_inertia = (r * inv_i[:, None, :]) @ r.transpose(0, 2, 1)
 
     def response(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray,
@@ -287,7 +291,7 @@ def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_
 
 
 def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
-          cache: SolverCache, backend: Any = None) -> tuple[SolveResult, SolverCache, _Bodies]:
+          cache: SolverCache, backend: Any = None) -> tuple[SolveResult, SolverCache]:
     """Resolve all contacts over ``dt`` in sub-steps; gravity is applied here too.
 
     Contacts are detected once per step; each sub-step re-estimates every contact's depth
@@ -296,29 +300,32 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     number of iterations in one long step. Internally the contacts are reordered by colour
     (``order``); per-contact results are returned in the caller's order.
     """
-    bodies = _Bodies(world)
+    rows = np.unique(np.concatenate((contacts.a, contacts.b)))
+    bodies = _Bodies(world, rows)
     moving = bodies.inv_mass > 0.0
-    raw_colors = color_batches(contacts.a, contacts.b, moving)
+    raw_colors = color_batches(np.searchsorted(rows, contacts.a),
+                               np.searchsorted(rows, contacts.b), moving)
     order = np.concatenate(raw_colors) if raw_colors else np.zeros(0, np.int64)
     ends = np.cumsum([idx.shape[0] for idx in raw_colors]).astype(np.int64)
     colors = [np.arange(end - idx.shape[0], end) for idx, end in zip(raw_colors, ends,
                                                                         strict=True)]
     contacts = contacts.select(order)
     m = len(contacts)
-    a, b, n = contacts.a, contacts.b, contacts.normal
-    ra = contacts.point - world.position[a]
-    rb = contacts.point - world.position[b]
+    n = contacts.normal
+    ra = contacts.point - world.position[contacts.a]
+    rb = contacts.point - world.position[contacts.b]
     t1, t2 = tangent_basis(n) if m else (n.copy(), n.copy())
-    mu = np.sqrt(world.friction[a] * world.friction[b])
-    e = np.maximum(world.restitution[a], world.restitution[b])
+    mu = np.sqrt(world.friction[contacts.a] * world.friction[contacts.b])
+    e = np.maximum(world.restitution[contacts.a], world.restitution[contacts.b])
+    pair = pair_keys(world.id[contacts.a], world.id[contacts.b])
+    anchor = np.einsum("mji,mj->mi", quat.to_matrix(world.orientation[contacts.a]), ra)
+    a, b = np.searchsorted(rows, contacts.a), np.searchsorted(rows, contacts.b)  # into rows
     batch = _Batch(bodies, a, b, ra, rb, n, t1, t2, mu)
     h = dt / config.substeps
     gravity_dv = np.where(moving[:, None], world.gravity * h, 0.0)
     v_pre = bodies.relative_velocity(a, b, ra, rb)
     vn_pre = dot(v_pre, n)
 
-    pair = pair_keys(world.id[a], world.id[b])
-    anchor = np.einsum("mji,mj->mi", quat.to_matrix(world.orientation[a]), ra)
     lam = np.zeros((m, 3))
     if config.warm_start > 0.0:
         prev = match_previous(pair, anchor, cache, config.match_distance)
@@ -356,6 +363,35 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     normal_impulse[order] = total
     relative_velocity = np.empty((m, 3))
     relative_velocity[order] = v_pre
-    result = SolveResult(normal_impulse, relative_velocity, disp + pos_fix, turn + rot_fix)
+    motion = _free_motion(world, dt, config.substeps)
+    motion.displacement[rows] = disp + pos_fix
+    motion.rotation[rows] = turn + rot_fix
+    motion.linear_velocity[rows] = bodies.v
+    motion.angular_velocity[rows] = bodies.w
+    result = SolveResult(normal_impulse, relative_velocity, motion.displacement,
+                         motion.rotation, motion.linear_velocity, motion.angular_velocity)
     by_pair = np.argsort(pair, kind="stable")
-    return result, SolverCache(pair[by_pair], anchor[by_pair], lam[by_pair]), bodies
+    return result, SolverCache(pair[by_pair], anchor[by_pair], lam[by_pair])
+
+
+@dataclass
+class _Motion:
+    displacement: np.ndarray
+    rotation: np.ndarray
+    linear_velocity: np.ndarray
+    angular_velocity: np.ndarray
+
+
+def _free_motion(world: World, dt: float, substeps: int) -> _Motion:
+    """Every body's motion as if it touched nothing: the sub-step loop in closed form.
+
+    ``substeps`` steps of ``v += g h; x += v h`` give ``v0 + S g h`` and
+    ``h (S v0 + g h S (S + 1) / 2)``, so the loop itself only runs over the bodies in
+    contact, which in a large world are few.
+    """
+    h = dt / substeps
+    moving = ((world.kind == BodyKind.DYNAMIC) & world.awake)[:, None]
+    v0, w0 = world.linear_velocity, world.angular_velocity
+    g_h = np.where(moving, world.gravity * h, 0.0)
+    return _Motion(h * (substeps * v0 + g_h * (substeps * (substeps + 1) / 2)), w0 * dt,
+                   v0 + substeps * g_h, w0.copy())

@@ -76,11 +76,11 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
     contacts = find_contacts(world, dt, config.collision, cache.collision, cache.backend)
     if config.sleep.enabled:
         wake_touched(world, contacts.a, contacts.b, config.sleep)
-    result, cache.solver, bodies = solve(world, contacts, dt, config.solver, cache.solver,
-                                        cache.backend)
+    result, cache.solver = solve(world, contacts, dt, config.solver, cache.solver,
+                                 cache.backend)
     moving = (world.kind == BodyKind.DYNAMIC) & world.awake
-    world.linear_velocity[moving] = bodies.v[moving]
-    world.angular_velocity[moving] = bodies.w[moving]
+    world.linear_velocity[moving] = result.linear_velocity[moving]
+    world.angular_velocity[moving] = result.angular_velocity[moving]
     integrate_positions(world, dt, result.displacement, result.rotation, targets,
                         cache.backend)
     touching = result.normal_impulse > 0.0
