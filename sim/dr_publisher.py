@@ -250,7 +250,7 @@ class DeadReckoningPublisher:
         jump = self._fresh.copy()
         if discontinuous is not None:
             jump |= discontinuous
-        accel = self._acceleration(now, velocity, jump) if acceleration is None else acceleration
+        history = self._acceleration_history(now, velocity, jump)
 
         believed_p, believed_q = self.published.at(now)
         pos_err = np.linalg.norm(believed_p - position, axis=1)
@@ -267,11 +267,19 @@ class DeadReckoningPublisher:
         if rows.size:
             switch = rows[self.adaptive[rows] & ~jump[rows]]
             self.algorithm[switch] = self._best_candidate(switch, age[switch])
+            accel = _median_of_three(history[:, rows]) if acceleration is None \
+                else acceleration[rows]
             self._record(now, rows, position, orientation, velocity, accel, angular_velocity)
         self._fresh[rows] = False
         return PublishDecision(rows, reasons[rows], self.published.take(rows))
 
-    def _acceleration(self, now: float, velocity: np.ndarray, jump: np.ndarray) -> np.ndarray:
+    def _acceleration_history(self, now: float, velocity: np.ndarray,
+                              jump: np.ndarray) -> np.ndarray:
+        """The last three finite-difference accelerations of every entity, newest first.
+
+        Their median (taken only for the rows that publish) rejects the one-tick spike of
+        a contact impulse.
+        """
         dt = now - self._prev_time
         ok = np.isfinite(dt) & (dt > 0.0) & ~jump
         latest = np.zeros_like(velocity)
@@ -282,7 +290,7 @@ class DeadReckoningPublisher:
         self._accel_history = hist
         self._prev_velocity = np.array(velocity, dtype=float, copy=True)
         self._prev_time = np.full(self.count, float(now))
-        return np.median(hist, axis=0)
+        return hist
 
     def _score_shadows(self, now, position, orientation, age) -> None:
         if not len(self.candidates):
@@ -316,8 +324,9 @@ class DeadReckoningPublisher:
         return self.candidates[np.argmax(lasted, axis=0)]
 
     def _record(self, now, rows, position, orientation, velocity, accel, angular_velocity) -> None:
+        """Publish ``rows`` (``accel`` holds those rows only)."""
         q = orientation[rows]
-        v_world, a_world, w_world = velocity[rows], accel[rows], angular_velocity[rows]
+        v_world, a_world, w_world = velocity[rows], accel, angular_velocity[rows]
         v, a, w_body = dr_parameters(self.algorithm[rows], q, v_world, a_world, w_world)
         self.published.put(
             rows,
@@ -338,3 +347,9 @@ class DeadReckoningPublisher:
             s.acceleration[i, rows] = ca
         s.cross_time[:, rows] = np.inf
         s.peak[:, rows] = 0.0
+
+
+def _median_of_three(values: np.ndarray) -> np.ndarray:
+    """Element-wise median along axis 0 of length 3 (``np.median`` sorts; this does not)."""
+    a, b, c = values
+    return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
