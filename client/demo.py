@@ -33,8 +33,6 @@ from .errors import ClientError
 HOST = "127.0.0.1"
 #: Behaviours the bots take in turn.
 BOT_BEHAVIOURS = ("wander", "circle 4", "wander", "circle 7")
-#: Bots and the tracker yield the CPU to the server (and the haptic servo) when it is short.
-BOT_NICENESS = 5
 #: Where the observer looks from and how far: the default world's yard, building and ramp.
 WORLD_CENTRE = (12.0, -0.5, 0.0)
 VIEW_RADIUS = 30.0
@@ -91,11 +89,10 @@ def plan_children(options: DemoOptions, ports: DemoPorts) -> tuple[ChildProcess,
     session = ports.session_flags()
     clients = [ChildProcess(f"bot-{i + 1}", [
         "client", "--name", f"bot-{i + 1}", "--bot", BOT_BEHAVIOURS[i % len(BOT_BEHAVIOURS)],
-        "--quiet", *session], logs / f"bot-{i + 1}.log", nice=BOT_NICENESS)
+        "--quiet", *session], logs / f"bot-{i + 1}.log")
         for i in range(options.bots)]
     clients.append(ChildProcess("tracker", ["tracker", "--source", "synthetic", "--name",
-                                            "tracker", *session], logs / "tracker.log",
-                                nice=BOT_NICENESS))
+                                            "tracker", *session], logs / "tracker.log"))
     clients.append(ChildProcess("haptic", ["haptic", "--name", "haptic", *session],
                                 logs / "haptic.log"))
     return server, clients
@@ -229,6 +226,11 @@ class Demo:
             return None
 
     async def _watch(self, observer: Client) -> None:
+        """Refresh until the duration is over, a signal comes or the server ends.
+
+        The duration counts from the moment every client is connected (or the join
+        time-out has passed), so a slow start does not eat into the run.
+        """
         from rich.live import Live
 
         started = time.monotonic()
@@ -236,13 +238,20 @@ class Demo:
         if live is not None:
             live.start()
         try:
-            while not self._stop.is_set():
-                self.state.elapsed = time.monotonic() - started
-                if (self.options.duration is not None
-                        and self.state.elapsed >= self.options.duration):
-                    return
-                if not self.server.running:
-                    return
+            while not self._stop.is_set() and self.server.running:
+                now = time.monotonic()
+                if self.state.running_since is None and (
+                        self.summary.peak_clients >= self.summary.expected_clients
+                        or now - started > JOIN_TIMEOUT_S):
+                    self.state.running_since = now
+                    self.show(f"{self.summary.peak_clients} of "
+                              f"{self.summary.expected_clients} clients connected "
+                              f"after {now - started:.1f} s")
+                if self.state.running_since is not None:
+                    self.state.elapsed = now - self.state.running_since
+                    if (self.options.duration is not None
+                            and self.state.elapsed >= self.options.duration):
+                        return
                 stats = await self._status()
                 if stats is not None:
                     self.state.stats = stats

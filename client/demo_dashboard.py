@@ -37,6 +37,8 @@ class DashboardState:
     viewer_url: str | None
     centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
     elapsed: float = 0.0
+    #: When every client was connected (None while the demo is still starting).
+    running_since: float | None = None
     stats: dict[str, float] = field(default_factory=dict)
     frame: Frame | None = None
     children: Sequence[ChildProcess] = ()
@@ -44,7 +46,9 @@ class DashboardState:
 
 def _header(state: DashboardState) -> Text:
     limit = f" of {state.duration:g}" if state.duration is not None else ""
-    text = f"dve demo: {state.elapsed:.0f} s{limit}; Ctrl-C stops everything"
+    phase = (f"{state.elapsed:.0f} s{limit}" if state.running_since is not None
+             else "starting, waiting for the clients")
+    text = f"dve demo: {phase}; Ctrl-C stops everything"
     if state.viewer_url:
         text += f"; viewer {state.viewer_url}"
     return Text(text, style="bold")
@@ -60,9 +64,8 @@ def _stats_table(stats: dict[str, float]) -> Table:
 def _process_table(children: Sequence[ChildProcess]) -> Table:
     table = Table("process", "pid", "state", title="processes", expand=False)
     for child in children:
-        state = child.outcome()
-        style = "green" if state in ("running", "ok") else "red"
-        table.add_row(child.name, str(child.pid or "-"), Text(state, style=style))
+        style = "red" if child.failed else "green"
+        table.add_row(child.name, str(child.pid or "-"), Text(child.outcome(), style=style))
     return table
 
 
@@ -83,7 +86,8 @@ def progress_line(state: DashboardState) -> str:
     s = state.stats
     running = sum(c.running for c in state.children)
     seen = len(state.frame) if state.frame is not None else 0
-    return (f"t={state.elapsed:.0f}s processes={running}/{len(state.children)} "
+    phase = f"t={state.elapsed:.0f}s" if state.running_since is not None else "starting"
+    return (f"{phase} processes={running}/{len(state.children)} "
             f"tick_rate={s.get('tick_rate', 0):.1f}Hz "
             f"clients={s.get('clients', 0):.0f} entities={s.get('entities', 0):.0f} "
             f"seen={seen} tick_p99={s.get('tick_p99_ms', 0):.2f}ms "

@@ -22,10 +22,12 @@ from pathlib import Path
 from typing import IO
 
 #: Seconds a child has after SIGINT, then after SIGTERM, before the next step.
-INTERRUPT_WAIT_S = 8.0
+INTERRUPT_WAIT_S = 15.0
 TERMINATE_WAIT_S = 3.0
 KILL_WAIT_S = 2.0
 _POLL_S = 0.05
+#: What click prints when Ctrl-C comes before a command's own handling is in place.
+CLICK_ABORT_LINE = "Aborted!"
 
 
 def free_port(kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> int:
@@ -44,10 +46,9 @@ class ChildProcess:
     log_path: Path
     #: Whether it joins the server as a client (the summary counts those).
     joins: bool = True
-    #: Added niceness: on a small machine the server's tick comes before the bots' frames.
-    nice: int = 0
     process: subprocess.Popen[bytes] | None = None
     killed: bool = False
+    interrupted: bool = False  # the ladder signalled it
     _log: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self, environ: dict[str, str]) -> None:
@@ -57,9 +58,6 @@ class ChildProcess:
                                         stdin=subprocess.DEVNULL, stdout=self._log,
                                         stderr=subprocess.STDOUT, env=environ,
                                         process_group=0)
-        if self.nice:
-            with contextlib.suppress(OSError):
-                os.setpriority(os.PRIO_PROCESS, self.process.pid, self.nice)
 
     @property
     def pid(self) -> int | None:
@@ -74,9 +72,17 @@ class ChildProcess:
         return self.process is not None and self.process.poll() is None
 
     @property
+    def stopped_while_starting(self) -> bool:
+        """Interrupted before its command was up: click's abort (exit 1, ``Aborted!``)."""
+        return (self.interrupted and self.returncode == 1
+                and self.log_tail(1) == CLICK_ABORT_LINE)
+
+    @property
     def failed(self) -> bool:
-        """Killed by the ladder, or ended with a non-zero code."""
-        return self.killed or (self.returncode is not None and self.returncode != 0)
+        """Killed by the ladder, or ended with a non-zero code of its own."""
+        code = self.returncode
+        return self.killed or (code is not None and code != 0
+                               and not self.stopped_while_starting)
 
     def outcome(self) -> str:
         if self.process is None:
@@ -86,6 +92,8 @@ class ChildProcess:
             return "running"
         if self.killed:
             return "killed (did not stop in time)"
+        if self.stopped_while_starting:
+            return "stopped while starting"
         if code < 0:
             return f"ended by {signal.Signals(-code).name}"
         return "ok" if code == 0 else f"exit {code}"
@@ -93,6 +101,7 @@ class ChildProcess:
     def signal(self, signum: int) -> None:
         if self.running:
             assert self.process is not None
+            self.interrupted = True
             with contextlib.suppress(ProcessLookupError):
                 self.process.send_signal(signum)
 
