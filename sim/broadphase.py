@@ -37,15 +37,41 @@ def cell_entries(lo: np.ndarray, hi: np.ndarray, cell: float
     """
     cmin = np.floor(lo / cell).astype(np.int64)
     span = np.floor(hi / cell).astype(np.int64) - cmin + 1
-    count = np.prod(span, axis=1)
+    count = span[:, 0] * span[:, 1] * span[:, 2]  # (not np.prod(axis=1): slow on 3 columns)
     body = np.repeat(np.arange(lo.shape[0]), count)
     start = np.cumsum(count) - count
     k = np.arange(body.shape[0]) - np.repeat(start, count)
-    sx, sy = span[body, 0], span[body, 1]
-    step = np.stack((k % sx, (k // sx) % sy, k // (sx * sy)), axis=1)
-    first = ((step[:, 0] == 0) | ((step[:, 1] == 0) << 1) | ((step[:, 2] == 0) << 2))
-    coords = cmin[body] + step
+    sx, sy = span[:, 0][body], span[:, 1][body]
+    kx, rest = np.divmod(k, sx)[::-1]
+    rest, ky = np.divmod(rest, sy)
+    coords = cmin[body]
+    coords[:, 0] += kx
+    coords[:, 1] += ky
+    coords[:, 2] += rest
+    first = (kx == 0) | ((ky == 0) << 1) | ((rest == 0) << 2)
     return body, coords, _keys(coords), first.astype(np.uint8)
+
+
+def _stable_order(coords: np.ndarray) -> np.ndarray:
+    """``argsort(keys, kind="stable")`` of the entries' cells, four times faster.
+
+    The cell coordinates are re-packed into just the bits their range needs, followed by
+    the entry's index; the composite keys are unique, so one plain (SIMD) sort of them
+    gives the stable order, read back from the low bits.
+    """
+    n = coords.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    axes = [coords[:, k] - coords[:, k].min() for k in range(3)]  # (axis=0 reduces slowly)
+    widths = [max(int(rel.max()).bit_length(), 1) for rel in axes]
+    index_bits = max(int(n - 1).bit_length(), 1)
+    if sum(widths) + index_bits > 63:
+        return np.argsort(_keys(coords), kind="stable")
+    composite = axes[0]
+    for axis in (1, 2):
+        composite = (composite << widths[axis]) | axes[axis]
+    composite = (composite << index_bits) | np.arange(n)
+    return np.sort(composite) & ((1 << index_bits) - 1)
 
 
 def _overlap(lo: np.ndarray, hi: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -66,8 +92,8 @@ def _owned(first_i: np.ndarray, first_j: np.ndarray) -> np.ndarray:
 
 def self_pairs(lo: np.ndarray, hi: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """All overlapping pairs ``(i, j)``, ``i != j``, among one set of boxes."""
-    body, _, keys, bits = cell_entries(lo, hi, cell)
-    order = np.argsort(keys, kind="stable")
+    body, coords, keys, bits = cell_entries(lo, hi, cell)
+    order = _stable_order(coords)
     body, keys, bits = body[order], keys[order], bits[order]
     n = keys.shape[0]
     if n < 2:

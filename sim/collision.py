@@ -121,11 +121,12 @@ def _filter(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _pair_margin(world: World, snap: Snapshot, a: np.ndarray, b: np.ndarray, dt: float,
                  base: float) -> np.ndarray:
     """Speculative distance per pair: base margin plus how far the pair can close in dt."""
-    radius = bounding_radius(snap.shape, snap.dims)
+    rows = np.concatenate((a, b))  # only the pairs' bodies: a large world has few pairs
+    radius = bounding_radius(snap.shape[rows], snap.dims[rows])
     radius = np.where(np.isfinite(radius), radius, 0.0)
-    speed = (np.linalg.norm(world.linear_velocity, axis=1)
-             + np.linalg.norm(world.angular_velocity, axis=1) * radius)
-    return base + dt * (speed[a] + speed[b])
+    speed = (np.linalg.norm(world.linear_velocity[rows], axis=1)
+             + np.linalg.norm(world.angular_velocity[rows], axis=1) * radius)
+    return base + dt * (speed[: a.shape[0]] + speed[a.shape[0]:])
 
 
 def find_contacts(world: World, dt: float, config: CollisionConfig,
