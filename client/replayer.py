@@ -29,7 +29,7 @@ import re
 import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -121,6 +121,8 @@ class SessionSource:
         self.warnings = warnings
         self._loader = loader
         self.name = name
+        #: Chunks that failed their check (each reported once).
+        self.damaged: set[int] = set()
 
     @property
     def duration_ns(self) -> int:
@@ -129,6 +131,23 @@ class SessionSource:
     def load(self, i: int) -> RecordChunk:
         """Chunk ``i``; :class:`DamagedChunk` if it fails its check."""
         return self._loader(i)
+
+    def readable(self, i: int, warn: Callable[[str], None]) -> RecordChunk | None:
+        """Chunk ``i``, or None (reported through ``warn`` the first time) if damaged."""
+        try:
+            return self._loader(i)
+        except DamagedChunk as exc:
+            if i not in self.damaged:
+                self.damaged.add(i)
+                warn(f"skipped damaged chunk: {exc}")
+            return None
+
+    def each(self, warn: Callable[[str], None]) -> Iterator[RecordChunk]:
+        """Every readable chunk in time order."""
+        for i in range(len(self.chunks)):
+            chunk = self.readable(i, warn)
+            if chunk is not None:
+                yield chunk
 
     def chunk_at(self, time_ns: int) -> int:
         """The first chunk that may hold records at or after ``time_ns``."""
@@ -246,9 +265,10 @@ class ReplayOptions:
 
 def parse_speed(text: str) -> float:
     """``1``, ``0.5``, ``10x`` or ``max``."""
-    text = text.strip().lower().removesuffix("x")
+    text = text.strip().lower()
     if text in ("max", "inf"):
         return math.inf
+    text = text.removesuffix("x")
     try:
         return float(text)
     except ValueError:
@@ -492,15 +512,13 @@ class Replayer:
         self._anchor(target_ns)
 
     def _load(self, i: int) -> RecordChunk | None:
-        try:
-            return self.source.load(i)
-        except DamagedChunk as exc:
-            self.stats.damaged_chunks += 1
-            message = f"skipped damaged chunk: {exc}"
-            if message not in self.stats.warnings:
-                self.stats.warnings.append(message)
-                self.out(f"warning: {message}")
-            return None
+        chunk = self.source.readable(i, self._warn)
+        self.stats.damaged_chunks = len(self.source.damaged)
+        return chunk
+
+    def _warn(self, message: str) -> None:
+        self.stats.warnings.append(message)
+        self.out(f"warning: {message}")
 
     async def _play(self) -> None:
         """From the anchor to the window's end; a seek continues from its target."""

@@ -142,11 +142,14 @@ def _add_subsystem_commands() -> None:
     """The server's and the clients' commands live in their own modules (dve/cli_*.py)."""
     from dve.cli_client import client_command, haptic_command, tracker_command
     from dve.cli_demo import demo_command
+    from dve.cli_loadtest import loadtest_command
+    from dve.cli_record import export_command, inspect_command, record_command, replay_command
     from dve.cli_server import server_command, status_command
     from dve.cli_view import view_command
 
     for command in (server_command, status_command, client_command, tracker_command,
-                    haptic_command, demo_command, view_command):
+                    haptic_command, demo_command, view_command, loadtest_command,
+                    record_command, replay_command, inspect_command, export_command):
         cli.add_command(command)
 
 

@@ -46,7 +46,7 @@ KIND_INDEX = 2
 FLAG_UNICAST = 1
 
 _FILE_HEAD = struct.Struct("<8sHII")  # magic, version, header length, header CRC32
-_CHUNK_HEAD = struct.Struct("<4sB3xII")  # magic, kind, body length, body CRC32
+_CHUNK_HEAD = struct.Struct("<4sB3sII")  # magic, kind, zero padding, body length, body CRC32
 _COUNT = struct.Struct("<I4x")
 _TRAILER = struct.Struct("<4sQI")  # magic, final index offset, CRC32 of magic + offset
 CHUNK_HEAD_SIZE = _CHUNK_HEAD.size
@@ -280,7 +280,7 @@ def concat_chunks(chunks: list[RecordChunk]) -> RecordChunk:
 
 
 def _frame(kind: int, body: bytes) -> bytes:
-    return _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, len(body), zlib.crc32(body)) + body
+    return _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, b"", len(body), zlib.crc32(body)) + body
 
 
 def encode_record_chunk(chunk: RecordChunk) -> bytes:
@@ -343,9 +343,9 @@ def read_chunk(data: Any, offset: int, kind: int = KIND_RECORDS) -> memoryview:
     view = memoryview(data)
     if offset + CHUNK_HEAD_SIZE > len(view):
         raise DamagedChunk(offset, "chunk header cut short")
-    magic, found, length, crc = _CHUNK_HEAD.unpack_from(view, offset)
-    if magic != CHUNK_MAGIC:
-        raise DamagedChunk(offset, f"bad chunk magic {magic.hex()}")
+    magic, found, pad, length, crc = _CHUNK_HEAD.unpack_from(view, offset)
+    if magic != CHUNK_MAGIC or pad != b"\0\0\0":
+        raise DamagedChunk(offset, f"bad chunk magic {magic.hex()} or padding {pad.hex()}")
     if found != kind:
         raise DamagedChunk(offset, f"chunk kind {found}, expected {kind}")
     end = offset + CHUNK_HEAD_SIZE + length
@@ -456,7 +456,7 @@ def scan(data: Any) -> SessionScan:
 def _kind_at(view: memoryview, pos: int) -> int:
     if pos + CHUNK_HEAD_SIZE > len(view):
         raise DamagedChunk(pos, f"chunk header cut short ({len(view) - pos} bytes left)")
-    magic, kind, _, _ = _CHUNK_HEAD.unpack_from(view, pos)
+    magic, kind, _, _, _ = _CHUNK_HEAD.unpack_from(view, pos)
     if magic != CHUNK_MAGIC or kind not in (KIND_RECORDS, KIND_INDEX):
         raise DamagedChunk(pos, f"no chunk here (magic {magic.hex()}, kind {kind})")
     return kind
