@@ -47,7 +47,6 @@ from .snapshot import fetch_snapshot
 from .stats import ClientStats
 from .world import LocalWorld, match_world
 
-TICK = 0.02  # s between maintenance passes
 TRANSFER_REQUEST = 1
 Listener = Callable[[AnyPdu], None]
 
@@ -361,7 +360,7 @@ class Client:
 
     async def _maintain(self) -> None:
         while True:
-            await asyncio.sleep(TICK)
+            await asyncio.sleep(self.config.maintenance_interval)
             if not self.session.joined or (self._busy is not None and not self._busy.done()):
                 continue
             now = self.clock()

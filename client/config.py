@@ -36,6 +36,9 @@ class ClientConfig:
     #: The world file (for its building's room groups); None = the packaged default world.
     world: str | None = None
     room_pool: str = "239.255.2.0/24"
+    #: Seconds between upkeep passes (heartbeat due?, Nack polls, memberships); a process
+    #: running hundreds of clients (``dve loadtest``) slows it down to stay light.
+    maintenance_interval: float = 0.02
 
     @property
     def control_address(self) -> tuple[str, int]:

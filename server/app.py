@@ -253,7 +253,10 @@ class Server:
         body = self.table.body_of(entity)
         if body is None or body != session.avatar:
             return False
-        self.avatars.control(body, velocity, yaw_rate)
+        if self.avatars.control(body, velocity, yaw_rate):
+            # publish this tick: dead reckoning alone would wait until the old motion is a
+            # threshold off (up to ~0.7 s at walking speed), and the intent is news
+            self.table.discontinuous[self.world.row(body)] = True
         return True
 
     def tracker_state(self, session: Session, pdu: TrackerStatePdu) -> bool:

@@ -45,11 +45,15 @@ class AvatarTable:
     def _row(self, body: int) -> int:
         return int(np.flatnonzero(self.body == body)[0])
 
-    def control(self, body: int, velocity: tuple[float, float, float], yaw_rate: float) -> None:
+    def control(self, body: int, velocity: tuple[float, float, float], yaw_rate: float) -> bool:
+        """Take the wish; True when it differs from the one in force (a new intent)."""
         row = self._row(body)
+        changed = bool(self.tracked[row] or self.yaw_rate[row] != yaw_rate
+                       or (self.velocity[row] != velocity).any())
         self.velocity[row] = velocity
         self.yaw_rate[row] = yaw_rate
         self.tracked[row] = False
+        return changed
 
     def track(self, body: int, position: tuple[float, float, float],
               orientation: tuple[float, float, float, float]) -> None:

@@ -1,0 +1,298 @@
+"""One load-test client: a real :class:`Client` (Join, late join, heartbeats, Nacks, real
+multicast memberships) made light enough that one process runs hundreds of them.
+
+What is lighter than ``dve client``: cell-group datagrams that hold only Entity State are
+not decoded into a world view; they are counted and searched (one numpy view) for the own
+avatar, whose state answers the bot's intents (:mod:`.loadtest_latency`) and tells it
+where it is. Only the *probe* bot of a worker keeps the full remote view, and compares it
+now and then with the server's truth (a late-join snapshot) for the dead-reckoning error.
+Upkeep (heartbeat, Nack polls, memberships) runs once a second instead of 50 times.
+Loss is what the bot can see: datagrams its sockets dropped (kernel counters in
+``/proc/net/udp`` plus the receive queue's own drops) and gaps in the session group's
+event sequence numbers before recovery.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from dve.protocol.batch import ESPDU_DTYPE, ESPDU_SIZE, decode_entity_states
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import (
+    EventSequencePdu,
+    ForceFeedbackPdu,
+    HapticStatePdu,
+    TrackerSensor,
+    TrackerStatePdu,
+)
+from dve.protocol.header import PduType
+
+from .bots import Behaviour, Patrol, Wander
+from .client import Client
+from .config import ClientConfig
+from .errors import ClientError
+from .loadtest_latency import IntentMatcher, world_velocity
+from .remote import Frame, entity_keys
+from .snapshot import fetch_snapshot
+from .stats import extrapolation_error
+from .world import LocalWorld
+
+BEHAVIOURS = ("wander", "crowd", "patrol")
+#: Where the crowd gathers (next to the server's spawn row) and how far it spreads.
+CROWD_CENTRE = np.array([12.0, -6.0, 0.0])
+CROWD_SPREAD_M = 6.0
+PATROL_SIDE_M = 40.0
+#: Re-send an unchanged wish this often (a lost AvatarControl heals).
+INTENT_REFRESH_S = 1.0
+INTENT_TIMEOUT_S = 5.0
+#: Entities the probe compares: updated within a DR heartbeat (5 s) and some slack.
+FRESH_S = 6.0
+UPKEEP_S = 1.0
+_ENTITY_STATE = int(PduType.ENTITY_STATE)
+_LIFEFORM = 3
+_EMPTY_FRAME = Frame(0.0, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
+                     np.zeros(0, "S11"), np.zeros(0, np.int64), np.zeros(0))
+
+
+class BehaviourSpecError(ClientError):
+    """A load-test behaviour name that is not one of :data:`BEHAVIOURS`."""
+
+
+def make_behaviour(name: str, rng: random.Random, start: np.ndarray | None = None) -> Behaviour:
+    """The steering of one bot: ``wander`` (near home), ``crowd`` (everyone mills about one
+    spot: the densest interest), ``patrol`` (a square from where it starts)."""
+    if name == "wander":
+        return Wander(rng=rng)
+    if name == "crowd":
+        points = CROWD_CENTRE + np.column_stack((
+            [rng.uniform(-CROWD_SPREAD_M, CROWD_SPREAD_M) for _ in range(4)],
+            [rng.uniform(-CROWD_SPREAD_M, CROWD_SPREAD_M) for _ in range(4)], np.zeros(4)))
+        return Patrol(points)
+    if name == "patrol":
+        origin = np.zeros(3) if start is None else np.asarray(start, float)
+        angle = rng.uniform(0.0, 2 * math.pi)
+        c, s = math.cos(angle) * PATROL_SIDE_M, math.sin(angle) * PATROL_SIDE_M
+        corners = np.array([[0, 0, 0], [c, s, 0], [c - s, s + c, 0], [-s, c, 0]], float)
+        return Patrol(origin + corners)
+    raise BehaviourSpecError(f"unknown behaviour {name!r}: use one of {', '.join(BEHAVIOURS)}")
+
+
+@dataclass(frozen=True)
+class BotRole:
+    """What one bot does besides walking."""
+
+    behaviour: str = "wander"
+    tracker: bool = False  # also sends TrackerState for both hands every frame
+    haptic: bool = False  # also sends HapticState (a tool beside the avatar) every frame
+    probe: bool = False  # keeps the full world view and samples the DR error
+    seed: int = 0
+
+
+def socket_inode(endpoint: object) -> int | None:
+    """The inode of an endpoint's socket (the key of its row in /proc/net/udp)."""
+    transport = getattr(endpoint, "_transport", None)
+    sock = transport.get_extra_info("socket") if transport is not None else None
+    if sock is None or sock.fileno() < 0:
+        return None
+    return os.fstat(sock.fileno()).st_ino
+
+
+class LoadBot(Client):
+    """An avatar client driven by a behaviour, measuring what the load test reports."""
+
+    def __init__(self, config: ClientConfig, role: BotRole, *,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        light = replace(config, wants_avatar=True, maintenance_interval=UPKEEP_S)
+        super().__init__(light, clock=clock, rng=random.Random(role.seed))
+        self.role = role
+        self.rng = random.Random(role.seed)
+        self.behaviour: Behaviour | None = None
+        self.intents = IntentMatcher()
+        self.own_id: tuple[int, int, int] | None = None
+        self.own: tuple[float, np.ndarray, np.ndarray] | None = None  # time, position, vel
+        self.bytes_sent = 0
+        self.datagrams_received = 0
+        self.force_feedback = 0
+        self.event_sequences: set[int] = set()
+        self.join_s: float | None = None
+        self.started_at: float | None = None
+        self.dr_errors: list[dict[str, float]] = []
+        self._inodes: list[int] = []
+        self._last_intent = -math.inf
+        self.listeners.append(self._count_feedback)
+
+    # ---------------------------------------------------------------- joining
+    async def start_timed(self, known_world: tuple[str, LocalWorld] | None = None) -> None:
+        """Join (Welcome, snapshot, memberships) and start walking; times the whole join.
+
+        ``known_world`` (hash, world) spares a process of many bots matching the same
+        world file once per bot."""
+        if known_world is not None:
+            self._world_hash, self.world = known_world
+        started = self.clock()
+        await self.start()
+        self.join_s = self.started_at = self.clock()
+        self.join_s -= started
+        welcome = self._require_avatar()
+        self.own_id = tuple(welcome.avatar)
+        here = self.focus.copy()
+        self.own = (self.clock(), here, np.zeros(3))
+        self.behaviour = make_behaviour(self.role.behaviour, self.rng, here)
+        if not self.role.probe:
+            self.remote.reset()  # the snapshot's 10,000 rows are not kept by every bot
+
+    # ---------------------------------------------------------------- receiving
+    def _on_datagram(self, data: bytes, unicast: bool) -> None:
+        self.datagrams_received += 1
+        if not unicast and self.session.joined and len(data) and not len(data) % ESPDU_SIZE:
+            view = np.frombuffer(data, ESPDU_DTYPE)
+            if (view["pdu_type"] == _ENTITY_STATE).all() and (view["length"] == ESPDU_SIZE).all():
+                self._on_states(data, view)
+                return
+        if not unicast:
+            self._note_sequence(data)
+        super()._on_datagram(data, unicast)
+
+    def _on_states(self, data: bytes, view: np.ndarray) -> None:
+        now = self.clock()
+        self.stats.count_received(now, len(view), len(data))
+        if self.role.probe:
+            self.remote.apply_states(now, decode_entity_states(data))
+        if self.own_id is None:
+            return
+        ids = view["entity_id"]
+        site, application, entity = self.own_id
+        mine = np.flatnonzero((ids[:, 2] == entity) & (ids[:, 0] == site)
+                              & (ids[:, 1] == application))
+        if not mine.size:
+            return
+        row = view[mine[-1:]]
+        velocity = world_velocity(row["linear_velocity"], row["orientation"],
+                                  row["dr_algorithm"])[0]
+        position = row["location"][0].astype(np.float64)
+        self.own = (now, position, velocity)
+        self.focus = position
+        self.intents.observed(now, velocity)
+
+    def _note_sequence(self, data: bytes) -> None:
+        """Sequence numbers heard on multicast (before any recovery), for the loss figure."""
+        try:
+            first = unbundle(data)[0]
+            pdu = decode(first)
+        except (ProtocolError, IndexError):
+            return  # the base class counts the bad datagram
+        if isinstance(pdu, EventSequencePdu) and pdu.channel == 0:
+            self.event_sequences.add(pdu.sequence)
+
+    def _count_feedback(self, pdu: AnyPdu) -> None:
+        if isinstance(pdu, ForceFeedbackPdu):
+            self.force_feedback += 1
+
+    async def _send_raw(self, datagram: bytes) -> None:
+        await super()._send_raw(datagram)
+        self.bytes_sent += len(datagram)
+
+    # ---------------------------------------------------------------- walking
+    def position(self, now: float) -> np.ndarray:
+        """Where the avatar is now, dead-reckoned from its last Entity State."""
+        assert self.own is not None
+        at, position, velocity = self.own
+        return position + velocity * (now - at)
+
+    async def step_frame(self, now: float) -> None:
+        """One frame: steer, send the wish if it changed (or is due a refresh), hands, tool."""
+        if not self.session.joined or self.behaviour is None or self.failure is not None:
+            return
+        me = self.position(now)
+        velocity, yaw_rate = self.behaviour.steer(now, me, _EMPTY_FRAME)
+        velocity = np.asarray(velocity, np.float64)
+        new = self.intents.sent(now, velocity)
+        if new or now - self._last_intent >= INTENT_REFRESH_S:
+            self._last_intent = now
+            await self.control_avatar(velocity, yaw_rate)
+        avatar = self._require_avatar().avatar
+        if self.role.tracker:
+            sway = 0.1 * math.sin(now)
+            hands = tuple(
+                TrackerSensor(sensor, tuple((me + np.array([side * 0.3, sway, 0.4])).tolist()),
+                              (0.0, 0.0, 0.0, 1.0), now)
+                for sensor, side in ((1, -1.0), (2, 1.0)))
+            await self.send([TrackerStatePdu(entity_id=avatar, sensors=hands)])
+        if self.role.haptic:
+            await self.send([HapticStatePdu(
+                entity_id=avatar, tool_position=tuple(
+                    (me + np.array([0.6, 0.0, 0.1 * math.sin(now)])).tolist()),
+                tool_orientation=(0.0, 0.0, 0.0, 1.0), tool_velocity=(0.0, 0.0, 0.0),
+                commanded_force=(0.0, 0.0, 0.0), timestamp=now)])
+        self.intents.expire(now, INTENT_TIMEOUT_S)
+
+    # ---------------------------------------------------------------- measuring
+    async def sample_dr_error(self) -> dict[str, float] | None:
+        """Probe only: the shown positions of fresh entities against a snapshot (truth)."""
+        welcome = self.session.welcome
+        if not self.role.probe or welcome is None:
+            return None
+        asked = self.clock()
+        snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
+                                        self.config.snapshot_timeout)
+        when = (asked + self.clock()) / 2  # the server cut it between asking and arrival
+        frame = self.remote.frame(when)
+        truth_keys = entity_keys(snapshot.states.entity_id)
+        fresh = frame.age <= FRESH_S
+        common, shown_rows, truth_rows = np.intersect1d(frame.keys[fresh], truth_keys,
+                                                        return_indices=True)
+        if not len(common):
+            return None
+        shown = frame.position[fresh][shown_rows]
+        truth = snapshot.states.location[truth_rows]
+        sample = {f"all_{k}": v for k, v in extrapolation_error(shown, truth).items()}
+        avatars = snapshot.states.entity_type[truth_rows, 0] == _LIFEFORM
+        sample.update({f"avatar_{k}": v for k, v in
+                       extrapolation_error(shown[avatars], truth[avatars]).items()})
+        sample["entities"] = float(len(common))
+        self.dr_errors.append(sample)
+        return sample
+
+    def inodes(self) -> list[int]:
+        """Socket inodes (control socket and multicast receivers), cached once joined."""
+        if not self._inodes:
+            endpoints = [self._control, *self._groups.receivers]
+            self._inodes = [i for i in map(socket_inode, endpoints) if i is not None]
+        return self._inodes
+
+    def event_gaps(self) -> tuple[int, int]:
+        """(events missed on multicast, events expected) between the first and last heard."""
+        if not self.event_sequences:
+            return 0, 0
+        expected = max(self.event_sequences) - min(self.event_sequences) + 1
+        return expected - len(self.event_sequences), expected
+
+    def queue_drops(self) -> int:
+        endpoints = [self._control, *self._groups.receivers]
+        return sum(e.dropped for e in endpoints if e is not None)
+
+
+async def run_frames(bots: list[LoadBot], frame_hz: float, until: float,
+                     clock: Callable[[], float] = time.monotonic) -> None:
+    """Drive every joined bot's frame at ``frame_hz`` until ``until`` (one task for all:
+    a thousand sleeping tasks cost more than one loop over a list)."""
+    period = 1.0 / frame_hz
+    next_at = clock()
+    while (now := clock()) < until:
+        for bot in bots:
+            try:
+                await bot.step_frame(now)
+            except (ClientError, OSError) as exc:
+                bot.failure = bot.failure or exc
+        next_at += period
+        await asyncio.sleep(max(0.0, next_at - clock()))

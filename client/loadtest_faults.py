@@ -1,0 +1,190 @@
+"""Network faults for a load test: packet loss and delay between the bots and the server.
+
+Preferred: ``tc qdisc ... netem`` on the namespace's ``lo`` — but only inside a private
+network namespace (never on the host's loopback, which other programs share). Where the
+kernel lacks ``sch_netem`` (or outside a namespace), a relay in the load-test process does
+the same in user space, the way tests/test_server_loss.py does: it forwards the control
+traffic both ways and re-multicasts every server group to the same group on a mirror port,
+dropping each datagram with the given probability and holding it for the delay. Bots talk
+to the relay's control port and listen on the mirror port; the relay rewrites the port in
+the Welcome's group plan, so the bots' cell memberships follow the mirror unchanged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import ipaddress
+import os
+import random
+import shutil
+import subprocess
+from collections.abc import AsyncIterator, Callable, Coroutine
+from typing import Any
+
+from dve.protocol.codec import decode_datagram
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import WelcomePdu
+from dve.protocol.transport import (
+    Address,
+    MulticastConfig,
+    MulticastReceiver,
+    MulticastSender,
+    TransportError,
+    UdpEndpoint,
+)
+
+from .loadtest_server import free_port
+
+GRID_POOL = "239.255.1.0/24"
+ROOM_POOL = "239.255.2.0/24"
+
+
+class FaultSetupError(RuntimeError):
+    """Faults were asked for where they cannot be applied safely."""
+
+
+def in_private_netns() -> bool:
+    """True when this thread's network namespace is not the one of PID 1 (the host's)."""
+    own = "/proc/thread-self/ns/net" if os.path.exists("/proc/thread-self/ns/net") \
+        else "/proc/self/ns/net"
+    try:
+        return os.stat(own).st_ino != os.stat("/proc/1/ns/net").st_ino
+    except OSError:
+        return False
+
+
+def netem_argv(loss_pct: float, delay_ms: float) -> list[str]:
+    argv = ["tc", "qdisc", "replace", "dev", "lo", "root", "netem"]
+    if loss_pct > 0:
+        argv += ["loss", f"{loss_pct}%"]
+    if delay_ms > 0:
+        argv += ["delay", f"{delay_ms}ms"]
+    return argv
+
+
+def apply_netem(loss_pct: float, delay_ms: float) -> str | None:
+    """Put netem on ``lo`` (private namespaces only); None when applied, else why not."""
+    if not in_private_netns():
+        return "not in a private network namespace (netem would hit the host's loopback)"
+    if shutil.which("tc") is None:
+        return "no `tc`"
+    result = subprocess.run(netem_argv(loss_pct, delay_ms), capture_output=True, text=True,
+                            timeout=10, check=False)
+    if result.returncode != 0:
+        return (result.stderr or result.stdout).strip() or f"tc exit {result.returncode}"
+    return None
+
+
+def clear_netem() -> None:
+    subprocess.run(["tc", "qdisc", "del", "dev", "lo", "root"], capture_output=True,
+                   timeout=10, check=False)
+
+
+def rewrite_welcome_port(datagram: bytes, port: int) -> bytes:
+    """The datagram with any Welcome's group-plan port set to ``port`` (else unchanged)."""
+    try:
+        pdus = decode_datagram(datagram)
+    except ProtocolError:
+        return datagram
+    if not any(isinstance(p, WelcomePdu) for p in pdus):
+        return datagram
+    out = [dataclasses.replace(p, group_plan=dataclasses.replace(p.group_plan, port=port))
+           if isinstance(p, WelcomePdu) else p for p in pdus]
+    return b"".join(p.encode() for p in out)
+
+
+def pool_groups(*pools: str) -> list[str]:
+    return [str(a) for pool in pools for a in ipaddress.IPv4Network(pool)]
+
+
+class LossyRelay:
+    """User-space loss and delay between bots and one server (see the module docstring)."""
+
+    def __init__(self, server: Address, session_group: str, multicast_port: int,
+                 loss_pct: float, delay_ms: float, seed: int = 6,
+                 pools: tuple[str, ...] = (GRID_POOL, ROOM_POOL)) -> None:
+        self.server = server
+        self.session_group = session_group
+        self.multicast_port = multicast_port
+        self.loss = loss_pct / 100.0
+        self.delay = delay_ms / 1000.0
+        self.random = random.Random(seed)
+        self.groups = [session_group, *pool_groups(*pools)]
+        self.dropped = self.passed = 0
+        self.front_port = 0
+        self.mirror_port = 0
+        self._pending: set[asyncio.Task[Any]] = set()
+
+    def _keep(self) -> bool:
+        if self.random.random() < self.loss:
+            self.dropped += 1
+            return False
+        self.passed += 1
+        return True
+
+    def _forward(self, send: Callable[[], Coroutine[Any, Any, Any]]) -> None:
+        """Send after the delay, unless the dice drop it."""
+        if not self._keep():
+            return
+
+        async def later() -> None:
+            if self.delay:
+                await asyncio.sleep(self.delay)
+            with contextlib.suppress(TransportError):
+                await send()
+
+        task = asyncio.get_running_loop().create_task(later())
+        self._pending.add(task)
+        task.add_done_callback(self._pending.discard)
+
+    async def _mirror(self, receiver: MulticastReceiver, sender: MulticastSender,
+                      group: str) -> None:
+        """One group (one socket each: a datagram does not say which group it came to)."""
+        while True:
+            data, _ = await receiver.recv()
+            self._forward(lambda d=data: sender.send([d], group))
+
+    async def _upstream(self, front: UdpEndpoint, backs: dict[Address, UdpEndpoint],
+                        tasks: list[asyncio.Task[None]]) -> None:
+        """Bot -> server; each bot gets its own back socket, so answers find their way."""
+        while True:
+            data, bot = await front.recv()
+            back = backs.get(bot)
+            if back is None:
+                back = backs[bot] = await UdpEndpoint.open(0, front.local_address[0])
+                tasks.append(asyncio.create_task(self._downstream(front, back, bot)))
+            self._forward(lambda d=data, b=back: b.send([d], self.server))
+
+    async def _downstream(self, front: UdpEndpoint, back: UdpEndpoint, bot: Address) -> None:
+        while True:
+            data, _ = await back.recv()
+            data = rewrite_welcome_port(data, self.mirror_port)
+            self._forward(lambda d=data: front.send([d], bot))
+
+    @contextlib.asynccontextmanager
+    async def running(self, host: str = "127.0.0.1") -> AsyncIterator[LossyRelay]:
+        """Relay while the body runs: ``front_port`` for control, ``mirror_port`` to listen."""
+        front = await UdpEndpoint.open(0, host)
+        self.front_port = front.local_address[1]
+        self.mirror_port = free_port()
+        sender = await MulticastSender.open(MulticastConfig(interface=host,
+                                                            port=self.mirror_port))
+        config = MulticastConfig(group=self.session_group, port=self.multicast_port,
+                                 interface=host)
+        receivers = []
+        backs: dict[Address, UdpEndpoint] = {}
+        tasks: list[asyncio.Task[None]] = []
+        try:
+            for group in self.groups:
+                receivers.append(await MulticastReceiver.open(config, [group]))
+                tasks.append(asyncio.create_task(self._mirror(receivers[-1], sender, group)))
+            tasks.append(asyncio.create_task(self._upstream(front, backs, tasks)))
+            yield self
+        finally:
+            for task in [*tasks, *self._pending]:
+                task.cancel()
+            await asyncio.gather(*tasks, *self._pending, return_exceptions=True)
+            for endpoint in (front, sender, *receivers, *backs.values()):
+                await endpoint.aclose()

@@ -1,0 +1,199 @@
+"""A load-test worker process: its share of the bots on one uvloop loop.
+
+Run by :mod:`.loadtest` as ``python -m dve.client.loadtest_worker PLAN.json``. Talks JSON
+lines on stdout: ``ready`` once imported, then (after the parent writes ``go`` on stdin,
+the common start of every worker's ramp) one ``tick`` a second with the running totals
+and the latencies measured since the last tick, and one ``final`` with a record per bot.
+Everything is bounded by the plan's stop time; bots leave before the process exits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .config import ClientConfig
+from .errors import ClientError
+from .loadtest_bot import BotRole, LoadBot, run_frames
+from .world import LocalWorld
+
+TICK_S = 1.0
+CLOSE_TIMEOUT_S = 5.0
+PROC_UDP = "/proc/net/udp"
+
+
+@dataclass(frozen=True)
+class WorkerPlan:
+    """One worker's share of a load test (JSON-serialisable; times are seconds after go)."""
+
+    worker: int
+    clients: list[int]
+    start_offsets: list[float]
+    stop_offset: float
+    behaviour: str = "wander"
+    trackers: list[int] = field(default_factory=list)
+    haptics: list[int] = field(default_factory=list)
+    frame_hz: float = 10.0
+    server_host: str = "127.0.0.1"
+    control_port: int = 3001
+    session_group: str = "239.255.0.1"
+    session_port: int = 3000
+    interface: str = "127.0.0.1"
+    join_timeout: float = 20.0
+    snapshot_timeout: float = 20.0
+    dr_sample_s: float = 2.0
+    seed: int = 6
+
+    def write(self, path: Path) -> None:
+        path.write_text(json.dumps(asdict(self)))
+
+    @classmethod
+    def read(cls, path: str | Path) -> WorkerPlan:
+        return cls(**json.loads(Path(path).read_text()))
+
+
+def socket_drops(path: str = PROC_UDP) -> dict[int, int]:
+    """Kernel receive drops per UDP socket inode (the last column of /proc/net/udp)."""
+    drops: dict[int, int] = {}
+    with contextlib.suppress(OSError), open(path) as handle:
+        next(handle, None)
+        for line in handle:
+            parts = line.split()
+            if len(parts) >= 13:
+                drops[int(parts[9])] = int(parts[12])
+    return drops
+
+
+def bot_record(index: int, bot: LoadBot | None, error: str | None, now: float,
+               drops: dict[int, int]) -> dict[str, Any]:
+    """What the report needs of one bot (joined or not)."""
+    if bot is None or bot.started_at is None:
+        return {"client": index, "joined": False, "error": error}
+    stats = bot.stats
+    gaps, expected = bot.event_gaps()
+    return {
+        "client": index, "joined": True, "error": error or (repr(bot.failure)
+                                                            if bot.failure else None),
+        "join_s": bot.join_s, "welcome_s": stats.join_latency,
+        "snapshot_s": stats.snapshot_latency, "active_s": now - bot.started_at,
+        "rx_bytes": stats.bytes_total, "tx_bytes": bot.bytes_sent, "rx_pdus": stats.pdus_total,
+        "rx_datagrams": bot.datagrams_received,
+        "socket_drops": sum(drops.get(i, 0) for i in bot.inodes()),
+        "queue_drops": bot.queue_drops(), "event_gaps": gaps, "events_expected": expected,
+        "latencies_ms": [round(x * 1e3, 3) for x in bot.intents.latencies],
+        "intents": bot.intents.registered, "unanswered": bot.intents.unanswered,
+        "force_feedback": bot.force_feedback, "nacks": bot.recovery.nacks_sent(),
+        "rejoins": stats.rejoins, "tracker": bot.role.tracker, "haptic": bot.role.haptic,
+        "probe": bot.role.probe,
+    }
+
+
+class Worker:
+    """Joins the plan's bots on schedule, drives them, reports, leaves."""
+
+    def __init__(self, plan: WorkerPlan, emit=print) -> None:
+        self.plan = plan
+        self.emit = emit
+        self.bots: dict[int, LoadBot] = {}
+        self.joined: list[LoadBot] = []
+        self.errors: dict[int, str] = {}
+        self.known_world: tuple[str, LocalWorld] | None = None
+        self._latency_marks: dict[int, int] = {}
+
+    def _config(self, index: int) -> ClientConfig:
+        p = self.plan
+        return ClientConfig(server_host=p.server_host, control_port=p.control_port,
+                            session_group=p.session_group, session_port=p.session_port,
+                            interface=p.interface, name=f"lt{index}", wants_avatar=True,
+                            join_timeout=p.join_timeout, snapshot_timeout=p.snapshot_timeout)
+
+    async def _join(self, index: int, at: float) -> None:
+        await asyncio.sleep(max(0.0, at - time.monotonic()))
+        p = self.plan
+        role = BotRole(p.behaviour, index in p.trackers, index in p.haptics,
+                       probe=index == p.clients[0], seed=p.seed * 100_003 + index)
+        bot = self.bots[index] = LoadBot(self._config(index), role)
+        try:
+            await bot.start_timed(self.known_world)
+        except (ClientError, OSError) as exc:
+            self.errors[index] = f"{type(exc).__name__}: {exc}"
+            return
+        if self.known_world is None and bot.world is not None:
+            self.known_world = (bot._world_hash, bot.world)
+        self.joined.append(bot)
+
+    def _tick(self, t: float, dr: dict[str, float] | None) -> dict[str, Any]:
+        drops = socket_drops()
+        latencies: list[float] = []
+        rx = tx = datagrams = lost = 0
+        for bot in self.joined:
+            mark = self._latency_marks.get(id(bot), 0)
+            latencies += bot.intents.latencies[mark:]
+            self._latency_marks[id(bot)] = len(bot.intents.latencies)
+            rx += bot.stats.bytes_total
+            tx += bot.bytes_sent
+            datagrams += bot.datagrams_received
+            gaps, _ = bot.event_gaps()
+            lost += sum(drops.get(i, 0) for i in bot.inodes()) + bot.queue_drops() + gaps
+        return {"type": "tick", "worker": self.plan.worker, "t": round(t, 3),
+                "connected": sum(b.session.joined for b in self.joined),
+                "failed": len(self.errors), "latencies_ms": [round(x * 1e3, 3) for x in latencies],
+                "rx_bytes": rx, "tx_bytes": tx, "rx_datagrams": datagrams, "lost": lost, "dr": dr}
+
+    async def _report(self, go: float, stop: float) -> None:
+        next_sample = go + self.plan.dr_sample_s
+        while (now := time.monotonic()) < stop:
+            await asyncio.sleep(min(TICK_S, max(0.0, stop - now)))
+            dr = None
+            probe = next((b for b in self.joined if b.role.probe), None)
+            if probe is not None and time.monotonic() >= next_sample:
+                next_sample = time.monotonic() + self.plan.dr_sample_s
+                with contextlib.suppress(ClientError, OSError, TimeoutError):
+                    dr = await probe.sample_dr_error()
+            self.emit(json.dumps(self._tick(time.monotonic() - go, dr)))
+
+    async def run(self, go: float) -> None:
+        p = self.plan
+        stop = go + p.stop_offset
+        joins = [asyncio.create_task(self._join(i, go + at))
+                 for i, at in zip(p.clients, p.start_offsets, strict=True)]
+        frames = asyncio.create_task(run_frames(self.joined, p.frame_hz, stop))
+        await self._report(go, stop)
+        await frames
+        for task in joins:
+            task.cancel()
+        await asyncio.gather(*joins, return_exceptions=True)
+        now, drops = time.monotonic(), socket_drops()
+        records = [bot_record(i, self.bots.get(i), self.errors.get(i), now, drops)
+                   for i in p.clients]
+        closing = [asyncio.create_task(b.close("load test over")) for b in self.bots.values()]
+        if closing:
+            await asyncio.wait(closing, timeout=CLOSE_TIMEOUT_S)
+        self.emit(json.dumps({"type": "final", "worker": p.worker, "clients": records}))
+
+
+def main(argv: list[str]) -> int:
+    from dve.protocol.transport import new_event_loop
+
+    plan = WorkerPlan.read(argv[1])
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # three sockets per bot
+    resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    print(json.dumps({"type": "ready", "worker": plan.worker}), flush=True)
+    if sys.stdin.readline().strip() != "go":
+        return 1
+    go = time.monotonic()
+    worker = Worker(plan, emit=lambda line: print(line, flush=True))
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        runner.run(worker.run(go))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
