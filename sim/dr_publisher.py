@@ -10,11 +10,13 @@ threshold (DIS default 1 m), its orientation error exceeds its orientation thres
 Algorithm policy ("shadow models"): besides the algorithm it publishes with, each adaptive
 entity dead-reckons the same published state with every candidate algorithm and records
 when each of them would have crossed a threshold. At the next publication the entity
-switches to the candidate that would have lasted longest (ties: lowest peak error, then the
-earlier, simpler candidate). Uniform motion keeps FPW, accelerating and falling bodies move
-to RVW, steady turns to the body-axis models, spinning bodies to a rotating model, because
-that is what the recent past rewarded; a single interval of history is enough and costs one
-extrapolation per candidate per tick. Entities flagged non-adaptive keep their algorithm.
+switches to the candidate that would have lasted longest (ties: the algorithm it has,
+then the lowest peak error, then the earlier, simpler candidate). The shadows of a large
+world are scored in slices, every ``shadow_stride``-th entity per tick. Uniform motion
+keeps FPW, accelerating and falling bodies move to RVW, steady turns to the body-axis
+models, spinning bodies to a rotating model, because that is what the recent past rewarded;
+a single interval of history is enough and costs one extrapolation per candidate per
+scored entity. Entities flagged non-adaptive keep their algorithm.
 Acceleration, when the caller does not supply it, is the median of the last three
 finite-difference accelerations, so a single-tick spike (a bounce) does not enter an update.
 """
@@ -43,6 +45,11 @@ DEFAULT_ORIENTATION_THRESHOLD = math.radians(3.0)
 DEFAULT_HEARTBEAT = 5.0  # s
 
 #: Candidates of the shadow policy, simplest first (the order breaks ties).
+#: Ticks over which every entity's shadow models get scored once (see ``_score_shadows``).
+DEFAULT_SHADOW_STRIDE = 4
+#: Peak error of a shadow not scored since its entity last published.
+_UNSCORED = -1.0
+
 DEFAULT_CANDIDATES: tuple[DRAlgorithm, ...] = (
     DRAlgorithm.FPW,
     DRAlgorithm.RPW,
@@ -109,8 +116,13 @@ class DeadReckoningPublisher:
         position_threshold: float | np.ndarray = DEFAULT_POSITION_THRESHOLD,
         orientation_threshold: float | np.ndarray = DEFAULT_ORIENTATION_THRESHOLD,
         heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
+        shadow_stride: int = DEFAULT_SHADOW_STRIDE,
     ) -> None:
+        if shadow_stride < 1:
+            raise DeadReckoningError(f"shadow_stride must be at least 1, got {shadow_stride}")
         self.candidates = np.array(candidates, np.int8)
+        self.shadow_stride = shadow_stride
+        self._ticks = 0
         self.count = 0
         self.algorithm = np.zeros(0, np.int8)
         self.adaptive = np.zeros(0, bool)
@@ -174,7 +186,7 @@ class DeadReckoningPublisher:
             grow(s.velocity, 0.0, axis=1),
             grow(s.acceleration, 0.0, axis=1),
             grow(s.cross_time, np.inf, axis=1),
-            grow(s.peak, 0.0, axis=1),
+            grow(s.peak, _UNSCORED, axis=1),
         )
         self.count += n
         validate_algorithms(self.algorithm)
@@ -265,7 +277,8 @@ class DeadReckoningPublisher:
         self._score_shadows(now, position, orientation, age)
         rows = np.flatnonzero(reasons)
         if rows.size:
-            switch = rows[self.adaptive[rows] & ~jump[rows]]
+            scored = self._shadow.peak[0, rows] != _UNSCORED if len(self.candidates) else True
+            switch = rows[self.adaptive[rows] & ~jump[rows] & scored]
             self.algorithm[switch] = self._best_candidate(switch, age[switch])
             accel = _median_of_three(history[:, rows]) if acceleration is None \
                 else acceleration[rows]
@@ -293,35 +306,53 @@ class DeadReckoningPublisher:
         return hist
 
     def _score_shadows(self, now, position, orientation, age) -> None:
+        """Score every ``shadow_stride``-th entity (a different slice each tick).
+
+        Each candidate costs a full extrapolation, so a 10,000-entity world scores its
+        shadows in slices; an entity is then sampled at the tick rate over the stride,
+        which is fine for choosing an algorithm, and one not scored since it last
+        published keeps its algorithm.
+        """
+        self._ticks += 1
         if not len(self.candidates):
             return
+        rows = np.arange(self._ticks % self.shadow_stride, self.count, self.shadow_stride)
         s = self._shadow
-        pub = self.published
+        pub = self.published.take(rows)
+        truth_p, truth_q = position[rows], orientation[rows]
         for i, code in enumerate(self.candidates):
             p, q = DRState(
-                np.full(self.count, code, np.int8),
+                np.full(rows.shape[0], code, np.int8),
                 pub.time,
                 pub.position,
                 pub.orientation,
-                s.velocity[i],
-                s.acceleration[i],
+                s.velocity[i, rows],
+                s.acceleration[i, rows],
                 pub.angular_velocity,
             ).at(now)
             err = np.maximum(
-                np.linalg.norm(p - position, axis=1) / self.position_threshold,
-                angle_between(q, orientation) / self.orientation_threshold,
+                np.linalg.norm(p - truth_p, axis=1) / self.position_threshold[rows],
+                angle_between(q, truth_q) / self.orientation_threshold[rows],
             )
-            crossed = (err > 1.0) & np.isinf(s.cross_time[i])
-            s.cross_time[i, crossed] = age[crossed]
-            np.maximum(s.peak[i], err, out=s.peak[i])
+            crossed = (err > 1.0) & np.isinf(s.cross_time[i, rows])
+            s.cross_time[i, rows[crossed]] = age[rows[crossed]]
+            s.peak[i, rows] = np.maximum(s.peak[i, rows], err)
 
     def _best_candidate(self, rows: np.ndarray, age: np.ndarray) -> np.ndarray:
+        """The candidate that lasted longest; the current algorithm wins ties (hysteresis:
+        a few samples that cannot tell the candidates apart never cause a switch)."""
         if not len(self.candidates):
             return self.algorithm[rows]
         s = self._shadow
         cross = s.cross_time[:, rows]
         lasted = np.where(np.isinf(cross), age + (1.0 - np.minimum(s.peak[:, rows], 1.0)), cross)
-        return self.candidates[np.argmax(lasted, axis=0)]
+        best = np.argmax(lasted, axis=0)
+        current = self.algorithm[rows]
+        is_current = self.candidates[:, None] == current[None, :]
+        has_current = is_current.any(axis=0)
+        current_lasted = np.where(is_current, lasted, -np.inf).max(axis=0)
+        keep = has_current & (current_lasted >= lasted[best, np.arange(rows.shape[0])])
+        return np.where(keep, current, self.candidates[best])
 
     def _record(self, now, rows, position, orientation, velocity, accel, angular_velocity) -> None:
         """Publish ``rows`` (``accel`` holds those rows only)."""
@@ -346,7 +377,7 @@ class DeadReckoningPublisher:
             s.velocity[i, rows] = cv
             s.acceleration[i, rows] = ca
         s.cross_time[:, rows] = np.inf
-        s.peak[:, rows] = 0.0
+        s.peak[:, rows] = _UNSCORED
 
 
 def _median_of_three(values: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ import pytest
 from dve.sim import quat
 from dve.sim.dead_reckoning import DeadReckoningError, DRAlgorithm
 from dve.sim.dr_publisher import (
+    DEFAULT_SHADOW_STRIDE,
     DeadReckoningPublisher,
     PublishReason,
     algorithm_for_body_kind,
@@ -159,9 +160,10 @@ def test_per_entity_thresholds():
     assert counts[0] > 2 * counts[1]
 
 
-def test_adaptive_policy_picks_second_order_and_rotation_and_saves_updates():
+@pytest.mark.parametrize("stride", [1, DEFAULT_SHADOW_STRIDE, 8])
+def test_adaptive_policy_picks_second_order_and_rotation_and_saves_updates(stride):
     fixed = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=False)
-    smart = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=True)
+    smart = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=True, shadow_stride=stride)
     _, sent_fixed = run(fixed, 12.0)
     _, sent_smart = run(smart, 12.0)
     n_fixed = sum(len(r) for _, r, _ in sent_fixed)
@@ -175,6 +177,16 @@ def test_adaptive_policy_picks_second_order_and_rotation_and_saves_updates():
         DRAlgorithm.RVB,
     )  # spinning top
     assert fixed.algorithm.tolist() == [DRAlgorithm.FPW] * 4
+
+
+def test_an_entity_not_scored_since_it_published_keeps_its_algorithm():
+    # Stride 1000: entity 2 (falling) is scored at most once in the run, and each
+    # publication resets its shadows; it must never fall back to the simplest candidate.
+    pub = DeadReckoningPublisher(4, DRAlgorithm.RVW, adaptive=True, shadow_stride=1000)
+    run(pub, 2.0)
+    assert pub.algorithm[2] == DRAlgorithm.RVW
+    with pytest.raises(DeadReckoningError):
+        DeadReckoningPublisher(1, shadow_stride=0)
 
 
 def test_estimated_acceleration_ignores_a_one_tick_spike():
