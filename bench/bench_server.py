@@ -2,8 +2,9 @@
 
 Each case builds an in-process :class:`dve.server.app.Server` over a world of moving spheres
 (zero gravity, so they keep moving; 2 % get a random velocity kick every tick, so dead
-reckoning has real work), adds the subscribers as joined relay clients (their avatars are
-interest-management subscribers and get their relevant entities by unicast), and times whole
+reckoning has real work, with the server's default adaptive algorithm choice on), adds the
+subscribers as joined relay clients (their avatars are interest-management subscribers and
+get their relevant entities by unicast), and times whole
 ticks: intents, physics, collision events, the dead-reckoning publisher, interest management,
 batch encoding, bundling — and the sends, through a real UDP socket to a local sink.
 
@@ -81,7 +82,7 @@ def _send_all(sender: socket.socket, target: tuple[str, int], datagrams: list[by
             sender.sendto(datagram, target)
 
 
-def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: bool = False,
+def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: bool = True,
              seed: int = 6) -> tuple[np.ndarray, np.ndarray, int]:
     """Per-tick total and physics seconds, and PDUs published, over ``ticks`` ticks."""
     loaded = moving_world(n, seed)
