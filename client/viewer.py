@@ -1,0 +1,137 @@
+"""``dve view``: a thin client that shows the world in a browser.
+
+It joins like any other client (an observer: Interest PDU, the cell groups around its
+focus, dead reckoning and smoothing from ``sim``) and serves a page on localhost that draws
+the world with three.js. Every tick it builds one binary frame of the smoothed entity states
+(:mod:`.viewer_feed`) and offers it to every page's latest-frame slot (:mod:`.viewer_http`),
+so many pages cost one frame build per tick and a slow page drops frames. With a recording
+(``--replay``) a :class:`Replayer` runs in-process on loopback and the viewer joins it as it
+would a live server; the page's timeline, play/pause and speed controls drive it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from aiohttp import web
+
+from .client import Client
+from .config import ClientConfig
+from .view import stats_line
+from .viewer_feed import ViewerFeed
+from .viewer_http import PageHub, ViewerCommandError, viewer_app
+from .viewer_interest import ViewMembership
+
+
+@dataclass
+class ViewerOptions:
+    """What ``dve view`` was asked to do."""
+
+    config: ClientConfig
+    http_host: str = "127.0.0.1"
+    http_port: int = 8080
+    frame_rate: float = 60.0
+    focus: tuple[float, float, float] | None = None
+    duration: float | None = None
+    stats_interval: float = 5.0
+
+
+def _vector(command: dict[str, Any], key: str) -> tuple[float, float, float]:
+    value = command.get(key)
+    if not (isinstance(value, list) and len(value) == 3
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+        raise ViewerCommandError(f'"{key}" must be a list of three numbers')
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
+class Viewer:
+    """One ``dve view`` process: the client, the feed, the web server."""
+
+    def __init__(self, options: ViewerOptions, out: Callable[[str], None] = print) -> None:
+        self.options = options
+        self.out = out
+        self.client = Client(options.config)
+        self.feed = ViewerFeed(self.client)
+        self.client.listeners.append(self.feed.on_pdu)
+        self.hub = PageHub()
+        self.url = ""
+        self.stop = asyncio.Event()
+        self._view: ViewMembership | None = None
+
+    async def command(self, command: dict[str, Any]) -> None:
+        """A page's command (``next`` is handled by its socket)."""
+        kind = command["type"]
+        if kind == "focus":
+            # interest follows the page's camera; with several pages the last one wins
+            self.client.set_focus(_vector(command, "position"))
+        else:
+            raise ViewerCommandError(f"unknown command {kind!r}")
+
+    def _watch_membership(self) -> None:
+        """After every (re)join, swap the avatar-style membership for the camera's."""
+        client = self.client
+        current = client.membership
+        if current is None or isinstance(current, ViewMembership) or client.world is None:
+            return
+        client.membership = ViewMembership(current, client.world.building, self._view)
+        self._view = client.membership
+
+    async def run(self) -> dict[str, float]:
+        """Join, serve, push frames until ``duration`` passes or :attr:`stop` is set."""
+        runner = web.AppRunner(viewer_app(self.hub, self.command), access_log=None)
+        async with self.client:
+            focus = self.options.focus
+            self.client.set_focus(focus if focus is not None else self.feed.scene().centre())
+            await runner.setup()
+            try:
+                site = web.TCPSite(runner, self.options.http_host, self.options.http_port)
+                await site.start()
+                host, port = runner.addresses[0][:2]
+                self.url = f"http://{host}:{port}/"
+                self.out(f"viewer at {self.url} (world: {self.client.world.note})")
+                await self._frames()
+            finally:
+                await runner.cleanup()
+            return {**self.client.summary(), "pages": float(self.hub.pages_seen),
+                    "frames_dropped": float(self.hub.dropped())}
+
+    async def _frames(self) -> None:
+        client = self.client
+        period = 1.0 / self.options.frame_rate
+        started = client.clock()
+        next_stats = started + self.options.stats_interval
+        deadline = None if self.options.duration is None else started + self.options.duration
+        while not self.stop.is_set():
+            if client.failure is not None:
+                raise client.failure
+            now = client.clock()
+            if deadline is not None and now >= deadline:
+                return
+            self._watch_membership()
+            if len(self.hub):
+                self.hub.broadcast(self.feed.build(now))
+            if now >= next_stats:
+                self.out(f"{stats_line(client.summary())} pages={len(self.hub)} "
+                         f"frames_dropped={self.hub.dropped()}")
+                next_stats = now + self.options.stats_interval
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.stop.wait(),
+                                       max(0.0, period - (client.clock() - now)))
+
+
+def run_viewer(options: ViewerOptions, out: Callable[[str], None] = print) -> dict[str, float]:
+    """Run until ``duration``, Ctrl-C or SIGTERM; returns the final stats summary."""
+    from dve.protocol.transport import new_event_loop
+
+    async def main() -> dict[str, float]:
+        viewer = Viewer(options, out)
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, viewer.stop.set)
+        return await viewer.run()
+
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        return runner.run(main())

@@ -1,0 +1,136 @@
+"""The viewer's web side (aiohttp): the page, its static files, and one WebSocket per page.
+
+Down the socket go the static world (JSON, once per world), the roster (JSON, when it
+changes) and binary frames (:mod:`.viewer_frames`), each frame only after the page asked
+for it with ``{"type": "next"}``: every page has a :class:`LatestFrameSlot`, so a slow one
+drops frames instead of queueing them. Up come small JSON commands: ``next``, ``focus``
+and, for a replay, ``pause``, ``resume``, ``seek`` and ``speed``; the viewer handles them.
+Bad messages are answered with ``{"type": "error"}`` and counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from aiohttp import WSMsgType, web
+
+from .viewer_feed import FeedItem
+from .viewer_slot import LatestFrameSlot, SlotClosed
+
+MAX_COMMAND_BYTES = 4096
+PING_S = 10.0  # WebSocket heartbeat: a vanished page is noticed within two of these
+
+
+class ViewerCommandError(ValueError):
+    """A page command the viewer cannot carry out (unknown, malformed, not in this mode)."""
+
+
+Commands = Callable[[dict[str, Any]], Awaitable[None]]
+
+
+def static_folder() -> Path:
+    """The page's files, shipped in the package (``dve.client/viewer_static``)."""
+    return Path(str(resources.files("dve.client") / "viewer_static"))
+
+
+class PageHub:
+    """Every connected page's slot; :meth:`broadcast` offers one item to all of them."""
+
+    def __init__(self) -> None:
+        self.slots: set[LatestFrameSlot[FeedItem]] = set()
+        self.rejected: Counter[str] = Counter()
+        self.pages_seen = 0
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+    def attach(self) -> LatestFrameSlot[FeedItem]:
+        slot: LatestFrameSlot[FeedItem] = LatestFrameSlot()
+        self.slots.add(slot)
+        self.pages_seen += 1
+        return slot
+
+    def detach(self, slot: LatestFrameSlot[FeedItem]) -> None:
+        self.slots.discard(slot)
+        slot.close()
+
+    def broadcast(self, item: FeedItem) -> None:
+        for slot in self.slots:
+            slot.put(item)
+
+    def dropped(self) -> int:
+        return sum(slot.dropped for slot in self.slots)
+
+
+async def _send_items(ws: web.WebSocketResponse, slot: LatestFrameSlot[FeedItem]) -> None:
+    """World and roster when they are new to this page, then the frame."""
+    world_sent = roster_sent = -1
+    with contextlib.suppress(SlotClosed, ConnectionResetError):
+        while not ws.closed:
+            item = await slot.take()
+            if item.world.version != world_sent and item.world.text:
+                await ws.send_str(item.world.text)
+                world_sent = item.world.version
+            if item.roster.version != roster_sent and item.roster.text:
+                await ws.send_str(item.roster.text)
+                roster_sent = item.roster.version
+            await ws.send_bytes(item.frame)
+
+
+def _parse(text: str) -> dict[str, Any]:
+    if len(text) > MAX_COMMAND_BYTES:
+        raise ViewerCommandError(f"command of {len(text)} bytes (at most {MAX_COMMAND_BYTES})")
+    try:
+        command = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ViewerCommandError(f"not JSON: {exc.msg}") from None
+    if not isinstance(command, dict) or not isinstance(command.get("type"), str):
+        raise ViewerCommandError('a command is a JSON object with a string "type"')
+    return command
+
+
+def viewer_app(hub: PageHub, commands: Commands, static: Path | None = None) -> web.Application:
+    """The page at ``/``, its files under ``/static/``, its socket at ``/ws``."""
+    folder = static or static_folder()
+
+    async def index(_: web.Request) -> web.FileResponse:
+        return web.FileResponse(folder / "index.html")
+
+    async def page_socket(request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse(heartbeat=PING_S, max_msg_size=MAX_COMMAND_BYTES)
+        await ws.prepare(request)
+        slot = hub.attach()
+        sender = asyncio.get_running_loop().create_task(_send_items(ws, slot))
+        try:
+            async for message in ws:
+                if message.type != WSMsgType.TEXT:
+                    hub.rejected["not_text"] += 1
+                    continue
+                try:
+                    command = _parse(message.data)
+                    if command["type"] == "next":
+                        slot.ack()
+                    else:
+                        await commands(command)
+                except ViewerCommandError as exc:
+                    hub.rejected["bad_command"] += 1
+                    await ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
+        finally:
+            hub.detach(slot)
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sender
+        return ws
+
+    app = web.Application()
+    app.router.add_get("/", index)
+    app.router.add_get("/ws", page_socket)
+    app.router.add_static("/static/", folder)
+    return app

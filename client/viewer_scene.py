@@ -1,0 +1,187 @@
+"""What the page needs to know once: the static world, and what each entity looks like.
+
+Entity State PDUs from dve's server carry the DIS entity kind (platform, lifeform,
+cultural feature) and the marking, but no shape, appearance bits or variable parameters.
+The shape comes from the world file instead: the server numbers world bodies ``id + 1``, so
+an entity number inside the file's body range is that body (crate, ball, barrel, wall, the
+ramp mesh). Bodies the server adds per session are named by the server (an avatar capsule
+carries its client's name, hands ``NAME-hand1``/``-hand2``, haptic tools ``tool``) and have
+the server's fixed sizes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dve.server.app import HAND_RADIUS
+from dve.server.entities import AVATAR_HALF_LENGTH, AVATAR_RADIUS
+from dve.server.haptics import TOOL_RADIUS
+from dve.sim.shapes import ShapeType
+from dve.sim.world import BodyKind
+
+from .remote import SERVER_OWNED, key_to_id
+from .view import marking_text
+from .world import LocalWorld
+
+TOOL_MARKING = b"tool"
+HAND_SUFFIXES = (b"-hand1", b"-hand2")
+_SHAPE_NAMES = {ShapeType.SPHERE: "sphere", ShapeType.CAPSULE: "capsule",
+                ShapeType.BOX: "box", ShapeType.PLANE: "plane", ShapeType.MESH: "mesh"}
+_DYNAMIC_CATEGORY = {ShapeType.BOX: "crate", ShapeType.SPHERE: "ball",
+                     ShapeType.CAPSULE: "barrel"}
+_SESSION_SHAPES = {
+    "avatar": {"type": "capsule", "radius": AVATAR_RADIUS, "half_length": AVATAR_HALF_LENGTH},
+    "hand": {"type": "sphere", "radius": HAND_RADIUS},
+    "tool": {"type": "sphere", "radius": TOOL_RADIUS},
+}
+
+
+def _shape(shape_type: int, dims: np.ndarray, mesh: int) -> dict[str, Any]:
+    kind = ShapeType(shape_type)
+    out: dict[str, Any] = {"type": _SHAPE_NAMES[kind]}
+    if kind == ShapeType.SPHERE:
+        out["radius"] = float(dims[0])
+    elif kind == ShapeType.CAPSULE:
+        out["radius"], out["half_length"] = float(dims[0]), float(dims[1])
+    elif kind == ShapeType.BOX:
+        out["half_extents"] = [float(v) for v in dims]
+    elif kind == ShapeType.MESH:
+        out["mesh"] = str(mesh)
+    return out
+
+
+def _category(shape_type: int, kind: int) -> str:
+    if kind == BodyKind.STATIC:
+        return "ground" if shape_type == ShapeType.PLANE else "static"
+    if kind == BodyKind.KINEMATIC:
+        return "kinematic"
+    return _DYNAMIC_CATEGORY.get(ShapeType(shape_type), "dynamic")
+
+
+def session_category(marking: bytes) -> str:
+    """What a body the server made for a session is, from the name the server gave it."""
+    if marking == TOOL_MARKING:
+        return "tool"
+    if marking.endswith(HAND_SUFFIXES):
+        return "hand"
+    return "avatar"
+
+
+@dataclass(frozen=True)
+class RosterEntry:
+    """One entity as the page draws it."""
+
+    key: int
+    marking: bytes
+    owner: int
+    category: str
+    shape: dict[str, Any]
+
+    def as_json(self) -> dict[str, Any]:
+        ident = key_to_id(self.key)
+        owner = ("server" if self.owner == SERVER_OWNED
+                 else ":".join(map(str, key_to_id(self.owner)[:2])))
+        return {"id": ":".join(map(str, ident)), "marking": marking_text(self.marking),
+                "category": self.category, "shape": self.shape, "owner": owner}
+
+
+class WorldScene:
+    """The world file's bodies (shape, kind, mesh) by body id, and its static description."""
+
+    def __init__(self, local: LocalWorld | None, cell_size: float) -> None:
+        self.local = local
+        self.cell_size = cell_size
+        loaded = local.loaded if local is not None else None
+        world = loaded.world if loaded is not None else None
+        count = 0 if world is None else int(world.id.max(initial=-1)) + 1
+        self.shape_type = np.full(count, -1, np.int8)
+        self.dims = np.zeros((count, 3))
+        self.kind = np.zeros(count, np.int8)
+        self.mesh_index = np.full(count, -1, np.int32)
+        self.meshes: list[Any] = []
+        if world is not None and count:
+            ids = world.id
+            self.shape_type[ids] = world.shape_type
+            self.dims[ids] = world.shape_dims
+            self.kind[ids] = world.kind
+            self.mesh_index[ids] = world.mesh_index
+            self.meshes = list(world.meshes)
+
+    def extent(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Bounds of the world's finite bodies (planes are infinite), for framing the camera."""
+        loaded = self.local.loaded if self.local is not None else None
+        if loaded is None:
+            return None
+        world = loaded.world
+        finite = world.shape_type != ShapeType.PLANE
+        if not finite.any():
+            return None
+        return world.position[finite].min(axis=0), world.position[finite].max(axis=0)
+
+    def centre(self) -> np.ndarray:
+        """Where an observer looks by default: the middle of the world's bodies."""
+        bounds = self.extent()
+        if bounds is None:
+            return np.zeros(3)
+        middle = (bounds[0] + bounds[1]) / 2
+        return np.array([middle[0], middle[1], 0.0])
+
+    def entry(self, key: int, marking: bytes, owner: int) -> RosterEntry:
+        """How entity ``key`` looks: its world body, else a session body by its marking."""
+        body = (key & 0xFFFF) - 1
+        if 0 <= body < len(self.shape_type) and self.shape_type[body] >= 0:
+            return RosterEntry(key, marking, owner,
+                               _category(int(self.shape_type[body]), int(self.kind[body])),
+                               _shape(int(self.shape_type[body]), self.dims[body],
+                                      int(self.mesh_index[body])))
+        category = session_category(marking)
+        return RosterEntry(key, marking, owner, category, _SESSION_SHAPES[category])
+
+    def description(self) -> dict[str, Any]:
+        """The static world as one JSON-ready message: rooms, portals, mesh geometry."""
+        loaded = self.local.loaded if self.local is not None else None
+        bounds = self.extent()
+        meshes = {str(i): {"vertices": instance.mesh.vertices.astype(np.float32).ravel().tolist(),
+                           "faces": instance.mesh.faces.astype(np.int32).ravel().tolist()}
+                  for i, instance in enumerate(self.meshes) if instance is not None}
+        rooms = [] if loaded is None else [
+            {"name": r.name, "min": r.min.tolist(), "max": r.max.tolist()} for r in loaded.rooms]
+        portals = [] if loaded is None else [
+            {"name": p.name, "rooms": list(p.rooms), "center": p.center.tolist(),
+             "normal": p.normal.tolist(), "width": p.width, "height": p.height}
+            for p in loaded.portals]
+        return {"type": "world", "name": loaded.name if loaded is not None else "",
+                "note": self.local.note if self.local is not None else "no world yet",
+                "cell_size": self.cell_size, "rooms": rooms, "portals": portals,
+                "extent": None if bounds is None else [b.tolist() for b in bounds],
+                "meshes": meshes}
+
+
+class Roster:
+    """The entity list the page's per-entity blocks follow (the feed versions it)."""
+
+    def __init__(self) -> None:
+        self.keys = np.zeros(0, np.int64)
+        self.marking = np.zeros(0, "S11")
+        self.owner = np.zeros(0, np.int64)
+        self.entries: list[RosterEntry] = []
+        self.categories = np.zeros(0, "U9")
+
+    def update(self, scene: WorldScene, keys: np.ndarray, marking: np.ndarray,
+               owner: np.ndarray) -> bool:
+        """Adopt the frame's rows; True when anything differs."""
+        if (np.array_equal(keys, self.keys) and np.array_equal(marking, self.marking)
+                and np.array_equal(owner, self.owner)):
+            return False
+        self.keys, self.marking, self.owner = keys.copy(), marking.copy(), owner.copy()
+        self.entries = [scene.entry(k, m, o) for k, m, o in
+                        zip(keys.tolist(), marking.tolist(), owner.tolist(), strict=True)]
+        self.categories = np.array([e.category for e in self.entries], "U9")
+        return True
+
+    def message(self, version: int) -> dict[str, Any]:
+        return {"type": "roster", "version": version,
+                "entities": [entry.as_json() for entry in self.entries]}
