@@ -5,7 +5,7 @@ FROM python:3.11-slim
 # A non-root user owns the checkout, the virtual environment and the data folders
 # (named volumes mounted there start with this ownership).
 RUN useradd --create-home --uid 10001 dve \
-    && mkdir -p /opt/dve /var/lib/dve/snapshots /var/lib/dve/sessions \
+    && mkdir -p /opt/dve /var/lib/dve/snapshots /var/lib/dve/sessions /var/lib/dve/loadtest \
     && chown -R dve:dve /opt/dve /var/lib/dve
 USER dve
 WORKDIR /opt/dve

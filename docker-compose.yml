@@ -1,8 +1,8 @@
 # dve on one Docker host: the server and its clients, each a container of the same image.
 #
-#   docker compose up -d --build              server, one bot client, tracker, haptic
+#   docker compose up -d --build              server, bot client, tracker, haptic, recorder
 #   docker compose up -d --scale client=20    twenty bot avatars
-#   docker compose --profile loadtest up loadtest
+#   docker compose --profile loadtest run --rm loadtest    report in the loadtest volume
 #
 # Multicast between containers: every service sits on the one bridge network `dve`, where
 # the kernel's bridge forwards multicast from container to container. The server binds its
@@ -16,6 +16,9 @@ x-dve: &dve
   build: .
   networks: [dve]
   restart: on-failure
+  # an init process as PID 1 forwards signals and reaps the haptic client's servo process;
+  # the clients exit cleanly on SIGINT (the server also on SIGTERM)
+  init: true
   stop_signal: SIGINT
   stop_grace_period: 10s
   healthcheck: &server-reachable
@@ -66,6 +69,32 @@ services:
     <<: *client
     command: ["haptic", "--server", "172.28.0.10", "--iface", "0.0.0.0"]
 
+  recorder:
+    <<: *client
+    command: ["record", "-o", "/var/lib/dve/sessions/session.dvr",
+              "--server", "172.28.0.10:3001", "--iface", "0.0.0.0",
+              "--rotate-seconds", "3600"]
+    volumes:
+      - sessions:/var/lib/dve/sessions
+    # a restarted recorder would begin its files again under the same names: keep the
+    # stopped one's files (`dve record --repair` re-indexes a file cut short)
+    restart: "no"
+
+  # How far one server goes on this Docker host: `dve loadtest` spawns its own server and
+  # its bot clients inside this one container, on the container's loopback (the command
+  # takes no interface flag, so its bots cannot reach the bridge address of `server`).
+  loadtest:
+    <<: *dve
+    profiles: ["loadtest"]
+    command: ["loadtest", "--spawn-server", "--clients", "200", "--entities", "10000",
+              "--processes", "2", "--ramp", "20", "--duration", "60",
+              "--out", "/var/lib/dve/loadtest", "--quiet"]
+    volumes:
+      - loadtest:/var/lib/dve/loadtest
+    restart: "no"
+    healthcheck:
+      disable: true
+
 networks:
   dve:
     driver: bridge
@@ -75,3 +104,5 @@ networks:
 
 volumes:
   snapshots:
+  sessions:
+  loadtest:

@@ -52,24 +52,38 @@ class DemoOptions:
     out: Path
     duration: float | None = None
     bots: int = 3
-    http_port: int = 8080
+    http_port: int = 8080  # the browser viewer's; 0 picks a free one
     refresh_s: float = 1.0
     live: bool = True  # a rich live dashboard (a terminal), else a progress line per refresh
 
 
 @dataclass(frozen=True)
 class DemoPorts:
-    """The server's ports for this run, all picked free on the loopback interface."""
+    """The ports of this run, all free on the loopback interface."""
 
     multicast: int
     control: int
     snapshot: int
     metrics: int
+    http: int
 
     @classmethod
-    def pick(cls) -> DemoPorts:
+    def pick(cls, http: int = 0) -> DemoPorts:
+        """Free ports for the server; ``http`` is checked to be free (0: any free one)."""
+        if http:
+            try:
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+                    probe.bind((HOST, http))
+            except OSError as exc:
+                raise DemoError(f"the viewer's port {http} is in use ({exc.strerror}): "
+                                "give --http-port N, or 0 for any free port") from exc
         return cls(multicast=free_port(), control=free_port(),
-                   snapshot=free_port(socket.SOCK_STREAM), metrics=free_port(socket.SOCK_STREAM))
+                   snapshot=free_port(socket.SOCK_STREAM), metrics=free_port(socket.SOCK_STREAM),
+                   http=http or free_port(socket.SOCK_STREAM))
+
+    @property
+    def viewer_url(self) -> str:
+        return f"http://{HOST}:{self.http}/"
 
     def session_flags(self) -> list[str]:
         """How a client command finds this server."""
@@ -95,7 +109,15 @@ def plan_children(options: DemoOptions, ports: DemoPorts) -> tuple[ChildProcess,
                                             "tracker", *session], logs / "tracker.log"))
     clients.append(ChildProcess("haptic", ["haptic", "--name", "haptic", *session],
                                 logs / "haptic.log"))
+    clients.append(ChildProcess("recorder", [
+        "record", "-o", str(recording_path(options)), "--server", f"{HOST}:{ports.control}",
+        "--port", str(ports.multicast), "--iface", HOST, "--join-timeout",
+        f"{JOIN_TIMEOUT_S:g}"], logs / "recorder.log"))
     return server, clients
+
+
+def recording_path(options: DemoOptions) -> Path:
+    return options.out / "session.dvr"
 
 
 @dataclass
@@ -111,6 +133,9 @@ class DemoSummary:
     peak_pdus_in_per_s: float = 0.0
     observed_pdus: int = 0
     children: list[ChildProcess] = field(default_factory=list)
+    recording: Path | None = None
+    #: The session group's port, which a replay of the recording sends to.
+    session_port: int = 0
 
     @property
     def failed(self) -> list[ChildProcess]:
@@ -133,6 +158,12 @@ class DemoSummary:
             f"/s, in {self.peak_pdus_in_per_s:.0f}/s at peak; the observer received "
             f"{self.observed_pdus} PDUs about {self.peak_entities} entities",
         ]
+        if self.recording is not None and self.recording.exists():
+            size = self.recording.stat().st_size
+            out += [f"recording: {self.recording} ({size / 1024:.0f} KiB)",
+                    f"replay it: dve replay {self.recording}  (watch it with "
+                    f"dve view --port {self.session_port} or dve client --port "
+                    f"{self.session_port})"]
         for child in self.children:
             out.append(f"  {child.name:<10} {child.outcome()}")
         return out
@@ -146,10 +177,12 @@ class Demo:
         self.options = options
         self.show = show
         self.environ = {**environ, "PYTHONUNBUFFERED": "1"}
-        self.ports = DemoPorts.pick()
+        self.ports = DemoPorts.pick(options.http_port)
         self.server, self.clients = plan_children(options, self.ports)
         self.summary = DemoSummary(options.out, children=[self.server, *self.clients],
-                                   expected_clients=sum(c.joins for c in self.clients) + 1)
+                                   expected_clients=sum(c.joins for c in self.clients) + 1,
+                                   recording=recording_path(options),
+                                   session_port=self.ports.multicast)
         self.state = DashboardState(options.duration, viewer_url=None, centre=WORLD_CENTRE)
         self._stop = asyncio.Event()
 

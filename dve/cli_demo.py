@@ -15,13 +15,13 @@ import click
               help="Stop after this many seconds (default: until Ctrl-C).")
 @click.option("--bots", type=click.IntRange(0, 32), default=3, show_default=True,
               help="Bot avatars (wandering and circling).")
-@click.option("--http-port", type=click.IntRange(1, 65535), default=8080, show_default=True,
-              help="The browser viewer's port on 127.0.0.1.")
+@click.option("--http-port", type=click.IntRange(0, 65535), default=8080, show_default=True,
+              help="The browser viewer's port on 127.0.0.1 (0 picks a free one).")
 @click.option("--out", type=click.Path(file_okay=False), metavar="DIR",
               help="Logs, snapshots and the recording (default: ./dve-demo-DATE-TIME).")
 def demo_command(duration: float | None, bots: int, http_port: int, out: str | None) -> None:
-    """Run the server, bots, a tracker and a haptic client on this machine, with a live
-    dashboard. Nothing leaves the host (loopback multicast, TTL 0, free ports).
+    """Run the server, bots, a tracker, a haptic client and a recorder on this machine,
+    with a live dashboard. Nothing leaves the host (loopback multicast, TTL 0, free ports).
 
     Exit codes: 0 when every process ran and stopped cleanly, 1 when one failed.
     """

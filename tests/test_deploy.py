@@ -23,7 +23,7 @@ from dve.server.config import load_settings
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
-SERVICES = {"server", "client", "tracker", "haptic"}
+SERVICES = {"server", "client", "tracker", "haptic", "recorder"}
 _DEFAULTED = re.compile(r"\$\{(\w+):-([^}]*)\}")
 
 
@@ -90,6 +90,8 @@ def test_every_service_command_and_health_check_is_a_real_dve_command_line() -> 
     assert set(found) >= SERVICES
     for name, service in found.items():
         parse_dve(service["command"])
+        if service["healthcheck"].get("disable"):
+            continue
         probe = service["healthcheck"]["test"]
         assert probe[:2] == ["CMD", "dve"], name
         assert probe[2] == "status", name
@@ -110,11 +112,35 @@ def test_the_server_environment_is_valid_settings_on_the_compose_network() -> No
     status = parse_dve(server["healthcheck"]["test"][2:])
     assert status.params["address"] == f"{address}:{settings.control_port}"
     for name in SERVICES - {"server"}:
-        client = parse_dve(found[name]["command"])
-        assert client.params["server_host"] == address, name
-        assert client.params["control_port"] == settings.control_port, name
-        assert client.params["interface"] == "0.0.0.0", name
+        params = parse_dve(found[name]["command"]).params
+        if name == "recorder":
+            assert params["server"] == f"{address}:{settings.control_port}"
+        else:
+            assert params["server_host"] == address, name
+            assert params["control_port"] == settings.control_port, name
+        assert params["interface"] == "0.0.0.0", name
         assert found[name]["depends_on"]["server"]["condition"] == "service_healthy", name
+
+
+def test_the_recorder_writes_its_sessions_to_a_volume_and_is_not_restarted_over_them() -> None:
+    spec = compose()
+    recorder = spec["services"]["recorder"]
+    output = parse_dve(recorder["command"]).params["output"]
+    mounts = dict(volume.split(":")[::-1] for volume in recorder["volumes"])
+    assert str(output.parent) in mounts and mounts[str(output.parent)] in spec["volumes"]
+    assert recorder["restart"] == "no"
+
+
+def test_the_loadtest_profile_runs_a_bounded_self_contained_load_test() -> None:
+    spec = compose()
+    loadtest = spec["services"]["loadtest"]
+    assert loadtest["profiles"] == ["loadtest"] and loadtest["restart"] == "no"
+    params = parse_dve(loadtest["command"]).params
+    assert params["spawn_server"] and params["server"] is None and params["duration"] > 0
+    mounts = dict(volume.split(":")[::-1] for volume in loadtest["volumes"])
+    assert mounts[str(params["out"])] in spec["volumes"]
+    # every other service runs without naming a profile
+    assert [n for n, s in spec["services"].items() if "profiles" in s] == ["loadtest"]
 
 
 def test_one_bridge_network_restart_policies_and_only_loopback_ports() -> None:
@@ -123,7 +149,7 @@ def test_one_bridge_network_restart_policies_and_only_loopback_ports() -> None:
     assert spec["networks"]["dve"]["driver"] == "bridge"
     for name, service in spec["services"].items():
         assert list(service["networks"]) == ["dve"], name
-        assert service["restart"] in ("unless-stopped", "on-failure", "always"), name
+        assert service["restart"] in ("unless-stopped", "on-failure", "always", "no"), name
         for port in service.get("ports", []):
             assert str(port).startswith("127.0.0.1:"), (name, port)
     # the scalable service has neither a fixed name nor a fixed address
@@ -151,14 +177,19 @@ def test_the_dockerfile_installs_the_readme_way_as_a_user_with_dve_as_entry_poin
 
 
 def test_the_demo_starts_real_dve_command_lines(tmp_path: Path) -> None:
-    ports = DemoPorts(multicast=40000, control=40001, snapshot=40002, metrics=40003)
+    ports = DemoPorts(multicast=40000, control=40001, snapshot=40002, metrics=40003,
+                      http=40004)
     server, clients = plan_children(DemoOptions(out=tmp_path, bots=4), ports)
     settings = load_settings(None, {}, {k: v for k, v in parse_dve(server.argv).params.items()
                                         if v is not None and k != "config_file"})
     assert (settings.iface, settings.ttl) == ("127.0.0.1", 0)
     names = [c.name for c in clients]
-    assert names == ["bot-1", "bot-2", "bot-3", "bot-4", "tracker", "haptic"]
+    assert names == ["bot-1", "bot-2", "bot-3", "bot-4", "tracker", "haptic", "recorder"]
     for child in clients:
         params = parse_dve(child.argv).params
-        assert (params["server_host"], params["control_port"], params["session_port"],
-                params["interface"]) == ("127.0.0.1", 40001, 40000, "127.0.0.1"), child.name
+        if child.name == "recorder":
+            assert params["server"] == "127.0.0.1:40001" and params["output"] == (
+                tmp_path / "session.dvr")
+        else:
+            assert (params["server_host"], params["control_port"]) == ("127.0.0.1", 40001)
+        assert (params["session_port"], params["interface"]) == (40000, "127.0.0.1"), child.name

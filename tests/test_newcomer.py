@@ -1,7 +1,8 @@
 """A newcomer's first run, following the README literally: a copy of the checkout, the
 set-up section's install command in it (a fresh venv, one install), then the README's
-``dve demo`` with ``--duration 10`` in a private network namespace. It exits 0 and its
-summary shows every client connected and PDUs flowing.
+``dve demo`` with ``--duration 10`` in a private network namespace, then the replay its
+summary prints, at 5x. Both exit 0; the summary shows every client connected and PDUs
+flowing, and the replay re-sends the recorded datagrams.
 
 Slow (a whole install); the install runs outside the namespace, which has no network."""
 
@@ -52,3 +53,12 @@ def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -
     assert flowing and int(flowing[1]) > 0 and int(flowing[2]) > 0, shown[-4000:]
     assert "Traceback" not in shown
     assert (out / "logs" / "server.log").read_text().count(" error ") == 0
+
+    replay = re.search(r"^replay it: (dve replay \S+)", ran.stdout, re.MULTILINE)
+    assert replay, shown[-4000:]
+    argv = [str(checkout / ".venv" / "bin" / "dve"), *shlex.split(replay[1])[1:]]
+    replayed = netns_outside.run([*argv, "--speed", "5", "--quiet"], cwd=checkout,
+                                 timeout=120, stdin=subprocess.DEVNULL)
+    assert replayed.returncode == 0, replayed.stdout + replayed.stderr
+    count = re.search(r"replayed (\d+) datagrams, (\d+) PDUs .* at 5x", replayed.stdout)
+    assert count and int(count[1]) > 0 and int(count[2]) > 0, replayed.stdout
