@@ -113,6 +113,8 @@ def plan_children(options: DemoOptions, ports: DemoPorts) -> tuple[ChildProcess,
         "record", "-o", str(recording_path(options)), "--server", f"{HOST}:{ports.control}",
         "--port", str(ports.multicast), "--iface", HOST, "--join-timeout",
         f"{JOIN_TIMEOUT_S:g}"], logs / "recorder.log"))
+    clients.append(ChildProcess("viewer", ["view", "--http-port", str(ports.http), *session],
+                                logs / "viewer.log"))
     return server, clients
 
 
@@ -161,9 +163,9 @@ class DemoSummary:
         if self.recording is not None and self.recording.exists():
             size = self.recording.stat().st_size
             out += [f"recording: {self.recording} ({size / 1024:.0f} KiB)",
-                    f"replay it: dve replay {self.recording}  (watch it with "
-                    f"dve view --port {self.session_port} or dve client --port "
-                    f"{self.session_port})"]
+                    f"replay it: dve replay {self.recording}  (watch with dve client "
+                    f"--port {self.session_port}), or in the browser: dve view --replay "
+                    f"{self.recording}"]
         for child in self.children:
             out.append(f"  {child.name:<10} {child.outcome()}")
         return out
@@ -183,7 +185,8 @@ class Demo:
                                    expected_clients=sum(c.joins for c in self.clients) + 1,
                                    recording=recording_path(options),
                                    session_port=self.ports.multicast)
-        self.state = DashboardState(options.duration, viewer_url=None, centre=WORLD_CENTRE)
+        self.state = DashboardState(options.duration, viewer_url=self.ports.viewer_url,
+                                    centre=WORLD_CENTRE)
         self._stop = asyncio.Event()
 
     def run(self) -> DemoSummary:
@@ -213,7 +216,8 @@ class Demo:
             return
         for child in self.clients:
             child.start(self.environ)
-        self.show(f"started {', '.join(c.name for c in self.clients)}")
+        self.show(f"started {', '.join(c.name for c in self.clients)}; "
+                  f"the viewer is at {self.ports.viewer_url}")
         observer = Client(ClientConfig(server_host=HOST, control_port=self.ports.control,
                                        session_port=self.ports.multicast, interface=HOST,
                                        name="demo-dashboard", view_radius=VIEW_RADIUS,

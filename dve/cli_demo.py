@@ -20,8 +20,9 @@ import click
 @click.option("--out", type=click.Path(file_okay=False), metavar="DIR",
               help="Logs, snapshots and the recording (default: ./dve-demo-DATE-TIME).")
 def demo_command(duration: float | None, bots: int, http_port: int, out: str | None) -> None:
-    """Run the server, bots, a tracker, a haptic client and a recorder on this machine,
-    with a live dashboard. Nothing leaves the host (loopback multicast, TTL 0, free ports).
+    """Run the server, bots, a tracker, a haptic client, a recorder and the browser viewer
+    on this machine, with a live dashboard. Nothing leaves the host (loopback multicast,
+    TTL 0, free ports).
 
     Exit codes: 0 when every process ran and stopped cleanly, 1 when one failed.
     """

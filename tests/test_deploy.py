@@ -184,7 +184,8 @@ def test_the_demo_starts_real_dve_command_lines(tmp_path: Path) -> None:
                                         if v is not None and k != "config_file"})
     assert (settings.iface, settings.ttl) == ("127.0.0.1", 0)
     names = [c.name for c in clients]
-    assert names == ["bot-1", "bot-2", "bot-3", "bot-4", "tracker", "haptic", "recorder"]
+    assert names == ["bot-1", "bot-2", "bot-3", "bot-4", "tracker", "haptic", "recorder",
+                     "viewer"]
     for child in clients:
         params = parse_dve(child.argv).params
         if child.name == "recorder":
@@ -193,3 +194,4 @@ def test_the_demo_starts_real_dve_command_lines(tmp_path: Path) -> None:
         else:
             assert (params["server_host"], params["control_port"]) == ("127.0.0.1", 40001)
         assert (params["session_port"], params["interface"]) == (40000, "127.0.0.1"), child.name
+    assert parse_dve(clients[-1].argv).params["http_port"] == 40004

@@ -1,8 +1,9 @@
 """A newcomer's first run, following the README literally: a copy of the checkout, the
 set-up section's install command in it (a fresh venv, one install), then the README's
-``dve demo`` with ``--duration 10`` in a private network namespace, then the replay its
-summary prints, at 5x. Both exit 0; the summary shows every client connected and PDUs
-flowing, and the replay re-sends the recorded datagrams.
+``dve demo`` with ``--duration 10`` in a private network namespace (its viewer URL serves
+the page meanwhile), then the replay its summary prints, at 5x. Both exit 0; the summary
+shows every client connected and PDUs flowing, and the replay re-sends the recorded
+datagrams.
 
 Slow (a whole install); the install runs outside the namespace, which has no network."""
 
@@ -19,6 +20,15 @@ from netns import NetNamespace
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL_TIMEOUT_S = 900
 DEMO_S = 10
+#: Fetch a URL, retrying while the viewer's page server comes up (run with the venv's python).
+FETCH = """
+import sys, time, urllib.request
+for attempt in range(40):
+    try:
+        print(urllib.request.urlopen(sys.argv[1], timeout=5).read().decode()); break
+    except OSError:
+        time.sleep(0.5)
+"""
 _NOT_THE_CHECKOUT = shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info",
                                            "__pycache__", ".*_cache", ".hypothesis",
                                            "dve-demo-*")
@@ -42,19 +52,35 @@ def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -
     assert installed.returncode == 0, installed.stdout[-3000:] + installed.stderr[-3000:]
 
     out = tmp_path / "demo"
-    ran = netns_outside.run([*shlex.split(demo), "--duration", str(DEMO_S), "--out", str(out)],
-                            cwd=checkout, timeout=DEMO_S + 150, stdin=subprocess.DEVNULL)
-    shown = ran.stdout + ran.stderr
-    assert ran.returncode == 0, shown[-4000:]
-    connected = re.search(r"^clients connected: (\d+) of (\d+)", ran.stdout, re.MULTILINE)
-    assert connected and int(connected[1]) == int(connected[2]) >= 6, shown[-4000:]
+    python = str(checkout / ".venv" / "bin" / "python")
+    demo_run = netns_outside.popen([*shlex.split(demo), "--duration", str(DEMO_S), "--out",
+                                    str(out)], cwd=checkout, stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    page = ""
+    try:
+        assert demo_run.stdout is not None
+        lines = []
+        for line in demo_run.stdout:
+            lines.append(line)
+            url = re.search(r"the viewer is at (http://\S+)", line)
+            if url:  # the demo prints it once the viewer is started: fetch the page
+                page = netns_outside.run([python, "-c", FETCH, url[1]], timeout=60).stdout
+        demo_run.wait(timeout=DEMO_S + 150)
+    finally:
+        if demo_run.poll() is None:
+            demo_run.kill()
+    shown = "".join(lines)
+    assert demo_run.returncode == 0, shown[-4000:]
+    assert "<html" in page and "</html>" in page, page[:500]
+    connected = re.search(r"^clients connected: (\d+) of (\d+)", shown, re.MULTILINE)
+    assert connected and int(connected[1]) == int(connected[2]) >= 8, shown[-4000:]
     flowing = re.search(r"^PDUs flowing: yes, server out (\d+)/s.* received (\d+) PDUs",
-                        ran.stdout, re.MULTILINE)
+                        shown, re.MULTILINE)
     assert flowing and int(flowing[1]) > 0 and int(flowing[2]) > 0, shown[-4000:]
     assert "Traceback" not in shown
     assert (out / "logs" / "server.log").read_text().count(" error ") == 0
 
-    replay = re.search(r"^replay it: (dve replay \S+)", ran.stdout, re.MULTILINE)
+    replay = re.search(r"^replay it: (dve replay \S+)", shown, re.MULTILINE)
     assert replay, shown[-4000:]
     argv = [str(checkout / ".venv" / "bin" / "dve"), *shlex.split(replay[1])[1:]]
     replayed = netns_outside.run([*argv, "--speed", "5", "--quiet"], cwd=checkout,
