@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from dve.client.demo import DemoPorts, DemoSummary
+import pytest
+
+from dve.client.demo import DemoError, DemoPorts, DemoSummary
 from dve.client.demo_processes import KILL_WAIT_S, ChildProcess, stop_children
 from dve.server.status import StatusUnavailable, query_status
 
@@ -80,3 +83,14 @@ def test_the_summary_says_whether_pdus_flowed(tmp_path: Path) -> None:
     assert lines[2].startswith("PDUs flowing: no")  # the observer received nothing
     summary.observed_pdus = 10
     assert summary.lines()[2].startswith("PDUs flowing: yes, server out 80/s")
+
+
+def test_a_viewer_port_in_use_is_refused_before_anything_starts() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(DemoError, match=f"port {port} is in use.*--http-port"):
+            DemoPorts.pick(port)
+    ports = DemoPorts.pick(0)
+    assert ports.viewer_url == f"http://127.0.0.1:{ports.http}/" and ports.http > 0
