@@ -34,7 +34,11 @@ from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import encode_entity_states
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.session_file import (
+    CHUNK_HEAD_SIZE,
     FLAG_UNICAST,
+    INDEX_DTYPE,
+    RECORD_BYTES,
+    TRAILER_SIZE,
     SessionEncoder,
     SessionFileError,
     SessionHeader,
@@ -108,6 +112,14 @@ class RecordStats:
     groups: int = 0
     seconds: float = 0.0
     stopped: str = ""
+
+
+def _bytes_needed(encoder: SessionEncoder, size: int) -> int:
+    """The file's size once a datagram of ``size`` bytes is written and the file closed:
+    pending records, their chunk frame, the final index (one entry more) and trailer."""
+    index = CHUNK_HEAD_SIZE + 8 + INDEX_DTYPE.itemsize * (len(encoder.entries) + 2)
+    return (encoder.written + encoder.pending_bytes + size + RECORD_BYTES
+            + CHUNK_HEAD_SIZE + 8 + index + TRAILER_SIZE)
 
 
 def part_path(output: Path, part: int) -> Path:
@@ -270,6 +282,7 @@ class Recorder:
         self.start_ns = 0
         self._part_started = 0.0
         self._failure: RecordingError | None = None
+        self._full = False  # --max-size reached: later datagrams are not kept
         self._control: UdpEndpoint | None = None
         self._welcomed: asyncio.Future[WelcomePdu] | None = None
 
@@ -381,24 +394,29 @@ class Recorder:
     def _add(self, time_ns: int, src: int, src_port: int, dst: int, dst_port: int,
              data: bytes, flags: int = 0) -> None:
         sink = self.sink
-        if sink is None or self._failure is not None:
+        if sink is None or self._failure is not None or self._full:
             return
-        encoder = sink.encoder
-        encoder.add(time_ns, src, src_port, dst, dst_port, data, flags)
+        opts = self.options
+        if (opts.max_size or opts.rotate_size) and sink.encoder.header is not None:
+            need = _bytes_needed(sink.encoder, len(data))
+            if opts.rotate_size and need > opts.rotate_size and sink.encoder.records:
+                self._flush()
+                self._rotate()
+                sink = self.sink
+                need = _bytes_needed(sink.encoder, len(data))
+            if opts.max_size and need > opts.max_size:
+                self._flush()
+                self._full = True
+                self.stats.stopped = f"size limit {opts.max_size} bytes"
+                self.stopping.set()
+                return
+        sink.encoder.add(time_ns, src, src_port, dst, dst_port, data, flags)
         self.stats.records += 1
-        if encoder.pending_bytes >= self._flush_threshold(encoder):
+        if sink.encoder.pending_bytes >= CHUNK_BYTES:
             self._flush()
 
-    def _flush_threshold(self, encoder: SessionEncoder) -> int:
-        limit = CHUNK_BYTES
-        for bound in (self.options.max_size, self.options.rotate_size):
-            if bound:
-                reserve = 64 + 28 * (len(encoder.entries) + 2) + 16
-                limit = min(limit, max(1, bound - encoder.written - reserve - 16))
-        return limit
-
     def _flush(self) -> None:
-        """Write the pending chunk; rotate or stop at the size bounds."""
+        """Write the pending chunk (and follow the state for the next part's start)."""
         sink = self.sink
         if sink is None or sink.encoder.header is None or self._failure is not None:
             return
@@ -407,13 +425,7 @@ class Recorder:
             sink.write(data)
             self.stats.bytes = sink.good
             if self.state is not None and data:
-                self.state.update(load_records(data, 0))  # the next part's start state
-            written = sink.encoder.written + 64 + 28 * (len(sink.encoder.entries) + 2)
-            if self.options.max_size and written >= self.options.max_size - CHUNK_BYTES // 64:
-                self.stats.stopped = f"size limit {self.options.max_size} bytes"
-                self.stopping.set()
-            elif self.options.rotate_size and written >= self.options.rotate_size - 1024:
-                self._rotate()
+                self.state.update(load_records(data, 0))
         except RecordingError as exc:
             self._failure = exc
             self.stats.stopped = "write error"

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import functools
 import math
 import mmap
 import os
@@ -30,7 +31,7 @@ import socket
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import msgpack
@@ -67,11 +68,12 @@ from dve.protocol.session_file import (
     SessionHeader,
     SessionState,
     chunk_from_datagrams,
-    entity_state_rows,
+    entity_state_starts,
     event_records,
     index_pdus,
     ipv4_int,
     ipv4_str,
+    latest_rows,
     load_records,
     scan,
 )
@@ -92,6 +94,8 @@ from .errors import ClientError
 
 #: Wake this long before a send is due and spin the rest (the loop's timer is ms-coarse).
 SPIN_S = 0.0015
+#: A wait at least this long may first prepare the next chunk.
+IDLE_S = 0.02
 #: Records per in-memory chunk of a capture.
 CAPTURE_CHUNK = 4096
 _UNITS_PER_HOUR = 2**31
@@ -335,8 +339,8 @@ class _Batch:
     pdu_record: np.ndarray  # per PDU: its record
     pdu_start: np.ndarray
     pdu_count: np.ndarray  # per record
-    state_keys: np.ndarray
-    state_rows: np.ndarray
+    state_keys: np.ndarray  # the chunk's 144-byte Entity State PDUs: keys, offsets, records
+    state_starts: np.ndarray
     state_record: np.ndarray
     events: np.ndarray  # records that are sequenced events
 
@@ -526,14 +530,24 @@ class Replayer:
         self._last_sent = floor - 1
         chunks = self.source.chunks
         i = self.source.chunk_at(floor)
+        ahead: dict[tuple[int, int], _Batch | None] = {}
+
+        def prepare(j: int, floor: int) -> _Batch | None:
+            if (j, floor) not in ahead:
+                chunk = self._load(j) if j < len(chunks) else None
+                ahead[(j, floor)] = None if chunk is None else self._prepare(chunk, floor)
+            return ahead[(j, floor)]
+
         while i < len(chunks) and not self._quit:
             if int(chunks["first_ns"][i]) > self._end_ns:
                 break
-            chunk = self._load(i)
+            batch = prepare(i, floor)
+            ahead.clear()
             i += 1
-            batch = None if chunk is None else self._prepare(chunk, floor)
             if batch is None:
                 continue
+            # the next chunk is prepared while this one waits, off the send's critical path
+            self._idle = functools.partial(prepare, i, floor)
             target = await self._send(batch)
             if target is not None:
                 if target <= self._last_sent:
@@ -545,6 +559,7 @@ class Replayer:
                 i = self.source.chunk_at(target)
 
     _last_sent = 0
+    _idle: Callable[[], object] | None = None
 
     def _forward(self, target_ns: int) -> None:
         """A seek ahead: follow the skipped records' state without sending them."""
@@ -567,21 +582,24 @@ class Replayer:
         self.stats.unicast_skipped += int(unicast.sum())
         if not keep.any():
             return None
-        chunk = chunk.take(keep)
-        t = chunk.time_ns.astype(np.int64)
-        order = np.argsort(t, kind="stable")
-        if (np.diff(order) != 1).any():
+        if keep.all():  # the common case: only the payload is copied (it gets rewritten)
+            chunk = replace(chunk, payload=chunk.payload.copy())
+        else:
+            chunk = chunk.take(keep)
+            t = chunk.time_ns.astype(np.int64)
+        if (np.diff(t) < 0).any():
+            order = np.argsort(t, kind="stable")
             chunk, t = chunk.take(order), t[order]
         pdus = index_pdus(chunk)
         if self.options.exercise is not None:
             chunk.payload[pdus.start + 1] = self.options.exercise
-        keys, rows, state_record = entity_state_rows(chunk, pdus)
+        keys, state_starts, state_record = entity_state_starts(chunk, pdus)
         starts = chunk.starts
         ends = starts + chunk.length.astype(np.int64)
         pdu_count = np.bincount(pdus.record, minlength=len(chunk))
         pdu_count[~pdus.valid] = 1
         return _Batch(chunk, t, starts.tolist(), ends.tolist(), self._addresses(chunk),
-                      pdus.record, pdus.start, pdu_count, keys, rows, state_record,
+                      pdus.record, pdus.start, pdu_count, keys, state_starts, state_record,
                       event_records(chunk, pdus))
 
     def _addresses(self, chunk: RecordChunk) -> list[tuple[str, int]]:
@@ -662,7 +680,8 @@ class Replayer:
         """The late-join state after records [k, m)."""
         lo, hi = np.searchsorted(batch.state_record, [k, m])
         if hi > lo:
-            self.state.add_states(batch.state_keys[lo:hi], batch.state_rows[lo:hi])
+            self.state.add_states(*latest_rows(batch.chunk.payload, batch.state_keys[lo:hi],
+                                               batch.state_starts[lo:hi]))
         for record in batch.events[(batch.events >= k) & (batch.events < m)].tolist():
             datagram = batch.chunk.datagram(record)
             tag = self.state.apply_event(datagram)
@@ -685,10 +704,13 @@ class Replayer:
             left = (due_ns - self._position_ns()) / 1e9 / self._speed
             if left <= 0:
                 return True
+            if left > IDLE_S and self._idle is not None:
+                job, self._idle = self._idle, None
+                job()
+                continue
             if left > SPIN_S:
-                self._changed.clear()
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._changed.wait(), left - SPIN_S)
+                # short sleeps keep pause/seek responsive without a waiter task per wait
+                await asyncio.sleep(min(left - SPIN_S, 0.05))
                 continue
             deadline = time.perf_counter() + left
             while time.perf_counter() < deadline:
@@ -961,10 +983,22 @@ def snapshot_rows(replayer: Replayer) -> np.ndarray:
     return rows
 
 
-def run_replay(source: str, options: ReplayOptions, out: Callable[[str], None] = print
-               ) -> ReplayStats:
+def realtime_priority() -> None:
+    """SCHED_FIFO for this process: sub-millisecond timing on a busy machine (needs root
+    or CAP_SYS_NICE; the waits sleep, only the last 1.5 ms before a send spins)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except (OSError, AttributeError) as exc:
+        raise ReplayError(f"cannot get real-time priority: {exc}") from exc
+
+
+def run_replay(source: str, options: ReplayOptions, out: Callable[[str], None] = print,
+               realtime: bool = False) -> ReplayStats:
     """``dve replay``'s main."""
     from dve.protocol.transport import new_event_loop
+
+    if realtime:
+        realtime_priority()
 
     async def main() -> ReplayStats:
         replayer = Replayer(source, options, out)

@@ -153,10 +153,12 @@ def record_command(output: Path | None, server: str, session_group: str, session
 @click.option("--control-port", type=click.IntRange(1, 65535), default=3001, show_default=True)
 @click.option("--snapshot-port", type=click.IntRange(0, 65535), default=3002, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bar or keyboard control.")
+@click.option("--realtime", is_flag=True,
+              help="Run with SCHED_FIFO priority (root): sub-ms timing on a busy machine.")
 def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ...],
                    until: str | None, loop: bool, exercise: int | None, capture_port: int | None,
                    interface: str, keep_timestamps: bool, no_serve: bool, control_port: int,
-                   snapshot_port: int, quiet: bool) -> None:
+                   snapshot_port: int, quiet: bool, realtime: bool) -> None:
     """Re-emit a recorded session or a DIS capture with its original timing.
 
     Keys (on a terminal): space pauses/resumes, arrows seek 10 s, + and - change speed,
@@ -189,7 +191,7 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
             progress=interactive)
     except ReplayError as exc:
         raise click.UsageError(str(exc)) from exc
-    stats = _runtime(lambda: run_replay(source, options, out=_echo_err))
+    stats = _runtime(lambda: run_replay(source, options, out=_echo_err, realtime=realtime))
     if stats is not None:
         speed_text = "max" if options.speed == math.inf else f"{options.speed:g}x"
         click.echo(f"replayed {stats.records} datagrams, {stats.pdus} PDUs in "

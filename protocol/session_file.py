@@ -63,7 +63,8 @@ RECORD_COLUMNS: tuple[tuple[str, str], ...] = (
     ("length", "<u2"),
     ("flags", "u1"),
 )
-_RECORD_BYTES = sum(np.dtype(code).itemsize for _, code in RECORD_COLUMNS)
+#: Column bytes of one record (its datagram's bytes come on top).
+RECORD_BYTES = sum(np.dtype(code).itemsize for _, code in RECORD_COLUMNS)
 INDEX_DTYPE = np.dtype(
     [("first_ns", "<u8"), ("last_ns", "<u8"), ("offset", "<u8"), ("count", "<u4")]
 )
@@ -261,13 +262,16 @@ class RecordChunk:
 
 
 def gather(payload: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """The byte ranges ``[start, start + length)`` of ``payload``, concatenated."""
-    total = int(lengths.sum())
-    if not total:
-        return np.zeros(0, np.uint8)
-    out_starts = np.cumsum(lengths) - lengths
-    index = np.arange(total, dtype=np.int64) + np.repeat(starts - out_starts, lengths)
-    return payload[index]
+    """The byte ranges ``[start, start + length)`` of ``payload``, concatenated (writable).
+
+    One slice per range joined by the C loop of ``bytes.join``: for datagram-sized ranges
+    that is several times faster than a per-byte index array.
+    """
+    raw = memoryview(np.ascontiguousarray(payload, np.uint8))
+    joined = bytearray().join(
+        [raw[a : a + n] for a, n in zip(starts.tolist(), lengths.tolist(), strict=True)]
+    )
+    return np.frombuffer(joined, np.uint8)
 
 
 def concat_chunks(chunks: list[RecordChunk]) -> RecordChunk:
@@ -307,7 +311,7 @@ def decode_record_body(body: Any) -> RecordChunk:
     (n,) = _COUNT.unpack_from(view)
     pos = _COUNT.size
     columns: dict[str, np.ndarray] = {}
-    if len(view) < pos + n * _RECORD_BYTES:
+    if len(view) < pos + n * RECORD_BYTES:
         raise ValueError(f"{n} records do not fit a body of {len(view)} bytes")
     for name, code in RECORD_COLUMNS:
         dtype = np.dtype(code)
@@ -565,7 +569,7 @@ class SessionEncoder:
         columns["length"].append(size)
         columns["flags"].append(flags)
         self._payload.append(payload)
-        self.pending_bytes += size + _RECORD_BYTES
+        self.pending_bytes += size + RECORD_BYTES
 
     @property
     def pending(self) -> int:
@@ -695,17 +699,33 @@ def byte_columns(payload: np.ndarray, starts: np.ndarray, width: int) -> np.ndar
     return payload[starts[:, None] + np.arange(width)]
 
 
-def entity_state_rows(
+def entity_state_starts(
     chunk: RecordChunk, pdus: PduIndex | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The fixed-size (144-byte) Entity State PDUs of a chunk: packed entity keys, their
-    (m, 144) bytes and the record each came from, in receive order."""
+    offsets in the payload and the record each came from, in receive order."""
     pdus = index_pdus(chunk) if pdus is None else pdus
     payload = chunk.payload
     pick = (pdus.types(payload) == _ESPDU) & (pdus.length == ESPDU_SIZE)
     starts = pdus.start[pick]
-    rows = byte_columns(payload, starts, ESPDU_SIZE)
-    return _keys_of(rows), rows, pdus.record[pick]
+    return _keys_of(byte_columns(payload, starts + 12, 6), 0), starts, pdus.record[pick]
+
+
+def entity_state_rows(
+    chunk: RecordChunk, pdus: PduIndex | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Like :func:`entity_state_starts` with each PDU's (m, 144) bytes instead of offsets."""
+    keys, starts, records = entity_state_starts(chunk, pdus)
+    return keys, byte_columns(chunk.payload, starts, ESPDU_SIZE), records
+
+
+def latest_rows(
+    payload: np.ndarray, keys: np.ndarray, starts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The last PDU of each key (sorted keys, (k, 144) bytes): only those are gathered."""
+    unique, first = np.unique(keys[::-1], return_index=True)
+    picked = starts[len(keys) - 1 - first]
+    return unique, byte_columns(payload, picked, ESPDU_SIZE)
 
 
 def event_records(chunk: RecordChunk, pdus: PduIndex | None = None) -> np.ndarray:
@@ -784,8 +804,9 @@ class SessionState:
     def update(self, chunk: RecordChunk, pdus: PduIndex | None = None) -> None:
         """Follow the records of ``chunk`` (in order)."""
         pdus = index_pdus(chunk) if pdus is None else pdus
-        keys, rows, _ = entity_state_rows(chunk, pdus)
-        self.add_states(keys, rows)
+        keys, starts, _ = entity_state_starts(chunk, pdus)
+        if len(keys):
+            self.add_states(*latest_rows(chunk.payload, keys, starts))
         for record in event_records(chunk, pdus).tolist():
             self.apply_event(chunk.datagram(record))
 
@@ -854,8 +875,9 @@ def _key(entity: Any) -> int:
     return (int(entity.site) << 32) | (int(entity.application) << 16) | int(entity.entity)
 
 
-def _keys_of(rows: np.ndarray) -> np.ndarray:
-    ids = rows[:, 12:18].astype(np.int64)
+def _keys_of(rows: np.ndarray, at: int = 12) -> np.ndarray:
+    """Packed keys of the 6-byte entity ids at column ``at`` of byte rows."""
+    ids = rows[:, at : at + 6].astype(np.int64)
     return (
         (((ids[:, 0] << 8) | ids[:, 1]) << 32)
         | (((ids[:, 2] << 8) | ids[:, 3]) << 16)

@@ -379,6 +379,8 @@ class Server:
             result: StepResult = step(self.world, dt)
             if len(result.events):
                 events.append(result.events)
+            pushed = self.haptics.pushed(self.world, result, self.world.time)
+            self.table.discontinuous[pushed] = True
             feedback = self.haptics.feedback(self.world, result, self.world.time)
             for token, pdu in feedback:
                 session = self.sessions.get(token)

@@ -125,6 +125,12 @@ async def test_record_replay_inspect_export(netns, tmp_path: Path) -> None:
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         doomed = netns.popen([*PYTHON, "record", "-o", str(killed_path)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        bounded = netns.popen([*PYTHON, "record", "-o", str(tmp_path / "small.dvr"),
+                               "--max-size", "12k", "--duration", str(LIVE_S + 2.0)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        rotating = netns.popen([*PYTHON, "record", "-o", str(tmp_path / "parts.dvr"),
+                                "--rotate-seconds", "1.5", "--duration", str(LIVE_S + 2.0)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         header = await _header_of(live_path)
         await _header_of(killed_path)
         keys = [c.avatar_key for c in bots]
@@ -146,8 +152,21 @@ async def test_record_replay_inspect_export(netns, tmp_path: Path) -> None:
         output = recorder.communicate(timeout=20)[0].decode()
         assert recorder.returncode == 0, output
         doomed.wait(5)
+        small = bounded.communicate(timeout=20)[0].decode()
+        parts = rotating.communicate(timeout=20)[0].decode()
         for client in (*bots, observer):
             await client.close()
+    # --max-size stops before the bound with a closed file; --rotate-seconds makes parts
+    # that each start from the world as the previous one left it
+    assert "stopped: size limit" in small, small
+    size = (tmp_path / "small.dvr").stat().st_size
+    assert size <= 12 * 1024 and scan((tmp_path / "small.dvr").read_bytes()).closed
+    files = sorted(tmp_path.glob("parts-*.dvr"))
+    assert len(files) >= 2, parts
+    for number, path in enumerate(files, 1):
+        part = scan(path.read_bytes())
+        assert part.closed and part.header.part == number
+        assert part.header.start_state.entities >= 50
     recorded = _recorded(live_path)
     found = scan(live_path.read_bytes())
     assert found.closed and not found.damage and len(recorded) > 20
@@ -222,6 +241,35 @@ async def test_record_replay_inspect_export(netns, tmp_path: Path) -> None:
     await Replayer(pcap, ReplayOptions(speed=1000.0, serve=False)).run()
     back = [d for _, _, d in tap.close()]
     assert sorted(_masked(back)) == sorted(pdus + _unicast_list(live_path))
+
+
+def test_a_write_error_ends_with_a_clear_message_and_a_readable_file(tmp_path: Path) -> None:
+    """Under a file size limit (as on a full disk) the sink cuts back to whole chunks."""
+    script = f"""
+import resource, signal, sys
+from pathlib import Path
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_session_file import _header
+from dve.client.recorder import RecordingError, SessionSink
+sink = SessionSink(Path({str(tmp_path / "full.dvr")!r}))
+sink.write(sink.encoder.start(_header()))
+try:
+    for i in range(1000):
+        sink.encoder.add(i * 1000, 1, 2, 3, 4, bytes([i % 256]) * 700)
+        if i % 3 == 2:
+            sink.write(sink.encoder.flush())
+except RecordingError as exc:
+    print(exc)
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=60)
+    assert "cannot write" in result.stdout and "File too large" in result.stdout, result
+    data = (tmp_path / "full.dvr").read_bytes()
+    found = scan(data)
+    assert not found.damage and found.records > 0 and found.records % 3 == 0
+    assert len(data) <= 20000
 
 
 def _unicast_records(path: Path) -> list[bytes]:
