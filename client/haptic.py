@@ -24,7 +24,7 @@ from dve.protocol.extension import ForceFeedbackPdu, HapticStatePdu
 from dve.protocol.records import EntityId
 from dve.sim.haptics import HapticBody, HapticRenderer
 from dve.sim.haptics_device import DEVICES, DeviceProfile, Material
-from dve.sim.haptics_shapes import field_for_shape
+from dve.sim.haptics_shapes import DistanceField, field_for_shape
 from dve.sim.shapes import Shape, ShapeType
 from dve.sim.worldfile import LoadedWorld
 
@@ -59,16 +59,43 @@ class HapticSettings:
     damping: float = 1.0  # N·s/m of the surfaces
     blend: float = 0.5  # weight of a fresh ForceFeedback against the local force
     feedback_timeout: float = 0.1  # s a ForceFeedback stays fresh
+    #: m, the tool tip's radius: the server's tool body is a sphere of 5 cm
+    #: (docs/SESSION_PROTOCOL.md), so the local forces start where its contacts do
+    tip_radius: float = 0.05
+
+
+class ToolSizedField:
+    """A body's field grown by the tool tip's radius (the Minkowski sum, exact for the exact
+    fields of spheres, boxes and planes): the point proxy then stands for the centre of a
+    round tip, so the client feels contact where the server's tool sphere makes it."""
+
+    def __init__(self, field: DistanceField, tip_radius: float) -> None:
+        self.field = field
+        self.tip_radius = tip_radius
+        self.bounding_radius = field.bounding_radius + tip_radius
+
+    def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        phi, gradient = self.field.sample(points)
+        return phi - self.tip_radius, gradient
+
+    def potential_one(self, x: float, y: float, z: float) -> float:
+        return self.field.potential_one(x, y, z) - self.tip_radius
+
+    def sample_one(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+        phi, gx, gy, gz = self.field.sample_one(x, y, z)
+        return phi - self.tip_radius, gx, gy, gz
 
 
 class LocalScene:
     """Haptic bodies for the world's bodies near a point; dynamic ones follow the stream.
 
     ``site``/``application`` are the server's: entity ``n`` is world body ``n - 1``.
+    ``tip_radius`` grows every body by the tool tip's radius (0: a point tip).
     """
 
     def __init__(self, loaded: LoadedWorld, site: int, application: int, centre: Vec3,
-                 radius: float, material: Material, mesh_spacing: float) -> None:
+                 radius: float, material: Material, mesh_spacing: float,
+                 tip_radius: float = 0.0) -> None:
         w = loaded.world
         rows = np.arange(w.count)
         near = np.linalg.norm(w.position[rows] - np.asarray(centre), axis=1) <= radius
@@ -82,6 +109,8 @@ class LocalScene:
             mesh = w.meshes[w.mesh_index[r]].mesh if kind == ShapeType.MESH else None
             shape = Shape(kind, tuple(w.shape_dims[r]), mesh=mesh)
             field = field_for_shape(shape, mesh_spacing)
+            if tip_radius > 0.0:
+                field = ToolSizedField(field, tip_radius)
             self.bodies.append(HapticBody(field, material, w.position[r], w.orientation[r]))
             ids.append((site, application, int(w.id[r]) + 1))
         self.keys = entity_keys(np.array(ids, np.int64).reshape(-1, 3))
@@ -183,7 +212,7 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
     if world is not None and len(frame):
         site, app = int(frame.keys[0] >> 32), int((frame.keys[0] >> 16) & 0xFFFF)
         scene = LocalScene(world, site, app, tool.position, settings.scene_radius, material,
-                           settings.mesh_spacing)
+                           settings.mesh_spacing, settings.tip_radius)
         scene.follow(frame)
     bodies = scene.bodies if scene else []
     servo = ServoProcess(lambda: HapticLoop(device, scene, profile, settings), len(bodies))

@@ -1,7 +1,9 @@
 """``dve haptic``'s main: join with an avatar, pick the device, servo and publish.
 
-With no options the virtual device presses the first crate of the world (the packaged
-default world has several), so the whole loop runs against a local server without hardware.
+With no options the virtual device pushes the world's lightest crate to and fro (the
+packaged default world has a 2 kg cardboard box at its haptic station; its 75 kg wooden
+crates are more than the server's 40 N tool coupling moves), so the whole loop runs
+against a local server without hardware.
 """
 
 from __future__ import annotations
@@ -10,13 +12,24 @@ import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from dve.protocol.transport import new_event_loop
+from dve.sim.shapes import ShapeType
+from dve.sim.worldfile import LoadedWorld
 
 from .client import Client
 from .config import ClientConfig
 from .errors import ClientError
 from .haptic import HapticSettings, run_haptic
-from .haptic_devices import HapticDevice, UdpBridgeDevice, VirtualDevice, circle_path, press_path
+from .haptic_devices import (
+    HapticDevice,
+    UdpBridgeDevice,
+    VirtualDevice,
+    circle_path,
+    press_path,
+    push_path,
+)
 
 Vec3 = tuple[float, float, float]
 HOVER = 0.03  # m above the surface where a stroke starts
@@ -27,47 +40,76 @@ class HapticOptions:
     config: ClientConfig
     driver: str = "virtual"
     udp_port: int = 3010
-    path: str = "press"
+    path: str = "push"
     at: Vec3 | None = None
+    crate: str | None = None
     depth: float = 0.05
     duration: float | None = None
     settings: HapticSettings = field(default_factory=HapticSettings)
 
 
-def default_target(client: Client) -> Vec3:
-    """Just above the first crate's top, or above the avatar when the world has none."""
+@dataclass(frozen=True)
+class Crate:
+    """A box body of the world: where it is and its half extents."""
+
+    name: str
+    centre: Vec3
+    half_extents: Vec3
+
+
+def pick_crate(world: LoadedWorld, name: str | None = None) -> Crate:
+    """The named crate, or the lightest (the one a hand can push through the coupling)."""
+    w = world.world
+    boxes = [n for n in sorted(world.bodies) if n.startswith("crate")
+             and w.shape_type[w.row(world.bodies[n])] == ShapeType.BOX]
+    if name is not None:
+        if name not in boxes:
+            raise ClientError(f"no crate {name!r} in the world ({len(boxes)} crates)")
+        boxes = [name]
+    if not boxes:
+        raise ClientError("the world has no crate: give --at X,Y,Z and --path press|circle")
+    rows = w.rows(np.array([world.bodies[n] for n in boxes]))
+    lightest = int(np.argmin(w.mass[rows]))  # first by name among equals
+    row = rows[lightest]
+    centre, half = w.position[row], w.shape_dims[row][:3]
+    return Crate(boxes[lightest], (float(centre[0]), float(centre[1]), float(centre[2])),
+                 (float(half[0]), float(half[1]), float(half[2])))
+
+
+def default_target(client: Client, crate: str | None = None) -> Vec3:
+    """Just above the lightest (or the named) crate's top."""
     world = client.world.loaded if client.world else None
-    if world is not None:
-        crates = sorted(name for name in world.bodies if name.startswith("crate"))
-        if crates:
-            w = world.world
-            row = w.row(world.bodies[crates[0]])
-            x, y, z = w.position[row]
-            return (float(x), float(y), float(z + w.shape_dims[row][2] + HOVER))
-    frame = client.frame()
-    row = frame.find(client.avatar_key) if client.avatar_key is not None else -1
-    if row < 0:
-        raise ClientError("no crate in the world and no avatar seen: give --at X,Y,Z")
-    x, y, z = frame.position[row]
-    return (float(x) + 0.5, float(y), float(z))
+    if world is None:
+        raise ClientError("the server's world is unknown here: give --at X,Y,Z or --world")
+    box = pick_crate(world, crate)
+    x, y, z = box.centre
+    return (x, y, z + box.half_extents[2] + HOVER)
 
 
-def make_device(options: HapticOptions, target: Vec3) -> HapticDevice:
+def make_device(options: HapticOptions, client: Client) -> HapticDevice:
     if options.driver == "udp":
         return UdpBridgeDevice(options.udp_port, options.config.interface)
     if options.driver != "virtual":
         raise ClientError(f"unknown haptic driver {options.driver!r}: virtual or udp")
+    if options.path == "push":
+        if options.at is not None:
+            raise ClientError("--at starts a press or circle stroke; push picks a crate")
+        world = client.world.loaded if client.world else None
+        if world is None:
+            raise ClientError("the server's world is unknown here: give --world")
+        box = pick_crate(world, options.crate)
+        return VirtualDevice(push_path(box.centre, box.half_extents))
+    target = options.at or default_target(client, options.crate)
     if options.path == "press":
         return VirtualDevice(press_path(target, depth=options.depth))
     if options.path == "circle":
         return VirtualDevice(circle_path(target))
-    raise ClientError(f"unknown tool path {options.path!r}: press or circle")
+    raise ClientError(f"unknown tool path {options.path!r}: push, press or circle")
 
 
 async def _main(options: HapticOptions, out: Callable[[str], None]) -> dict[str, float]:
     async with Client(options.config) as client:
-        target = options.at or default_target(client)
-        device = make_device(options, target)
+        device = make_device(options, client)
         stats = await run_haptic(client, device, options.settings, duration=options.duration)
         out(stats.servo.line())
         summary = {"servo_hz": stats.servo.rate, "p99_ms": stats.servo.error_p99 * 1e3,

@@ -1,9 +1,10 @@
 """Haptic device drivers: what the servo loop reads the tool from and writes forces to.
 
 A driver reports the tool tip (position, orientation, velocity, buttons) and takes the force
-to render. :class:`VirtualDevice` follows a scripted path (no hardware here) and records
-the forces it was given; :class:`UdpBridgeDevice` talks to a bridge process for a real
-device with one text line per datagram: ``P x y z [qx qy qz qw] [buttons]`` in, and
+to render. :class:`VirtualDevice` follows a scripted path (no hardware here: a press, a
+circle, or pushing a box to and fro) and records the forces it was given;
+:class:`UdpBridgeDevice` talks to a bridge process for a real device with one text line
+per datagram: ``P x y z [qx qy qz qw] [buttons]`` in, and
 ``F fx fy fz`` back to the bridge's address.
 """
 
@@ -11,9 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
+
+import numpy as np
 
 from dve.protocol.transport import open_unicast_socket
 
@@ -55,6 +58,50 @@ def circle_path(centre: Vec3, radius: float = 0.05, period: float = 2.0
         return (centre[0] + radius * math.cos(a), centre[1] + radius * math.sin(a), centre[2])
 
     return at
+
+
+def waypoint_path(points: Sequence[Vec3], durations: Sequence[float]) -> Callable[[float], Vec3]:
+    """A closed loop through ``points``: segment ``i`` runs from point ``i`` to the next in
+    ``durations[i]`` s, raised-cosine eased, so the tool rests at every corner (no kick)."""
+    if len(points) < 2 or len(durations) != len(points):
+        raise ValueError("a waypoint loop needs two or more points and one duration each")
+    ends = np.cumsum(durations)
+    corners = np.asarray(points, float)
+    period = float(ends[-1])
+
+    def at(t: float) -> Vec3:
+        t %= period
+        i = min(int(np.searchsorted(ends, t, side="right")), len(corners) - 1)
+        start = ends[i] - durations[i]
+        s = 0.5 - 0.5 * math.cos(math.pi * (t - start) / durations[i])
+        p = corners[i] + s * (corners[(i + 1) % len(corners)] - corners[i])
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    return at
+
+
+def push_path(centre: Vec3, half_extents: Vec3, stroke: float = 0.35, gap: float = 0.1,
+              push_time: float = 1.5, move_time: float = 1.0) -> Callable[[float], Vec3]:
+    """Push a box along +x by about ``stroke - gap``, go over it, push it back; repeat.
+
+    The tool starts ``gap`` beside the -x face, low (below the centre of mass, so the box
+    slides instead of tipping), strokes ``stroke`` along +x, backs off, lifts well over the
+    box (the coupled tool sags and lags its target by centimetres), comes down ``gap`` past
+    where the +x face can be at most and pushes back as far: the box shuttles around its
+    place, so an unattended demo keeps pushing it for ever.
+    """
+    x, y, z = centre
+    hx, hz = half_extents[0], half_extents[2]
+    low, high = z - 0.4 * hz, z + hz + 2.5 * gap
+    near, far = x - hx - gap, x + hx + gap + stroke
+    back = 0.5 * gap
+    points = []
+    for start, other, sign in ((near, far, 1.0), (far, near, -1.0)):
+        end = start + sign * stroke
+        points += [(start, y, low), (end, y, low), (end - sign * back, y, low),
+                   (end - sign * back, y, high), (other, y, high)]
+    durations = [push_time, 0.5 * move_time, move_time, move_time, move_time] * 2
+    return waypoint_path(points, durations)
 
 
 @dataclass

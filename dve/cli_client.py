@@ -190,9 +190,12 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
               show_default=True, help="virtual: scripted tool; udp: a device bridge.")
 @click.option("--udp-port", type=click.IntRange(1, 65535), default=3010, show_default=True,
               help="Port the UDP bridge sends `P x y z [qx qy qz qw] [buttons]` lines to.")
-@click.option("--path", "tool_path", type=click.Choice(["press", "circle"]), default="press",
-              show_default=True, help="The virtual tool's stroke.")
-@click.option("--at", metavar="X,Y,Z", help="Where the stroke starts (default: above a crate).")
+@click.option("--path", "tool_path", type=click.Choice(["push", "press", "circle"]),
+              default="push", show_default=True,
+              help="The virtual tool's stroke: push a crate to and fro, press down, circle.")
+@click.option("--crate", help="The crate to push or press (default: the world's lightest).")
+@click.option("--at", metavar="X,Y,Z",
+              help="Where a press or circle stroke starts (default: above the crate).")
 @click.option("--depth", type=click.FloatRange(min=0.0), default=0.05, show_default=True,
               help="How far the press stroke goes down, metres.")
 @click.option("--rate", type=click.FloatRange(min=100.0, max=4000.0), default=1000.0,
@@ -202,18 +205,20 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
 @click.option("--blend", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="Weight of the server's ForceFeedback while it is fresh.")
 def haptic_command(device_name: str, driver: str, udp_port: int, tool_path: str,
-                   at: str | None, depth: float, rate: float, publish_rate: float,
-                   blend: float, name: str, duration: float | None, **session: Any) -> None:
+                   crate: str | None, at: str | None, depth: float, rate: float,
+                   publish_rate: float, blend: float, name: str, duration: float | None,
+                   **session: Any) -> None:
     """Render forces locally at 1 kHz and publish the tool as HapticState.
 
-    With no options a virtual device presses a crate of the local server's world.
+    With no options a virtual device pushes a crate of the local server's world to and fro
+    (the default world's light cardboard box at the haptic station).
     """
     from dve.client.haptic import HapticSettings
     from dve.client.haptic_app import HapticOptions, run_haptic_app
 
     options = HapticOptions(
         config=_config(name, True, 50.0, session), driver=driver, udp_port=udp_port,
-        path=tool_path, at=_vec(at), depth=depth, duration=duration,
+        path=tool_path, at=_vec(at), crate=crate, depth=depth, duration=duration,
         settings=HapticSettings(device=device_name, servo_rate=rate, publish_rate=publish_rate,
                                 blend=blend))
     _run(lambda: run_haptic_app(options, out=click.echo))

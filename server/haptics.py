@@ -27,6 +27,7 @@ TOOL_MASS = 0.5
 STIFFNESS = 400.0  # 1/s^2 per unit mass
 DAMPING = 40.0
 MAX_FORCE = 40.0  # N
+PUSH_LINGER = 0.5  # s a pushed body stays published every step after the last push
 
 
 @dataclass
@@ -40,6 +41,7 @@ class HapticTools:
 
     def __init__(self) -> None:
         self.tools: dict[bytes, _Tool] = {}
+        self.last_pushed: dict[int, float] = {}  # world id -> simulated time of last push
 
     def bodies(self) -> np.ndarray:
         return np.array([t.body for t in self.tools.values()], np.int64)
@@ -67,23 +69,52 @@ class HapticTools:
         tool = self.tools.pop(token, None)
         return None if tool is None else tool.body
 
+    def _tool_contacts(self, world: World, result: StepResult
+                       ) -> tuple[list[bytes], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Sessions, tool rows, and per contact row of this step: the tool index on side a
+        and on side b (-1: not a tool), and whether a tool pushes in it."""
+        tokens = list(self.tools)
+        bodies = np.array([self.tools[t].body for t in tokens], np.int64)
+        rows = world.rows(bodies)
+        contacts = result.contacts
+        tool_of_row = np.full(world.count, -1, np.int64)
+        tool_of_row[rows] = np.arange(len(rows))
+        ta = tool_of_row[contacts.a] if len(contacts) else np.zeros(0, np.int64)
+        tb = tool_of_row[contacts.b] if len(contacts) else np.zeros(0, np.int64)
+        hit = (result.normal_impulse > 0.0) & ((ta >= 0) | (tb >= 0))
+        return tokens, rows, ta, tb, hit
+
+    def pushed(self, world: World, result: StepResult, now: float) -> np.ndarray:
+        """Rows of the dynamic bodies a tool pushed in the last ``PUSH_LINGER`` seconds.
+
+        The hand moves them by centimetres, far below the dead-reckoning threshold (1 m), so
+        the server publishes them every step while they are pushed (everyone sees the object
+        move with the tool, not a jump at the next heartbeat) and a little after: friction
+        stops a released box within a few steps, and without those last updates receivers
+        would extrapolate its last push velocity for up to a metre.
+        """
+        if self.tools:
+            _, _, ta, _, hit = self._tool_contacts(world, result)
+            other = np.where(ta >= 0, result.contacts.b, result.contacts.a)[hit]
+            other = other[world.kind[other] == BodyKind.DYNAMIC]
+            self.last_pushed.update(dict.fromkeys(world.id[other].tolist(), now))
+        if not self.last_pushed:
+            return np.zeros(0, np.int64)
+        ids = np.fromiter(self.last_pushed, np.int64)
+        keep = ids[world.alive(ids) & (now - np.fromiter(self.last_pushed.values(), float)
+                                       <= PUSH_LINGER)]
+        self.last_pushed = {b: self.last_pushed[b] for b in keep.tolist()}
+        return world.rows(keep)
+
     def feedback(self, world: World, result: StepResult, now: float
                  ) -> list[tuple[bytes, ForceFeedbackPdu]]:
         """ForceFeedback for every tool whose body touched something in this step."""
         if not self.tools:
             return []
-        tokens = list(self.tools)
-        bodies = np.array([self.tools[t].body for t in tokens], np.int64)
-        rows = world.rows(bodies)
-        contacts = result.contacts
-        pushing = result.normal_impulse > 0.0
-        tool_of_row = np.full(world.count, -1, np.int64)
-        tool_of_row[rows] = np.arange(len(rows))
-        ta = tool_of_row[contacts.a] if len(contacts) else np.zeros(0, np.int64)
-        tb = tool_of_row[contacts.b] if len(contacts) else np.zeros(0, np.int64)
-        hit = pushing & ((ta >= 0) | (tb >= 0))
+        tokens, rows, ta, tb, hit = self._tool_contacts(world, result)
         if not hit.any():
             return []
+        contacts = result.contacts
         which = np.where(ta >= 0, ta, tb)[hit]
         normal = contacts.normal[hit] * np.where(ta[hit] >= 0, 1.0, -1.0)[:, None]
         point = contacts.point[hit]
@@ -93,14 +124,14 @@ class HapticTools:
         for t in np.unique(which).tolist():
             mine = which == t
             row = rows[t]
-            target = coupled.target_position[index[int(bodies[t])]]
+            token = tokens[t]
+            target = coupled.target_position[index[self.tools[token].body]]
             force = STIFFNESS * TOOL_MASS * (target - world.position[row])
             size = np.linalg.norm(force)
             if size > MAX_FORCE:
                 force *= MAX_FORCE / size
             n = normal[mine].sum(axis=0)
             n /= max(np.linalg.norm(n), 1e-12)
-            token = tokens[t]
             out.append((token, ForceFeedbackPdu(
                 entity_id=self.tools[token].entity, force=tuple(force.tolist()),
                 contact_point=tuple(point[mine].mean(axis=0).tolist()),

@@ -1,10 +1,9 @@
 """The haptic client: servo timing logic, local force along the surface normal, blending with
-ForceFeedback, HapticState/ForceFeedback traffic with a fake server, and a tool pushing a
-ball in the real server's world."""
+ForceFeedback, HapticState/ForceFeedback traffic with a fake server, and the tool pushing
+the default world's light crate in the real server's world."""
 
 from __future__ import annotations
 
-import asyncio
 import subprocess
 import sys
 import time
@@ -23,9 +22,16 @@ from dve.client.haptic import (
     device_profile,
     run_haptic,
 )
-from dve.client.haptic_devices import UdpBridgeDevice, VirtualDevice, press_path
+from dve.client.haptic_app import pick_crate
+from dve.client.haptic_devices import UdpBridgeDevice, VirtualDevice, press_path, push_path
 from dve.client.remote import entity_key
 from dve.client.servo import ServoLoop
+from dve.protocol.batch import decode_entity_states
+from dve.protocol.extension import HapticStatePdu
+from dve.server.app import Server, load_server_world
+from dve.server.config import ServerSettings
+from dve.server.haptics import MAX_FORCE as COUPLING_MAX_FORCE
+from dve.server.haptics import PUSH_LINGER, TOOL_RADIUS
 from dve.sim.haptics_device import Material
 from dve.sim.worldfile import load_default_world
 
@@ -108,6 +114,20 @@ def test_local_force_along_the_surface_normal() -> None:
     assert free.latest.force == (0.0, 0.0, 0.0) and not free.latest.contact
 
 
+def test_a_round_tip_touches_one_radius_out() -> None:
+    loaded = load_default_world()
+    material = Material(stiffness=device_profile("omega").max_stiffness, damping=0.0)
+    scene = LocalScene(loaded, 1, 1, (1.5, 5.0, 0.5), 1.0, material, 0.05, tip_radius=0.05)
+    settings = HapticSettings(device="omega", damping=0.0)
+    for height, expected in ((0.5 + 0.052, 0.0), (0.5 + 0.048, 5000.0 * 0.002)):
+        loop = HapticLoop(VirtualDevice(lambda t, h=height: (1.5, 5.0, h + 0.1 * max(
+            0.0, 0.5 - t))), scene, device_profile("omega"), settings)
+        loop.renderer.reset(np.array([[1.5, 5.0, height + 0.05]]))
+        for k in range(1, 1001):
+            loop.tick(k * 1e-3)
+        assert np.allclose(loop.latest.local, (0.0, 0.0, expected), atol=0.05)
+
+
 def test_force_blends_fresh_feedback_and_clamps_to_the_device() -> None:
     scene, _ = crate_scene("touch")
     device = VirtualDevice(lambda t: (1.5, 5.0, 0.5 + 0.01 - min(t, 0.5) * 0.04))  # 1 cm deep
@@ -152,11 +172,61 @@ async def test_haptic_state_out_and_force_feedback_in(netns: NetNamespace) -> No
         await server.close(stop_freeze=False)
 
 
+def test_default_crate_is_the_light_one_and_the_push_path_shuttles_beside_it() -> None:
+    loaded = load_default_world()
+    crate = pick_crate(loaded)
+    row = loaded.world.row(loaded.bodies[crate.name])
+    # 40 N of coupling must slide it: friction sqrt(mu_a mu_b) m g on the concrete ground
+    ground = loaded.world.row(loaded.bodies["ground"])
+    mu = np.sqrt(loaded.world.friction[row] * loaded.world.friction[ground])
+    assert mu * loaded.world.mass[row] * 9.81 < 0.5 * COUPLING_MAX_FORCE
+    assert crate.name == "crate-haptic" and pick_crate(loaded, "crate-03").name == "crate-03"
+    path = push_path(crate.centre, crate.half_extents)
+    points = np.array([path(t) for t in np.linspace(0.0, 10.0, 1001)])  # one period
+    x, _, z = crate.centre
+    hx, hz = crate.half_extents[0], crate.half_extents[2]
+    low = points[:, 2] < z  # pushing height: below the centre of mass (slides, no tipping)
+    assert points[low, 0].min() < x - hx and points[low, 0].max() > x + hx
+    step = np.diff(points, axis=0)
+    sideways, vertical = np.abs(step[:, 0]) > 1e-9, np.abs(step[:, 2]) > 1e-9
+    assert not (sideways & vertical).any()  # up, down, or along x: never diagonal
+    heights = np.unique(points[1:][sideways, 2].round(6))
+    assert len(heights) == 2 and heights[1] > z + hz + TOOL_RADIUS  # it goes over the box
+    assert np.allclose(path(0.0), path(10.0)) and np.allclose(points[:, 1], crate.centre[1])
+
+
+def test_the_server_publishes_a_pushed_crate_every_step_and_a_little_after() -> None:
+    loaded, world_hash = load_server_world(None)
+    server = Server(ServerSettings(), loaded, world_hash)
+    welcome = server.join(1, "h", ("127.0.0.1", 9), True, True, 0.0)
+    session = server.sessions.get(welcome.session_token)
+    crate = pick_crate(loaded)
+    entity = loaded.bodies[crate.name] + 1
+    for _ in range(120):  # let the crate settle and fall asleep
+        server.tick()
+    path = push_path(crate.centre, crate.half_extents)
+    published, pushed = [], []
+    for i in range(180):  # the first push (0 to 1.5 s), back off, lift
+        t = i / 60.0
+        server.haptic_state(session, HapticStatePdu(
+            entity_id=welcome.avatar, tool_position=path(t), tool_orientation=(0, 0, 0, 1),
+            tool_velocity=(0, 0, 0), commanded_force=(0, 0, 0), timestamp=t))
+        outbox = server.tick()
+        ids = [decode_entity_states(d).entity_id[:, 2] for _, ds, _ in outbox.multicast
+               for d in ds]
+        published.append(entity in np.concatenate(ids).tolist() if ids else False)
+        pushed.append(bool(len(server.haptics.last_pushed)))
+    moved = server.world.position[server.world.row(entity - 1)][0] - crate.centre[0]
+    assert moved > 0.1  # 12 N of friction against the coupling's 40 N: it slides
+    first, last = pushed.index(True), len(pushed) - pushed[::-1].index(True)
+    assert all(published[first:last])  # every step from the first touch to the linger's end
+    assert (last - first) / 60.0 > 0.5 + PUSH_LINGER / 2  # pushed for a while, then lingered
+    assert not any(published[last + 1:])  # and then silent again: at rest, below threshold
+
+
 @pytest.mark.netns
-async def test_tool_pushes_a_ball_the_observer_sees_move(netns: NetNamespace,
-                                                         tmp_path) -> None:
-    # A ball, not a crate: the default world's crates weigh 75 kg on friction 0.5 (368 N to
-    # slide) and the server's coupling pulls at most 40 N; a 15 kg ball rolls.
+async def test_tool_pushes_a_crate_the_observer_sees_move(netns: NetNamespace,
+                                                          tmp_path) -> None:
     log = (tmp_path / "server.log").open("ab")
     server = netns.popen([sys.executable, "-m", "dve", "server", "--metrics-port", "0"],
                          stdout=log, stderr=subprocess.STDOUT)
@@ -164,19 +234,21 @@ async def test_tool_pushes_a_ball_the_observer_sees_move(netns: NetNamespace,
         config = ClientConfig(join_timeout=40.0, snapshot_timeout=20.0)
         async with Client(config) as observer, \
                 Client(replace(config, name="hand", wants_avatar=True)) as hand:
-            loaded = load_default_world()
-            ball = loaded.world.row(loaded.bodies["ball-08"])
-            key = entity_key((1, 1, int(loaded.world.id[ball]) + 1))
-            before = observer.frame().position[observer.frame().find(key)].copy()
-            x, y, z = (float(v) for v in loaded.world.position[ball])
-            radius = float(loaded.world.shape_dims[ball][0])
-            # from 10 cm beside the ball's -x side, 30 cm into it over 1.5 s, then hold
-            device = VirtualDevice(lambda t: (x - radius - 0.1 + 0.2 * min(t, 1.5), y, z))
-            stats = await run_haptic(hand, device, HapticSettings(), duration=2.5)
-            await asyncio.sleep(0.5)
-            frame = observer.frame()
-            after = frame.position[frame.find(key)]
-            assert after[0] - before[0] > 0.05, (before, after)  # pushed along +x
+            crate = pick_crate(load_default_world())
+            key = entity_key((1, 1, load_default_world().bodies[crate.name] + 1))
+            seen: list[float] = []
+
+            def watch(sample, pdu) -> None:
+                frame = observer.frame()
+                seen.append(float(frame.position[frame.find(key), 0]))
+
+            # the stroke dve haptic runs with no options: push along +x, over, push back
+            device = VirtualDevice(push_path(crate.centre, crate.half_extents))
+            stats = await run_haptic(hand, device, HapticSettings(), duration=5.0,
+                                     on_publish=watch)
+            moved = np.array(seen) - crate.centre[0]
+            assert moved.max() > 0.1, moved.max()  # pushed along +x, as the observer sees it
+            assert moved[-1] < moved.max() - 0.05  # and on its way back
             assert stats.contacts > 0 and stats.peak_local_force > 0.5  # felt it locally
             assert stats.feedbacks > 0  # and the server reported the coupling's pull
     finally:

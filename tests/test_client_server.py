@@ -194,7 +194,7 @@ def test_cli_tracker_bvh_stdin_and_haptic(server: subprocess.Popen, netns: NetNa
     assert float(fields["rejected_lines"]) == 1 and float(fields["published"]) > 20
     # the hands never report and the head's last line is long past: all are lost by the end
     assert float(fields["lost_reports"]) > 0
-    # dve haptic with no options: the virtual tool presses a crate of the server's world
+    # dve haptic with no options: the virtual tool pushes the light crate of the default world
     done = netns.run([sys.executable, "-m", "dve", "haptic", *common], timeout=START_S + 20)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("servo ")
