@@ -84,6 +84,7 @@ class LoadTestOptions:
     prop_kind: str = "static"
     server_args: tuple[str, ...] = ()
     requirements: tuple[Requirement, ...] = ()
+    profile_server: bool = False  # run the spawned server under pyinstrument
     quiet: bool = False
     seed: int = 6
 
@@ -158,8 +159,9 @@ class LoadTest:
             yield o.server, None
             return
         world = await asyncio.to_thread(write_world, o.out, o.entities, o.prop_kind, o.seed)
+        profile = o.out / "server-profile.txt" if o.profile_server else None
         with spawn_server(world, o.tick_hz, o.clients + SPARE_SESSIONS, o.out / "server.log",
-                          o.server_args) as spawned:
+                          o.server_args, profile) as spawned:
             yield spawned.address, spawned.process.pid
 
     @contextlib.asynccontextmanager
@@ -334,17 +336,20 @@ def run_loadtest(options: LoadTestOptions,
 
 def find_knee(options: LoadTestOptions, step: int | None = None, factor: float = 1.5,
               max_clients: int = 5000, latency_limit_ms: float | None = None,
+              join_rate: float | None = None,
               show: Callable[[dict[str, Any]], None] | None = None,
               on_step: Callable[[int, bool, dict[str, Any]], None] | None = None
               ) -> dict[str, Any]:
     """Run with ``options.clients``, then more (``next_step``), until a step does not hold
     (tick p99 over the budget, loss over 0.1 %, a failed join, or latency over its limit);
-    the report in ``options.out`` is the last step that held, with the knee added."""
+    the report in ``options.out`` is the last step that held, with the knee added. With
+    ``join_rate`` (joins per second) a step's ramp grows with its clients."""
     budget = 1000.0 / options.tick_hz
     step = step or options.clients
     clients, steps, reports = options.clients, [], {}
     while True:
-        run = replace(options, clients=clients, out=options.out / f"step-{clients}")
+        ramp = max(options.ramp, clients / join_rate) if join_rate else options.ramp
+        run = replace(options, clients=clients, ramp=ramp, out=options.out / f"step-{clients}")
         report = run_loadtest(run, show)
         ok = held(report["summary"], budget, LOSS_TARGET_PCT, latency_limit_ms)
         steps.append({"clients": clients, "held": ok,

@@ -45,14 +45,22 @@ class FaultSetupError(RuntimeError):
     """Faults were asked for where they cannot be applied safely."""
 
 
-def in_private_netns() -> bool:
-    """True when this thread's network namespace is not the one of PID 1 (the host's)."""
+def private_netns_name(registry: str = "/run/netns") -> str | None:
+    """The name of the ``ip netns`` namespace this *thread* is in, None outside one (the
+    host's namespace is never listed there, so netem is only ever applied inside)."""
     own = "/proc/thread-self/ns/net" if os.path.exists("/proc/thread-self/ns/net") \
         else "/proc/self/ns/net"
     try:
-        return os.stat(own).st_ino != os.stat("/proc/1/ns/net").st_ino
+        mine = os.stat(own)
+        entries = sorted(os.scandir(registry), key=lambda e: e.name)
     except OSError:
-        return False
+        return None
+    for entry in entries:
+        with contextlib.suppress(OSError):
+            other = os.stat(entry.path)
+            if (other.st_dev, other.st_ino) == (mine.st_dev, mine.st_ino):
+                return entry.name
+    return None
 
 
 def netem_argv(loss_pct: float, delay_ms: float) -> list[str]:
@@ -66,8 +74,8 @@ def netem_argv(loss_pct: float, delay_ms: float) -> list[str]:
 
 def apply_netem(loss_pct: float, delay_ms: float) -> str | None:
     """Put netem on ``lo`` (private namespaces only); None when applied, else why not."""
-    if not in_private_netns():
-        return "not in a private network namespace (netem would hit the host's loopback)"
+    if private_netns_name() is None:
+        return "not in an `ip netns` namespace (netem would hit the host's loopback)"
     if shutil.which("tc") is None:
         return "no `tc`"
     result = subprocess.run(netem_argv(loss_pct, delay_ms), capture_output=True, text=True,

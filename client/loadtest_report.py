@@ -8,6 +8,9 @@ arithmetic is tested without sockets. Where each figure comes from:
   and 50 ms, so "p99 within a 30 or 60 Hz budget" is decided exactly); ``tick_max_ms`` is
   the upper bound of the highest bucket hit; ``status_tick_p99_ms`` the StatusReport's p99
   over the server's last 600 ticks, start-up included (a cross-check);
+- ``server_cpu_ms_per_tick``: the server process's CPU time (user + system) over the window
+  per published tick: what a tick costs, blind to the time the process waited for a core on
+  a shared machine (the tick times above include that wait);
 - tick rate: simulation steps per wall second over the window (simulated time x H, catch-up
   steps included: what the fixed-rate tick promises); ``publish_rate`` counts the ticks
   that published; overruns: the server's counter over the window;
@@ -159,7 +162,7 @@ def server_figures(samples: Sequence[Mapping[str, Any]], window: Window, tick_hz
         "server_pdus_out_per_s",
         "server_bytes_out_per_s", "server_pdus_in_per_s", "server_rejects",
         "lag_dropped_s",
-        "server_cpu_pct", "server_rss_mb"))
+        "server_cpu_pct", "server_cpu_ms_per_tick", "server_rss_mb"))
     if first is None or last is None:
         return out
     a, b = first["status"], last["status"]
@@ -191,6 +194,8 @@ def server_figures(samples: Sequence[Mapping[str, Any]], window: Window, tick_hz
            if s.get("cpu_percent") is not None and first["t"] <= s["t"] <= last["t"]]
     rss = [s["rss_mb"] for s in samples if s.get("rss_mb") is not None]
     out["server_cpu_pct"] = float(np.mean(cpu)) if cpu else None
+    if first.get("cpu_seconds") is not None and last.get("cpu_seconds") is not None and ticks:
+        out["server_cpu_ms_per_tick"] = 1e3 * (last["cpu_seconds"] - first["cpu_seconds"]) / ticks
     out["server_rss_mb"] = max(rss) if rss else None
     return out
 

@@ -82,11 +82,15 @@ class SpawnedServer:
 
 @contextlib.contextmanager
 def spawn_server(world: Path, tick_hz: float, max_clients: int, log_path: Path,
-                 extra_args: tuple[str, ...] = ()) -> Iterator[SpawnedServer]:
-    """Start ``dve server`` on free ports with ``world``; stops it on exit."""
+                 extra_args: tuple[str, ...] = (), profile: Path | None = None
+                 ) -> Iterator[SpawnedServer]:
+    """Start ``dve server`` on free ports with ``world``; stops it on exit. With
+    ``profile``, the server runs under pyinstrument, which writes its text report there
+    when the server exits."""
     address = ServerAddress(control_port=free_port(), multicast_port=free_port(),
                             metrics_port=free_port(socket.SOCK_STREAM))
-    argv = [sys.executable, "-m", "dve", "server", "--world", str(world),
+    runner = ["-m", "pyinstrument", "-r", "text", "-o", str(profile)] if profile else []
+    argv = [sys.executable, *runner, "-m", "dve", "server", "--world", str(world),
             "--tick-hz", str(tick_hz), "--control-port", str(address.control_port),
             "--snapshot-port", str(free_port(socket.SOCK_STREAM)),
             "--metrics-port", str(address.metrics_port), "--port", str(address.multicast_port),
@@ -138,6 +142,7 @@ class ServerSample:
     metrics: dict[str, object] | None
     cpu_percent: float | None
     rss_mb: float | None
+    cpu_seconds: float | None  # user + system so far: CPU per tick, blind to preemption
 
 
 @dataclass
@@ -171,19 +176,20 @@ class ServerWatch:
             return None, None
         return status, time.monotonic()
 
-    def _usage(self) -> tuple[float | None, float | None]:
+    def _usage(self) -> tuple[float | None, float | None, float | None]:
         if self._process is None:
-            return None, None
+            return None, None, None
         try:
-            return self._process.cpu_percent(None), self._process.memory_info().rss / 2**20
+            times = self._process.cpu_times()
+            return (self._process.cpu_percent(None), self._process.memory_info().rss / 2**20,
+                    times.user + times.system)
         except psutil.Error:
-            return None, None
+            return None, None, None
 
     async def sample(self, t: float) -> ServerSample:
         (status, at), metrics = await asyncio.gather(asyncio.to_thread(self._status),
                                                      asyncio.to_thread(self._metrics))
-        cpu, rss = self._usage()
-        return ServerSample(t, status, at, metrics, cpu, rss)
+        return ServerSample(t, status, at, metrics, *self._usage())
 
 
 def wait_until_answers(address: ServerAddress, timeout: float) -> dict[str, float]:

@@ -167,7 +167,9 @@ class Worker:
         frames = asyncio.create_task(run_frames(self.joined, p.frame_hz, stop))
         await self._report(go, stop)
         await frames
-        for task in joins:
+        for index, task in zip(p.clients, joins, strict=True):
+            if not task.done():
+                self.errors[index] = "still joining when the run ended"
             task.cancel()
         await asyncio.gather(*joins, return_exceptions=True)
         now, drops = time.monotonic(), socket_drops()

@@ -49,6 +49,8 @@ import click
 @click.option("--server-arg", "server_args", multiple=True,
               help="Extra argument for the spawned `dve server` (repeat; e.g. "
                    "--server-arg=--no-dr-adaptive).")
+@click.option("--profile-server", is_flag=True,
+              help="Run the spawned server under pyinstrument (server-profile.txt in --out).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
               default=Path("loadtest-report"), show_default=True,
               help="Folder for report.json, report.md and the plots.")
@@ -59,13 +61,16 @@ import click
 @click.option("--knee-max", type=click.IntRange(min=1), default=5000, show_default=True)
 @click.option("--knee-latency-ms", type=click.FloatRange(min=0, min_open=True),
               help="Also stop the knee search when latency p99 exceeds this.")
+@click.option("--join-rate", type=click.FloatRange(min=0, min_open=True),
+              help="With --find-knee: joins per second; a step's ramp is at least N/RATE.")
 @click.option("--require", "requires", multiple=True, metavar="NAME<=NUMBER",
               help="Fail (exit 1) unless this figure holds, e.g. 'tick_p99_ms<=16.7'.")
 @click.option("--quiet", is_flag=True, help="No live progress.")
 @click.option("--seed", type=int, default=6, show_default=True)
 def loadtest_command(server: str | None, spawn_server: bool, metrics_port: int,
                      multicast_port: int, find_knee: bool, knee_step: int | None,
-                     knee_max: int, knee_latency_ms: float | None, requires: tuple[str, ...],
+                     knee_max: int, knee_latency_ms: float | None, join_rate: float | None,
+                     requires: tuple[str, ...],
                      server_args: tuple[str, ...], **options: object) -> None:
     """Load-test one server: N bot clients over P processes, ramped up, measured, stopped.
 
@@ -100,7 +105,8 @@ def loadtest_command(server: str | None, spawn_server: bool, metrics_port: int,
         with LiveProgress() if not run.quiet else contextlib.nullcontext() as show:
             if find_knee:
                 report = knee_search(run, knee_step, max_clients=knee_max,
-                                     latency_limit_ms=knee_latency_ms, show=show)
+                                     latency_limit_ms=knee_latency_ms, join_rate=join_rate,
+                                     show=show)
             else:
                 report = run_loadtest(run, show)
         failed = check_requirements(report, requirements)

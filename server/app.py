@@ -67,10 +67,13 @@ ACK_TRANSFER = 5
 ABLE_TO_COMPLY, UNABLE_TO_COMPLY = 1, 2
 TRANSFER_REQUEST, TRANSFER_GRANTED, TRANSFER_RELEASE = 1, 2, 3
 STOP_REASON_TERMINATION = 2
-#: Where avatars appear: a row along the yard, one slot per site.
+#: Where avatars appear: rows of slots along the yard, one slot per site, further rows
+#: southwards (-y), so hundreds of avatars never stand inside each other (overlapping
+#: capsules cost the physics a contact pair each, every tick).
 SPAWN_ORIGIN = np.array([2.0, -6.0, 0.9])
 SPAWN_SPACING = 1.5
 SPAWN_SLOTS = 16
+SPAWN_ROWS = 64
 HAND_RADIUS = 0.08
 #: Metres (or m/s) from the origin beyond which a body has left the world: client input
 #: past it is refused, and bodies that fly past it (or turn non-finite) are removed.
@@ -176,8 +179,9 @@ class Server:
                                        RateLimit(s.rate_pdus, s.rate_bytes, now))
         avatar_entity = None
         if wants_avatar:
-            slot = (session.site - 2) % SPAWN_SLOTS
-            spawn = SPAWN_ORIGIN + np.array([SPAWN_SPACING * slot, 0.0, 0.0])
+            slot = (session.site - 2) % (SPAWN_SLOTS * SPAWN_ROWS)
+            row, column = divmod(slot, SPAWN_SLOTS)
+            spawn = SPAWN_ORIGIN + SPAWN_SPACING * np.array([column, -row, 0.0])
             session.avatar = self.table.add_avatar(spawn, name)
             self.avatars.add(session.avatar)
             avatar_entity = self.table.entity_id(session.avatar)

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from dve.cli import cli
 from dve.client.loadtest import LoadTestOptions, plan_workers
 from dve.client.loadtest_bot import BehaviourSpecError, make_behaviour
-from dve.client.loadtest_faults import netem_argv, rewrite_welcome_port
+from dve.client.loadtest_faults import netem_argv, private_netns_name, rewrite_welcome_port
 from dve.client.loadtest_latency import IntentMatcher, world_velocity
 from dve.client.loadtest_report import (
     Requirement,
@@ -85,7 +85,7 @@ def test_failed_requirement_exits_1_and_loss_goes_through_netem_or_relay(
         netns: NetNamespace, tmp_path: Path) -> None:
     out = tmp_path / "lossy"
     result = CliRunner().invoke(cli, [
-        "loadtest", "--clients", "4", "--entities", "100", "--duration", "3", "--ramp", "0.5",
+        "loadtest", "--clients", "4", "--entities", "100", "--duration", "5", "--ramp", "0.5",
         "--loss", "5", "--quiet", "--out", str(out), "--require", "latency_p99_ms<=0.001"])
     assert result.exit_code == 1, result.output
     message = result.output.strip().splitlines()[-1]
@@ -98,7 +98,7 @@ def test_failed_requirement_exits_1_and_loss_goes_through_netem_or_relay(
         assert faults["relay_dropped"] > 0
         assert 0.01 < faults["relay_dropped"] / (faults["relay_dropped"]
                                                  + faults["relay_passed"]) < 0.15
-    assert report["summary"]["clients_joined"] == 4
+    assert report["summary"]["clients_joined"] == 4, [c.get("error") for c in report["clients"]]
 
 
 def test_usage_errors_exit_2() -> None:
@@ -297,3 +297,8 @@ def test_socket_drops_reads_proc_net_udp(tmp_path: Path) -> None:
         "        0 4242 2 0000000000000000 17\n")
     assert socket_drops(str(table)) == {4242: 17}
     assert socket_drops(str(tmp_path / "missing")) == {}
+
+
+def test_netem_only_inside_a_named_namespace(tmp_path: Path) -> None:
+    assert private_netns_name(str(tmp_path)) is None  # no namespace of ours listed
+    assert private_netns_name(str(tmp_path / "missing")) is None
