@@ -26,6 +26,7 @@ from .view import stats_line
 from .viewer_feed import ViewerFeed
 from .viewer_http import PageHub, ViewerCommandError, viewer_app
 from .viewer_interest import ViewMembership
+from .viewer_replay import ReplayControl
 
 
 @dataclass
@@ -39,6 +40,7 @@ class ViewerOptions:
     focus: tuple[float, float, float] | None = None
     duration: float | None = None
     stats_interval: float = 5.0
+    replay: str | None = None  # a recording (.dvr or pcap) to replay instead of a server
 
 
 def _vector(command: dict[str, Any], key: str) -> tuple[float, float, float]:
@@ -55,13 +57,20 @@ class Viewer:
     def __init__(self, options: ViewerOptions, out: Callable[[str], None] = print) -> None:
         self.options = options
         self.out = out
-        self.client = Client(options.config)
-        self.feed = ViewerFeed(self.client)
-        self.client.listeners.append(self.feed.on_pdu)
+        self.replay = (ReplayControl(options.replay, options.config.interface, out)
+                       if options.replay else None)
         self.hub = PageHub()
         self.url = ""
         self.stop = asyncio.Event()
         self._view: ViewMembership | None = None
+        self._join(options.config)
+
+    def _join(self, config: ClientConfig) -> None:
+        """The client (and its feed) for ``config``; a replay's server is known only once
+        it runs, so replay mode makes them again then."""
+        self.client = Client(config)
+        self.feed = ViewerFeed(self.client, self.replay.play_state if self.replay else None)
+        self.client.listeners.append(self.feed.on_pdu)
 
     async def command(self, command: dict[str, Any]) -> None:
         """A page's command (``next`` is handled by its socket)."""
@@ -69,8 +78,16 @@ class Viewer:
         if kind == "focus":
             # interest follows the page's camera; with several pages the last one wins
             self.client.set_focus(_vector(command, "position"))
+        elif self.replay is not None:
+            await self.replay.command(command, self.client.clock())
         else:
-            raise ViewerCommandError(f"unknown command {kind!r}")
+            raise ViewerCommandError(f"{kind!r} needs a replay (dve view --replay FILE)")
+
+    def _frame_time(self, now: float) -> float:
+        if self.replay is None:
+            return now
+        updates = self.client.remote.table.last_update
+        return self.replay.frame_time(now, float(updates.max()) if len(updates) else now)
 
     def _watch_membership(self) -> None:
         """After every (re)join, swap the avatar-style membership for the camera's."""
@@ -83,6 +100,16 @@ class Viewer:
 
     async def run(self) -> dict[str, float]:
         """Join, serve, push frames until ``duration`` passes or :attr:`stop` is set."""
+        try:
+            if self.replay is not None:
+                control = await self.replay.start()
+                self._join(self.replay.client_config(self.options.config, control))
+            return await self._serve()
+        finally:
+            if self.replay is not None:
+                await self.replay.stop()
+
+    async def _serve(self) -> dict[str, float]:
         runner = web.AppRunner(viewer_app(self.hub, self.command), access_log=None)
         async with self.client:
             focus = self.options.focus
@@ -93,7 +120,8 @@ class Viewer:
                 await site.start()
                 host, port = runner.addresses[0][:2]
                 self.url = f"http://{host}:{port}/"
-                self.out(f"viewer at {self.url} (world: {self.client.world.note})")
+                source = f"replay of {self.options.replay}" if self.replay else "live"
+                self.out(f"viewer at {self.url} ({source}; {self.client.world.note})")
                 await self._frames()
             finally:
                 await runner.cleanup()
@@ -107,14 +135,15 @@ class Viewer:
         next_stats = started + self.options.stats_interval
         deadline = None if self.options.duration is None else started + self.options.duration
         while not self.stop.is_set():
-            if client.failure is not None:
-                raise client.failure
+            failure = client.failure or (self.replay.failure() if self.replay else None)
+            if failure is not None:
+                raise failure
             now = client.clock()
             if deadline is not None and now >= deadline:
                 return
             self._watch_membership()
             if len(self.hub):
-                self.hub.broadcast(self.feed.build(now))
+                self.hub.broadcast(self.feed.build(self._frame_time(now)))
             if now >= next_stats:
                 self.out(f"{stats_line(client.summary())} pages={len(self.hub)} "
                          f"frames_dropped={self.hub.dropped()}")

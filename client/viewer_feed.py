@@ -24,6 +24,7 @@ from .client import Client
 from .viewer_events import CollisionFlashes, ToolContacts, collision_point, impact_momentum
 from .viewer_frames import encode_frame
 from .viewer_interest import ViewMembership
+from .viewer_kinds import KindedEntities
 from .viewer_scene import Roster, WorldScene
 
 #: Columns of the "stat" block, in order (the page reads them by position).
@@ -54,10 +55,14 @@ PlayState = Callable[[], tuple[float, float, bool, float] | None]
 
 
 class ViewerFeed:
-    """Builds :class:`FeedItem` s from a :class:`Client`; register :meth:`on_pdu` first."""
+    """Builds :class:`FeedItem` s from a :class:`Client` (before it starts: the feed gives it
+    a remote-entity table that keeps kinds); register :meth:`on_pdu` as its listener."""
 
     def __init__(self, client: Client, play_state: PlayState | None = None) -> None:
         self.client = client
+        # the viewer draws by entity kind too, which the client's own table does not keep
+        client.remote = self.entities = KindedEntities(client.config.blend_time,
+                                                       client.config.entity_timeout)
         self.play_state = play_state
         self.flashes = CollisionFlashes()
         self.contacts = ToolContacts(TOOL_RADIUS)
@@ -100,7 +105,8 @@ class ViewerFeed:
     def build(self, now: float) -> FeedItem:
         scene = self.scene()
         frame = self.client.frame(now)
-        changed = self.roster.update(scene, frame.keys, frame.marking, frame.owner)
+        changed = self.roster.update(scene, frame.keys, frame.marking, frame.owner,
+                                     self.entities.kinds_of(frame.keys))
         if changed or self._roster_stale:
             self._roster_stale = False
             # versions rise across worlds too: a page must never keep a stale roster

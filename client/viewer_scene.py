@@ -4,9 +4,10 @@ Entity State PDUs from dve's server carry the DIS entity kind (platform, lifefor
 cultural feature) and the marking, but no shape, appearance bits or variable parameters.
 The shape comes from the world file instead: the server numbers world bodies ``id + 1``, so
 an entity number inside the file's body range is that body (crate, ball, barrel, wall, the
-ramp mesh). Bodies the server adds per session are named by the server (an avatar capsule
-carries its client's name, hands ``NAME-hand1``/``-hand2``, haptic tools ``tool``) and have
-the server's fixed sizes.
+ramp mesh). Bodies the server adds per session are lifeforms (an avatar capsule named after
+its client, hands ``NAME-hand1``/``-hand2``) or platforms (haptic tools, ``tool``) with the
+server's fixed sizes. Anything else (a world the viewer was not given) is drawn as a small
+box of its kind.
 """
 
 from __future__ import annotations
@@ -17,7 +18,13 @@ from typing import Any
 import numpy as np
 
 from dve.server.app import HAND_RADIUS
-from dve.server.entities import AVATAR_HALF_LENGTH, AVATAR_RADIUS
+from dve.server.entities import (
+    AVATAR_HALF_LENGTH,
+    AVATAR_RADIUS,
+    KIND_CULTURAL,
+    KIND_LIFEFORM,
+    KIND_PLATFORM,
+)
 from dve.server.haptics import TOOL_RADIUS
 from dve.sim.shapes import ShapeType
 from dve.sim.world import BodyKind
@@ -37,6 +44,7 @@ _SESSION_SHAPES = {
     "hand": {"type": "sphere", "radius": HAND_RADIUS},
     "tool": {"type": "sphere", "radius": TOOL_RADIUS},
 }
+_UNKNOWN_SHAPE = {"type": "box", "half_extents": [0.25, 0.25, 0.25]}
 
 
 def _shape(shape_type: int, dims: np.ndarray, mesh: int) -> dict[str, Any]:
@@ -61,13 +69,14 @@ def _category(shape_type: int, kind: int) -> str:
     return _DYNAMIC_CATEGORY.get(ShapeType(shape_type), "dynamic")
 
 
-def session_category(marking: bytes) -> str:
-    """What a body the server made for a session is, from the name the server gave it."""
-    if marking == TOOL_MARKING:
+def session_category(marking: bytes, kind: int) -> str | None:
+    """What a body outside the world file is, from its kind and the name the server gave it;
+    None when it is none of the server's session bodies."""
+    if kind == KIND_LIFEFORM:
+        return "hand" if marking.endswith(HAND_SUFFIXES) else "avatar"
+    if kind == KIND_PLATFORM and marking == TOOL_MARKING:
         return "tool"
-    if marking.endswith(HAND_SUFFIXES):
-        return "hand"
-    return "avatar"
+    return None
 
 
 @dataclass(frozen=True)
@@ -129,16 +138,19 @@ class WorldScene:
         middle = (bounds[0] + bounds[1]) / 2
         return np.array([middle[0], middle[1], 0.0])
 
-    def entry(self, key: int, marking: bytes, owner: int) -> RosterEntry:
-        """How entity ``key`` looks: its world body, else a session body by its marking."""
+    def entry(self, key: int, marking: bytes, owner: int, kind: int) -> RosterEntry:
+        """How entity ``key`` looks: its world body, else a session body, else a small box."""
         body = (key & 0xFFFF) - 1
         if 0 <= body < len(self.shape_type) and self.shape_type[body] >= 0:
             return RosterEntry(key, marking, owner,
                                _category(int(self.shape_type[body]), int(self.kind[body])),
                                _shape(int(self.shape_type[body]), self.dims[body],
                                       int(self.mesh_index[body])))
-        category = session_category(marking)
-        return RosterEntry(key, marking, owner, category, _SESSION_SHAPES[category])
+        category = session_category(marking, kind)
+        if category is not None:
+            return RosterEntry(key, marking, owner, category, _SESSION_SHAPES[category])
+        return RosterEntry(key, marking, owner, "static" if kind == KIND_CULTURAL else "dynamic",
+                           _UNKNOWN_SHAPE)
 
     def description(self) -> dict[str, Any]:
         """The static world as one JSON-ready message: rooms, portals, mesh geometry."""
@@ -167,18 +179,21 @@ class Roster:
         self.keys = np.zeros(0, np.int64)
         self.marking = np.zeros(0, "S11")
         self.owner = np.zeros(0, np.int64)
+        self.kind = np.zeros(0, np.int16)
         self.entries: list[RosterEntry] = []
         self.categories = np.zeros(0, "U9")
 
     def update(self, scene: WorldScene, keys: np.ndarray, marking: np.ndarray,
-               owner: np.ndarray) -> bool:
+               owner: np.ndarray, kind: np.ndarray) -> bool:
         """Adopt the frame's rows; True when anything differs."""
         if (np.array_equal(keys, self.keys) and np.array_equal(marking, self.marking)
-                and np.array_equal(owner, self.owner)):
+                and np.array_equal(owner, self.owner) and np.array_equal(kind, self.kind)):
             return False
-        self.keys, self.marking, self.owner = keys.copy(), marking.copy(), owner.copy()
-        self.entries = [scene.entry(k, m, o) for k, m, o in
-                        zip(keys.tolist(), marking.tolist(), owner.tolist(), strict=True)]
+        self.keys, self.marking = keys.copy(), marking.copy()
+        self.owner, self.kind = owner.copy(), kind.copy()
+        self.entries = [scene.entry(*row) for row in zip(keys.tolist(), marking.tolist(),
+                                                         owner.tolist(), kind.tolist(),
+                                                         strict=True)]
         self.categories = np.array([e.category for e in self.entries], "U9")
         return True
 

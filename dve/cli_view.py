@@ -22,19 +22,25 @@ from dve.cli_client import _config, _run, _vec, session_options
 @click.option("--view-radius", type=click.FloatRange(min=1.0), default=50.0, show_default=True,
               help="Metres around the focus to receive.")
 @click.option("--focus", metavar="X,Y[,Z]",
-              help="Where to look first (default: the middle of the world's rooms).")
+              help="Where to look first (default: the middle of the world's bodies).")
+@click.option("--replay", "replay", type=click.Path(exists=True, dir_okay=False),
+              metavar="SESSION.dvr",
+              help="Show a recording (.dvr or pcap) instead of a live server: the page gets "
+                   "a timeline, play/pause and speed (the --server options are ignored).")
 def view_command(name: str, http_port: int, frame_rate: float, view_radius: float,
-                 focus: str | None, duration: float | None, **session: Any) -> None:
+                 focus: str | None, replay: str | None, duration: float | None,
+                 **session: Any) -> None:
     """Show the world in a browser: join as an observer and serve a 3D page on localhost.
 
     Open the printed address; drag to orbit, right-drag to pan, scroll to zoom, click an
     entity in the list to follow it. The page's camera moves the viewer's interest.
+    With --replay the viewer replays the recording itself (on ports the kernel picks).
     """
     from dve.client.viewer import ViewerOptions, run_viewer
 
     options = ViewerOptions(config=_config(name, False, view_radius, session),
                             http_port=http_port, frame_rate=frame_rate, focus=_vec(focus),
-                            duration=duration)
+                            duration=duration, replay=replay)
     summary = _run(lambda: run_viewer(options, out=click.echo))
     if summary is not None:
         click.echo("final " + " ".join(f"{k}={v:g}" for k, v in summary.items()))

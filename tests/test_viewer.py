@@ -34,6 +34,7 @@ from dve.client.viewer_feed import FeedItem, Versioned, ViewerFeed
 from dve.client.viewer_frames import FrameFormatError, decode_frame, encode_frame
 from dve.client.viewer_http import PageHub, ViewerCommandError, viewer_app
 from dve.client.viewer_interest import ViewMembership
+from dve.client.viewer_kinds import KindedEntities
 from dve.client.viewer_scene import WorldScene
 from dve.client.viewer_slot import LatestFrameSlot, SlotClosed
 from dve.client.world import file_hash, match_world
@@ -200,6 +201,22 @@ async def test_socket_sends_world_roster_then_frames_only_when_asked() -> None:
 # ------------------------------------------------------------------ scene and feed
 
 
+def test_kinded_entities_keep_the_newest_kind_of_each_key() -> None:
+    table = KindedEntities()
+    batch = EntityStateBatch.zeros(3)
+    batch.entity_id[:] = [(1, 1, 9), (1, 1, 4), (1, 1, 9)]
+    batch.entity_type[:, 0] = [1, 3, 9]  # entity 9 reported twice: the later report wins
+    table.apply_states(0.0, batch)
+    keys = [entity_key((1, 1, n)) for n in (4, 9, 5)]
+    assert table.kinds_of(keys).tolist() == [3, 9, 0]
+    assert len(table) == 2  # the motion table took the states as usual
+    again = EntityStateBatch.zeros(1)
+    again.entity_id[:] = [(1, 1, 4)]
+    again.entity_type[:, 0] = [1]
+    table.apply_states(0.1, again)
+    assert table.kinds_of(keys).tolist() == [1, 9, 0]
+
+
 def _default_local():
     return match_world(file_hash(load_default_world().source))
 
@@ -208,17 +225,23 @@ def test_scene_shapes_from_the_world_file_and_the_servers_names() -> None:
     local = _default_local()
     scene = WorldScene(local, 25.0)
     bodies = local.loaded.bodies
-    crate = scene.entry(entity_key((1, 1, bodies["crate-00"] + 1)), b"crate-00", -1)
+    crate = scene.entry(entity_key((1, 1, bodies["crate-00"] + 1)), b"crate-00", -1, 1)
     assert crate.category == "crate" and crate.shape == {"type": "box",
                                                          "half_extents": [0.25, 0.25, 0.25]}
-    assert scene.entry(entity_key((1, 1, bodies["ball-00"] + 1)), b"", -1).category == "ball"
-    assert scene.entry(entity_key((1, 1, bodies["ground"] + 1)), b"", -1).category == "ground"
-    ramp = scene.entry(entity_key((1, 1, bodies["ramp"] + 1)), b"ramp", -1)
+    assert scene.entry(entity_key((1, 1, bodies["ball-00"] + 1)), b"", -1, 1).category == "ball"
+    ground = scene.entry(entity_key((1, 1, bodies["ground"] + 1)), b"", -1, 9)
+    assert ground.category == "ground"
+    ramp = scene.entry(entity_key((1, 1, bodies["ramp"] + 1)), b"ramp", -1, 9)
     assert ramp.category == "static" and ramp.shape["type"] == "mesh"
     beyond = entity_key((1, 1, 500))
-    assert scene.entry(beyond, b"ann", -1).shape["type"] == "capsule"
-    assert scene.entry(beyond, b"ann-hand2", -1).category == "hand"
-    assert scene.entry(beyond, b"tool", -1).category == "tool"
+    assert scene.entry(beyond, b"ann", -1, 3).shape["type"] == "capsule"
+    assert scene.entry(beyond, b"ann-hand2", -1, 3).category == "hand"
+    assert scene.entry(beyond, b"tool", -1, 1).category == "tool"
+    # a world the viewer was not given: small boxes of their kind, never avatars
+    blind = WorldScene(None, 25.0)
+    assert blind.entry(entity_key((1, 1, 5)), b"crate-00", -1, 1).category == "dynamic"
+    assert blind.entry(entity_key((1, 1, 3)), b"wall", -1, 9).category == "static"
+    assert blind.entry(entity_key((1, 1, 70)), b"ann", -1, 3).category == "avatar"
     described = scene.description()
     assert [r["name"] for r in described["rooms"]] == ["yard", "hall", "kitchen", "study"]
     mesh = described["meshes"][ramp.shape["mesh"]]
@@ -264,6 +287,7 @@ def _states(ids: list[int], positions: list[tuple[float, float, float]],
     batch.entity_id[:] = [(1, 1, i) for i in ids]
     batch.location[:] = positions
     batch.marking[:] = markings
+    batch.entity_type[:, 0] = 1  # crates and tools alike are platforms
     batch.dr_algorithm[:] = 1  # static: the table shows exactly the reported positions
     return batch
 
@@ -388,47 +412,61 @@ def _processes(log_dir: Path):
                 process.wait(5)
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="the browser test needs Chromium (`chromium`)")
+DVE = [sys.executable, "-m", "dve"]
+WIDTH, HEIGHT = 1280, 760
+needs_chromium = pytest.mark.skipif(CHROMIUM is None,
+                                    reason="the browser tests need Chromium (`chromium`)")
+
+
+def _chromium(tmp_path: Path) -> list[str]:
+    return [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+            "--enable-unsafe-swiftshader", "--no-first-run", "--remote-debugging-port=9222",
+            f"--user-data-dir={tmp_path / 'chromium'}", f"--window-size={WIDTH},{HEIGHT}",
+            "about:blank"]
+
+
+@contextlib.asynccontextmanager
+async def _page(http: ClientSession):
+    """The browser's tab, once Chromium and the viewer both answer, showing the viewer."""
+    async def devtools_up():
+        with contextlib.suppress(OSError):
+            async with http.get("http://127.0.0.1:9222/json/list") as answer:
+                pages = [t for t in await answer.json() if t["type"] == "page"]
+                return pages[0]["webSocketDebuggerUrl"] if pages else None
+
+    async def viewer_up():
+        with contextlib.suppress(OSError):
+            async with http.get("http://127.0.0.1:8080/") as answer:
+                return answer.status == 200
+
+    target = await _until("Chromium's DevTools", devtools_up, 40.0)
+    await _until("the viewer's page", viewer_up, 40.0)
+    async with http.ws_connect(target, max_msg_size=0) as ws:
+        page = DevTools(ws)
+        await page.call("Page.navigate", url="http://127.0.0.1:8080/")
+        yield page
+
+
+@needs_chromium
 async def test_page_shows_what_the_server_has(netns: NetNamespace, tmp_path: Path) -> None:
-    dve = [sys.executable, "-m", "dve"]
-    width, height = 1280, 760
     with _processes(tmp_path) as start:
-        start(netns, "server", [*dve, "server", "--metrics-port", "0"])
+        start(netns, "server", [*DVE, "server", "--metrics-port", "0"])
         for name in ("ann", "bob"):
-            start(netns, name, [*dve, "client", "--name", name, "--bot", "wander", "--quiet",
+            start(netns, name, [*DVE, "client", "--name", name, "--bot", "wander", "--quiet",
                                 "--join-timeout", "40"])
-        start(netns, "view", [*dve, "view", "--http-port", "8080", "--view-radius", "150",
+        start(netns, "view", [*DVE, "view", "--http-port", "8080", "--view-radius", "150",
                               "--join-timeout", "40"])
-        start(netns, "chromium", [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-                                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                                  "--no-first-run", "--remote-debugging-port=9222",
-                                  f"--user-data-dir={tmp_path / 'chromium'}",
-                                  f"--window-size={width},{height}", "about:blank"])
+        start(netns, "chromium", _chromium(tmp_path))
         reference = Client(ClientConfig(join_timeout=40.0, snapshot_timeout=20.0,
                                         view_radius=150.0, name="reference"))
         async with ClientSession() as http:
-            async def devtools_up():
-                with contextlib.suppress(OSError):
-                    async with http.get("http://127.0.0.1:9222/json/list") as answer:
-                        pages = [t for t in await answer.json() if t["type"] == "page"]
-                        return pages[0]["webSocketDebuggerUrl"] if pages else None
-
-            async def viewer_up():
-                with contextlib.suppress(OSError):
-                    async with http.get("http://127.0.0.1:8080/") as answer:
-                        return answer.status == 200
-
             await reference.start()
             try:
                 reference.set_focus((12.0, -1.0, 0.0))
                 # the camera's groups, like the viewer's: rooms and grid cells alike
                 reference.membership = ViewMembership(reference.membership,
                                                       reference.world.building)
-                target = await _until("Chromium's DevTools", devtools_up, 40.0)
-                await _until("the viewer's page", viewer_up, 40.0)
-                async with http.ws_connect(target, max_msg_size=0) as ws:
-                    page = DevTools(ws)
-                    await page.call("Page.navigate", url="http://127.0.0.1:8080/")
+                async with _page(http) as page:
                     server = await asyncio.to_thread(_status, netns)
                     assert server["clients"] >= 3  # ann, bob and the viewer
 
@@ -448,8 +486,11 @@ async def test_page_shows_what_the_server_has(netns: NetNamespace, tmp_path: Pat
                     assert shown >= 58, (shown, dom)  # 56 bodies of the world, 2 avatars
                     avatars = {}
                     for _ in range(3):
-                        positions = await page.evaluate("dveViewer.entityPositions()")
-                        frame = reference.frame()
+                        # the page's last frame, and the reference's view at that instant
+                        # (both processes read the same monotonic clock)
+                        at, positions = await page.evaluate(
+                            "[dveViewer.time, dveViewer.entityPositions()]")
+                        frame = reference.frame(at)
                         for ident, entity in positions.items():
                             if entity["marking"] not in ("ann", "bob"):
                                 continue
@@ -466,7 +507,7 @@ async def test_page_shows_what_the_server_has(netns: NetNamespace, tmp_path: Pat
                     shot = await page.call("Page.captureScreenshot", format="png")
                     png = base64.b64decode(shot["data"])
                     (tmp_path / "viewer.png").write_bytes(png)
-                    spread, colours = _canvas_statistics(png, width)
+                    spread, colours = _canvas_statistics(png, WIDTH)
                     assert spread > 8.0 and colours > 200, (spread, colours)
                     assert await page.evaluate("dveViewer.frames") > 3
             finally:
@@ -475,3 +516,79 @@ async def test_page_shows_what_the_server_has(netns: NetNamespace, tmp_path: Pat
     assert "Traceback" not in logged, logged[-3000:]
     assert "viewer at http://127.0.0.1:8080/" in logged
     assert "final " in logged  # SIGTERM ends the viewer cleanly, with its summary
+
+
+def _avatars_and_ids(positions: dict[str, dict[str, Any]]) -> tuple[set[str], set[str]]:
+    return ({e["marking"] for e in positions.values() if e["category"] == "avatar"},
+            set(positions))
+
+
+@needs_chromium
+async def test_replay_seeks_show_the_entities_of_that_time(netns: NetNamespace,
+                                                           tmp_path: Path) -> None:
+    from dve.client.remote import key_to_id
+    from dve.client.replayer import Replayer, ReplayOptions
+
+    recording = tmp_path / "session.dvr"
+    with _processes(tmp_path) as start:
+        start(netns, "server", [*DVE, "server", "--metrics-port", "0"])
+        start(netns, "ann", [*DVE, "client", "--name", "ann", "--bot", "wander", "--quiet",
+                             "--join-timeout", "40"])
+        await _until("the server", lambda: asyncio.to_thread(
+            lambda: netns.run([*DVE, "status"], timeout=10).returncode == 0), 40.0)
+        recorder = start(netns, "record", [*DVE, "record", "-o", str(recording),
+                                           "--duration", "10", "--join-timeout", "20"])
+        # bob comes and goes while the recorder runs
+        bob = start(netns, "bob", [*DVE, "client", "--name", "bob", "--bot", "wander",
+                                   "--quiet", "--duration", "3", "--join-timeout", "20"])
+        await asyncio.to_thread(recorder.wait, 40)
+        await asyncio.to_thread(bob.wait, 20)
+    assert recorder.returncode == 0, (tmp_path / "record.log").read_text()
+
+    replay = Replayer(recording, ReplayOptions(serve=False))
+
+    def expected(seconds: float) -> set[str]:
+        keys = replay.state_at(round(seconds * 1e9)).entity_rows()[0]
+        return {":".join(map(str, key_to_id(int(k)))) for k in keys}
+
+    middle = replay.duration / 2
+    # the nearest instant whose entity set differs from the middle's (bob gone, or not yet
+    # there), a little after the change; not in the last second (a replay loops from there)
+    steps = np.arange(0.25, replay.duration / 2 - 1.0, 0.25)
+    other = next((t for offset in steps for t in (middle + offset, middle - offset)
+                  if expected(t) != expected(middle) and expected(t + 0.25) == expected(t)),
+                 None)
+    assert other is not None, "bob never came or went during the recording"
+    with _processes(tmp_path) as start:
+        start(netns, "view", [*DVE, "view", "--http-port", "8080", "--replay",
+                              str(recording)])
+        start(netns, "chromium", _chromium(tmp_path))
+        async with ClientSession() as http, _page(http) as page:
+            state = await _until("the replay's controls", lambda: page.evaluate(
+                "window.dveViewer && dveViewer.replay"), 40.0)
+            assert abs(state["duration"] - replay.duration) < 0.05
+            await page.evaluate("dveViewer.pause()")
+            seen = []
+            for seconds in (middle, other, middle):
+                await page.evaluate(f"dveViewer.seek({seconds})")
+
+                async def there(seconds=seconds):
+                    shown = await page.evaluate("[dveViewer.replay, dveViewer.entityPositions()]")
+                    at, positions = shown
+                    return (abs(at["position"] - seconds) < 0.05 and at["paused"]
+                            and _avatars_and_ids(positions)[1] == expected(seconds)
+                            and positions)
+
+                positions = await _until(f"the entities at {seconds:.2f} s", there, 20.0)
+                seen.append(_avatars_and_ids(positions)[0])
+            assert seen[0] == seen[2] and len(seen[0] ^ seen[1]) == 1  # bob, at one time only
+            controls = await page.evaluate(
+                "[document.getElementById('replay').hidden, "
+                "document.getElementById('play-pause').textContent]")
+            assert controls == [False, "play"]
+            await page.evaluate("dveViewer.setSpeed(2); dveViewer.resume()")
+            await _until("the replay to play on at 2x", lambda: page.evaluate(
+                "!dveViewer.replay.paused && dveViewer.replay.speed == 2"), 10.0)
+    logged = (tmp_path / "view.log").read_text()
+    assert "Traceback" not in logged, logged[-3000:]
+    assert "replay of" in logged

@@ -479,6 +479,7 @@ function updateDom(now) {
 let seeking = false;
 function showReplay([position, duration, paused, speed]) {
   $('replay').hidden = false;
+  if (state.connected) $('connection').textContent = paused ? 'replay · paused' : 'replay';
   const timeline = $('timeline');
   timeline.max = `${duration}`;
   if (!seeking) timeline.value = `${position}`;
