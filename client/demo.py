@@ -39,6 +39,10 @@ WORLD_CENTRE = (12.0, -0.5, 0.0)
 VIEW_RADIUS = 30.0
 #: Seconds the clients wait for the server's Welcome on a loaded machine.
 JOIN_TIMEOUT_S = 30.0
+#: Seconds of silence before the server drops a client (its default is 12). A client sends
+#: no heartbeat until its late join is done, which on a loaded machine, in a fresh venv
+#: that still compiles its bytecode, can take longer than 12 s.
+SESSION_TIMEOUT_S = 30.0
 #: Seconds the server has to answer its first status query.
 READY_TIMEOUT_S = 60.0
 STATUS_TIMEOUT_S = 1.0
@@ -100,7 +104,7 @@ def plan_children(options: DemoOptions, ports: DemoPorts) -> tuple[ChildProcess,
         "server", "--iface", HOST, "--ttl", "0", "--port", str(ports.multicast),
         "--control-port", str(ports.control), "--snapshot-port", str(ports.snapshot),
         "--metrics-port", str(ports.metrics), "--snapshot-dir", str(options.out / "snapshots"),
-    ], logs / "server.log", joins=False)
+        "--timeout", f"{SESSION_TIMEOUT_S:g}"], logs / "server.log", joins=False)
     session = ports.session_flags()
     clients = [ChildProcess(f"bot-{i + 1}", [
         "client", "--name", f"bot-{i + 1}", "--bot", BOT_BEHAVIOURS[i % len(BOT_BEHAVIOURS)],
@@ -215,18 +219,21 @@ class Demo:
         await self._wait_ready()
         if self._stop.is_set():
             return
-        for child in self.clients:
-            child.start(self.environ)
-        self.show(f"started {', '.join(c.name for c in self.clients)}; "
-                  f"the viewer is at {self.ports.viewer_url}")
         observer = Client(ClientConfig(server_host=HOST, control_port=self.ports.control,
                                        session_port=self.ports.multicast, interface=HOST,
                                        name="demo-dashboard", view_radius=VIEW_RADIUS,
                                        join_timeout=JOIN_TIMEOUT_S))
         observer.set_focus(WORLD_CENTRE)
         try:
-            if await self._until_stopped(observer.start()):
-                await self._watch(observer)
+            # The observer joins before the other clients start, so that its late join
+            # does not compete with seven starting processes for the CPU.
+            if not await self._until_stopped(observer.start()):
+                return
+            for child in self.clients:
+                child.start(self.environ)
+            self.show(f"started {', '.join(c.name for c in self.clients)}; "
+                      f"the viewer is at {self.ports.viewer_url}")
+            await self._watch(observer)
         finally:
             self.summary.observed_pdus = observer.stats.pdus_total
             await observer.close()
