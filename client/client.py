@@ -6,6 +6,10 @@ buffered events after it, join the cell groups around the focus. While running: 
 Nack gaps, re-sync on Gone, expire silent entities, follow the focus with the memberships.
 After the server's Stop/Freeze (or its silence past its time-out) the client forgets the
 world and re-sends Join until a restarted server welcomes it.
+
+Multicast ``auto`` (the default): when a group cannot be joined, or the joined groups stay
+silent while traffic is due (:mod:`.multicast_probe`), the client leaves and joins again
+asking the server to relay by unicast, logs why (``multicast_fallback``) and counts it.
 """
 
 from __future__ import annotations
@@ -33,12 +37,15 @@ from dve.protocol.extension import (
 from dve.protocol.pdus import StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId
 from dve.protocol.transport import MulticastReceiver, TransportError, UdpEndpoint
+from dve.server.logs import EventLog
 
 from .chat import chat_pdu
 from .config import ClientConfig
-from .errors import ClientError, ServerTimeout
+from .errors import ClientError, MulticastUnavailable, ServerTimeout
 from .group_sockets import GroupSockets
+from .logs import client_logger
 from .membership import CellMembership
+from .multicast_probe import MulticastProbe
 from .receiver import DatagramReader
 from .reliability import EventRecovery
 from .remote import Frame, RemoteEntities, entity_key
@@ -51,6 +58,10 @@ TRANSFER_REQUEST = 1
 Listener = Callable[[AnyPdu], None]
 
 
+class _RelayNeeded(Exception):
+    """Multicast proved unavailable in ``auto`` mode; the message says why."""
+
+
 class Client:
     """A joined session and a live view of the world; use ``async with``."""
 
@@ -60,7 +71,11 @@ class Client:
         self.config = config or ClientConfig()
         self.clock = clock
         self.session = Session(self.config.name, self.config.wants_avatar,
-                               self.config.multicast, self.config.secret)
+                               self.config.multicast != "off", self.config.secret)
+        self.probe = MulticastProbe(self.config.multicast_probe)
+        #: Why the client switched to the unicast relay ("" while on multicast).
+        self.relay_reason = ""
+        self.log = EventLog(client_logger())
         self.remote = RemoteEntities(self.config.blend_time, self.config.entity_timeout)
         self.recovery = EventRecovery(rng)
         self.reader = DatagramReader()
@@ -126,6 +141,11 @@ class Client:
         return self.session.welcome
 
     @property
+    def relayed(self) -> bool:
+        """True while the server relays this client's traffic by unicast (no multicast)."""
+        return not self.session.multicast
+
+    @property
     def avatar_key(self) -> int | None:
         welcome = self.session.welcome
         return None if welcome is None or welcome.avatar is None else entity_key(welcome.avatar)
@@ -141,6 +161,7 @@ class Client:
         out["groups"] = float(len(self.membership.subscribed())) if self.membership else 0.0
         out["nacks"] = float(self.recovery.nacks_sent())
         out["duplicates"] = float(self.recovery.duplicates())
+        out["relay"] = 0.0 if self.session.multicast else 1.0
         return out
 
     def set_focus(self, position: Sequence[float] | np.ndarray) -> None:
@@ -218,11 +239,47 @@ class Client:
         self.membership = CellMembership(welcome.group_plan, self.config.view_radius,
                                          self.config.margin_cells, self.world.building,
                                          self.config.room_pool)
-        if self.config.multicast:
-            await self._groups.join(self.config.session_group, self.config.session_port)
+        self.probe.stop()
         self._next_heartbeat = self.clock()
-        await self._resync()
-        await self._follow_focus(force=True)
+        try:
+            if self.session.multicast:
+                await self._join_group(self.config.session_group, self.config.session_port)
+            await self._resync()
+            await self._follow_focus(force=True)
+        except _RelayNeeded as why:
+            await self._switch_to_relay(str(why))
+            return
+        if self.session.multicast:
+            self.probe.start(self.clock())
+
+    async def _join_group(self, group: str, port: int) -> None:
+        try:
+            await self._groups.join(group, port)
+        except OSError as exc:  # no multicast route, an interface without multicast, ...
+            where = f"{group}:{port} on {self.config.interface}"
+            if self.config.multicast == "on":
+                raise MulticastUnavailable(f"cannot join multicast group {where}: {exc}"
+                                           ) from exc
+            raise _RelayNeeded(f"joining {where} failed: {exc}") from exc
+
+    async def _switch_to_relay(self, reason: str) -> None:
+        """Leave this session and join again asking the server to relay by unicast."""
+        self.relay_reason = reason
+        self.stats.relay_fallbacks += 1
+        host, port = self.config.control_address
+        self.log.warning("multicast_fallback", client=self.config.name, reason=reason,
+                         server=f"{host}:{port}", interface=self.config.interface,
+                         now="unicast relay")
+        if self.session.joined:
+            with contextlib.suppress(OSError, ClientError):
+                await self._send_raw(self.session.leave_datagram("multicast unavailable"))
+            self.session.forget()
+        self.session.multicast = False
+        self.probe.stop()
+        await self._groups.aclose()
+        self.remote.reset()
+        self.recovery.reset()
+        await self._join(self.config.join_timeout)
 
     async def _resync(self) -> None:
         welcome = self._require_welcome()
@@ -259,9 +316,9 @@ class Client:
                 own = self.remote.table.state.take(np.array([row]))
                 self.focus = own.at(self.clock())[0][0]
         change = self.membership.update(self.focus)
-        if self.config.multicast:
+        if self.session.multicast:
             for group, port in change.joins:
-                await self._groups.join(group, port)
+                await self._join_group(group, port)
             for group, port in change.leaves:
                 self._groups.leave(group, port)
         if change or force:
@@ -307,6 +364,8 @@ class Client:
         self.stats.count_received(now, parsed.pdus, len(data))
         if unicast:
             self.session.heard(now)
+        else:
+            self.probe.hear()
         if parsed.states is not None and self.session.joined:
             self.remote.apply_states(now, parsed.states)
         for event in parsed.events:
@@ -379,5 +438,23 @@ class Client:
                 self._busy.add_done_callback(self._task_done)
                 continue
             self.remote.expire(now)
-            await self._follow_focus()
+            try:
+                self._check_multicast(now)
+                await self._follow_focus()
+            except _RelayNeeded as why:
+                self._busy = asyncio.get_running_loop().create_task(
+                    self._switch_to_relay(str(why)))
+                self._busy.add_done_callback(self._task_done)
+
+    def _check_multicast(self, now: float) -> None:
+        """Raise :class:`_RelayNeeded` when the probe finds the joined groups silent."""
+        if self.config.multicast != "auto" or not self.session.multicast:
+            return
+        position = self.remote.table.state.position
+        in_view = bool(len(position)) and bool(
+            (np.linalg.norm(position - self.focus, axis=1) <= self.config.view_radius).any())
+        if self.probe.overdue(now, due=self.session.rtt is not None and in_view):
+            groups = len(self._groups.joined)
+            raise _RelayNeeded(f"nothing on {groups} joined multicast groups for "
+                               f"{self.probe.window:g} s while the server answers by unicast")
 

@@ -6,6 +6,13 @@ from dataclasses import dataclass
 
 from dve.protocol.transport import DEFAULT_GROUP, DEFAULT_INTERFACE, DIS_PORT
 
+from .multicast_probe import DEFAULT_WINDOW
+
+#: ``auto``: multicast, and the server's unicast relay when multicast proves unavailable
+#: (docs/SESSION_PROTOCOL.md, "Multicast or relay"); ``on``: multicast or fail; ``off``:
+#: relay from the start.
+MULTICAST_MODES = ("auto", "on", "off")
+
 
 @dataclass(frozen=True)
 class ClientConfig:
@@ -22,7 +29,10 @@ class ClientConfig:
     interface: str = DEFAULT_INTERFACE
     name: str = "client"
     wants_avatar: bool = False
-    multicast: bool = True
+    multicast: str = "auto"
+    #: Seconds of silence on the joined groups (while traffic is due) that prove multicast
+    #: unavailable in ``auto`` mode.
+    multicast_probe: float = DEFAULT_WINDOW
     secret: bytes | None = None
     join_timeout: float = 3.0
     join_retry: float = 0.25
@@ -39,6 +49,11 @@ class ClientConfig:
     #: Seconds between upkeep passes (heartbeat due?, Nack polls, memberships); a process
     #: running hundreds of clients (``dve loadtest``) slows it down to stay light.
     maintenance_interval: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.multicast not in MULTICAST_MODES:
+            raise ValueError(f"multicast must be one of {', '.join(MULTICAST_MODES)}, "
+                             f"got {self.multicast!r}")
 
     @property
     def control_address(self) -> tuple[str, int]:

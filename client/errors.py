@@ -26,3 +26,7 @@ class GroupPlanError(ClientError):
 
 class PatrolFileError(ClientError):
     """A patrol route file that cannot be read or holds no waypoints."""
+
+
+class MulticastUnavailable(ClientError):
+    """Multicast was required (``multicast = "on"``) and a group could not be joined."""

@@ -199,8 +199,9 @@ def _poses(bodies: list[HapticBody]) -> np.ndarray:
 
 async def run_haptic(client: Client, device: HapticDevice, settings: HapticSettings,
                      duration: float | None = None, loaded: LoadedWorld | None = None,
-                     on_publish=None) -> HapticRunStats:
-    """Servo the device in its own process while publishing HapticState from here."""
+                     on_publish=None, stop: asyncio.Event | None = None) -> HapticRunStats:
+    """Servo the device in its own process while publishing HapticState from here, for
+    ``duration`` seconds or until ``stop`` is set (the user quit)."""
     from .servo_process import ServoProcess
 
     profile = device_profile(settings.device)
@@ -224,15 +225,14 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
             counts["feedbacks"] += 1
 
     client.listeners.append(on_pdu)
-    welcome = client.welcome
-    entity = welcome.avatar or EntityId(welcome.site, welcome.application, 0)
     published = contacts = 0
     peak = 0.0
     period = 1.0 / settings.publish_rate
     servo.start()
     start = client.clock()
     try:
-        while duration is None or client.clock() - start < duration:
+        while (duration is None or client.clock() - start < duration) and not (
+                stop is not None and stop.is_set()):
             if not servo.alive:
                 raise ClientError("the haptic servo process died")
             if client.failure is not None:
@@ -240,7 +240,9 @@ async def run_haptic(client: Client, device: HapticDevice, settings: HapticSetti
             if scene is not None and scene.follow(client.frame()):
                 servo.set_poses(_poses(bodies))
             sample = servo.latest()
-            if sample is not None and client.session.joined:
+            welcome = client.welcome  # read each time: a rejoin or relay switch renews it
+            if sample is not None and welcome is not None:
+                entity = welcome.avatar or EntityId(welcome.site, welcome.application, 0)
                 pdu = haptic_state(entity, sample, client.clock())
                 await client.send([pdu])
                 published += 1

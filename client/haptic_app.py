@@ -9,6 +9,7 @@ against a local server without hardware.
 from __future__ import annotations
 
 import asyncio
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -30,6 +31,8 @@ from .haptic_devices import (
     press_path,
     push_path,
 )
+from .haptic_keyboard import HELP, TerminalDevice
+from .terminal_input import terminal_input
 
 Vec3 = tuple[float, float, float]
 HOVER = 0.03  # m above the surface where a stroke starts
@@ -89,8 +92,10 @@ def default_target(client: Client, crate: str | None = None) -> Vec3:
 def make_device(options: HapticOptions, client: Client) -> HapticDevice:
     if options.driver == "udp":
         return UdpBridgeDevice(options.udp_port, options.config.interface)
+    if options.driver == "keyboard":
+        return TerminalDevice(options.at or default_target(client, options.crate))
     if options.driver != "virtual":
-        raise ClientError(f"unknown haptic driver {options.driver!r}: virtual or udp")
+        raise ClientError(f"unknown haptic driver {options.driver!r}: virtual, keyboard or udp")
     if options.path == "push":
         if options.at is not None:
             raise ClientError("--at starts a press or circle stroke; push picks a crate")
@@ -110,7 +115,14 @@ def make_device(options: HapticOptions, client: Client) -> HapticDevice:
 async def _main(options: HapticOptions, out: Callable[[str], None]) -> dict[str, float]:
     async with Client(options.config) as client:
         device = make_device(options, client)
-        stats = await run_haptic(client, device, options.settings, duration=options.duration)
+        if isinstance(device, TerminalDevice):
+            out(f"keys: {HELP}")
+            with terminal_input(sys.stdin.fileno(), device.feed, out_fd=sys.stdout.fileno()):
+                stats = await run_haptic(client, device, options.settings,
+                                         duration=options.duration, stop=device.quit)
+        else:
+            stats = await run_haptic(client, device, options.settings,
+                                     duration=options.duration)
         out(stats.servo.line())
         summary = {"servo_hz": stats.servo.rate, "p99_ms": stats.servo.error_p99 * 1e3,
                    "published": float(stats.published), "feedbacks": float(stats.feedbacks),
@@ -121,5 +133,7 @@ async def _main(options: HapticOptions, out: Callable[[str], None]) -> dict[str,
 
 def run_haptic_app(options: HapticOptions, out: Callable[[str], None] = print
                    ) -> dict[str, float]:
+    if options.driver == "keyboard" and not sys.stdin.isatty():
+        raise ClientError("the keyboard driver reads this terminal, but stdin is not a tty")
     with asyncio.Runner(loop_factory=new_event_loop) as runner:
         return runner.run(_main(options, out))

@@ -18,6 +18,7 @@ the two processes.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Callable
 
@@ -101,6 +102,10 @@ class ServoProcess:
 
     # ------------------------------------------------------------------ servo side
     def _child(self) -> None:
+        # Ctrl-C in the terminal signals the whole process group: the client stops the
+        # servo through the shared stop flag (and collects its statistics), so the child
+        # must not die of the same SIGINT first
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         view = self._view
         loop = self._make_loop()
         bodies = loop.renderer.bodies

@@ -63,6 +63,7 @@ class ClientStats:
     snapshot_entities: int = 0
     rejoins: int = 0
     resyncs: int = 0
+    relay_fallbacks: int = 0  # switches to the unicast relay (multicast unavailable)
 
     def count_received(self, now: float, pdus: int, nbytes: int) -> None:
         self.received.add(now, pdus, nbytes)
@@ -88,6 +89,7 @@ class ClientStats:
             "dropped": float(sum(self.drops.values())),
             "rejoins": float(self.rejoins),
             "resyncs": float(self.resyncs),
+            "relay_fallbacks": float(self.relay_fallbacks),
         }
 
 

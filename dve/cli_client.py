@@ -38,8 +38,16 @@ def session_options(command: Callable[..., Any]) -> Callable[..., Any]:
                      show_default=True, help="Session group port."),
         click.option("--iface", "interface", default="127.0.0.1", show_default=True,
                      help="Multicast interface address."),
-        click.option("--relay", is_flag=True,
-                     help="No multicast: ask the server to relay by unicast."),
+        click.option("--multicast", type=click.Choice(["auto", "on", "off"]), default="auto",
+                     show_default=True,
+                     help="auto: multicast, falling back to the server's unicast relay when "
+                          "groups cannot be joined or stay silent; on: multicast or fail; "
+                          "off: relay only."),
+        click.option("--relay", is_flag=True, help="Same as --multicast off."),
+        click.option("--multicast-probe", type=click.FloatRange(min=0.0, min_open=True),
+                     default=6.0, show_default=True,
+                     help="Seconds of silence on the joined groups that prove multicast "
+                          "unavailable (auto)."),
         click.option("--secret", envvar="DVE_SECRET",
                      help="Shared secret for the AuthTrailer HMAC."),
         click.option("--join-timeout", type=click.FloatRange(min=0.1), default=3.0,
@@ -58,11 +66,16 @@ def _config(name: str, wants_avatar: bool, view_radius: float, kw: dict[str, Any
     from dve.client.config import ClientConfig
 
     secret = kw.pop("secret")
+    multicast, relay = kw.pop("multicast"), kw.pop("relay")
+    if relay and multicast != "auto":
+        raise click.UsageError("--relay is --multicast off: give one of them")
     try:
         return ClientConfig(server_host=kw.pop("server_host"), control_port=kw.pop("control_port"),
                             session_group=kw.pop("session_group"),
                             session_port=kw.pop("session_port"), interface=kw.pop("interface"),
-                            name=name, wants_avatar=wants_avatar, multicast=not kw.pop("relay"),
+                            name=name, wants_avatar=wants_avatar,
+                            multicast="off" if relay else multicast,
+                            multicast_probe=kw.pop("multicast_probe"),
                             secret=secret.encode() if secret else None,
                             join_timeout=kw.pop("join_timeout"), view_radius=view_radius,
                             world=kw.pop("world_file"))
@@ -73,8 +86,10 @@ def _config(name: str, wants_avatar: bool, view_radius: float, kw: dict[str, Any
 def _run(work: Callable[[], Any]) -> Any:
     """Run a client main; its failures become one-line errors (exit 1)."""
     from dve.client.errors import ClientError
+    from dve.client.logs import log_to_stderr
     from dve.protocol.transport import TransportError
 
+    log_to_stderr()
     try:
         return work()
     except KeyboardInterrupt:
@@ -186,8 +201,10 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
 @click.option("--device", "device_name", default="touch", show_default=True,
               type=click.Choice(["touch", "omni", "desktop", "falcon", "omega"]),
               help="Device profile (CHAI3D's stiffness and peak force).")
-@click.option("--driver", type=click.Choice(["virtual", "udp"]), default="virtual",
-              show_default=True, help="virtual: scripted tool; udp: a device bridge.")
+@click.option("--driver", type=click.Choice(["virtual", "keyboard", "udp"]), default="virtual",
+              show_default=True,
+              help="virtual: scripted tool (--path); keyboard: arrows/WASD, R/F, space and "
+                   "the mouse in this terminal; udp: a device bridge.")
 @click.option("--udp-port", type=click.IntRange(1, 65535), default=3010, show_default=True,
               help="Port the UDP bridge sends `P x y z [qx qy qz qw] [buttons]` lines to.")
 @click.option("--path", "tool_path", type=click.Choice(["push", "press", "circle"]),

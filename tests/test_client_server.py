@@ -142,7 +142,7 @@ async def test_rejoin_after_server_restart(netns: NetNamespace, tmp_path: Path) 
 
 
 async def test_relay_mode_receives_by_unicast(server: subprocess.Popen) -> None:
-    async with Client(config(name="relayed", wants_avatar=True, multicast=False)) as client:
+    async with Client(config(name="relayed", wants_avatar=True, multicast="off")) as client:
         assert not client._groups.joined  # no multicast membership at all
         for _ in range(10):
             await client.control_avatar((1.0, 0.0, 0.0))
