@@ -25,6 +25,7 @@ from dve.protocol.session_file import (
     entity_state_rows,
     index_pdus,
     ipv4_str,
+    packed_entity_keys,
 )
 
 from .replayer import SessionSource, open_source
@@ -54,10 +55,12 @@ class SessionSummary:
     by_type: Counter[str] = field(default_factory=Counter)
     entities: int = 0
     start_entities: int = 0
-    #: per second of the session: bytes, PDUs, distinct entities heard
+    #: per second of the session: bytes, PDUs, distinct entities heard, entities known so
+    #: far (the start state's and every one heard since)
     bytes_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pdus_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     entities_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    known_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     gaps: list[tuple[float, float]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     world_hash: str = ""
@@ -114,9 +117,14 @@ def summarise(path: str | Path, port: int | None = None, tracks: bool = False,
     start = header.start_state
     seen: set[int] = set()
     heard: list[np.ndarray] = []  # (second, key) pairs
+    start_keys = np.zeros(0, np.int64)
     if start is not None and start.entities:
         rows = np.frombuffer(start.states, np.uint8).reshape(-1, ESPDU_SIZE)
         summary.start_entities = len(rows)
+        start_keys = np.unique(packed_entity_keys(rows))
+        if tracks:  # every track begins where the start state has the entity
+            _add_tracks(summary.tracks, packed_entity_keys(rows), rows,
+                        np.zeros(len(rows), np.int64))
     last_t = None
     for chunk in source.each(summary.warnings.append):
         t = chunk.time_ns.astype(np.int64)
@@ -145,10 +153,15 @@ def summarise(path: str | Path, port: int | None = None, tracks: bool = False,
         gaps = np.flatnonzero(np.diff(edges) > GAP_S)
         summary.gaps += [(float(edges[g]), float(edges[g + 1])) for g in gaps.tolist()]
         last_t = float(times[-1]) if len(times) else last_t
-    summary.entities = len(seen)
+    summary.entities = len(seen | set(start_keys.tolist()))
+    summary.known_per_s = np.full(seconds, float(len(start_keys)))
     if heard:
         pairs = np.unique(np.concatenate(heard), axis=0)
         np.add.at(summary.entities_per_s, pairs[:, 0], 1.0)
+        keys, first = np.unique(pairs[:, 1], return_index=True)  # pairs sort by second
+        new = ~np.isin(keys, start_keys)
+        arrivals = np.bincount(pairs[first[new], 0], minlength=seconds)[:seconds]
+        summary.known_per_s += np.cumsum(arrivals)
     return summary
 
 
@@ -176,8 +189,11 @@ def plot(summary: SessionSummary, path: str | Path) -> None:
     rates.set_xlabel("session time (s)")
     rates.set_ylabel("PDUs per second", color="tab:blue")
     counts = rates.twinx()
-    counts.plot(seconds, summary.entities_per_s, label="entities heard", color="tab:orange")
-    counts.set_ylabel("entities heard per second", color="tab:orange")
+    counts.plot(seconds, summary.known_per_s, label="entities known", color="tab:orange")
+    counts.plot(seconds, summary.entities_per_s, label="entities heard that second",
+                color="tab:orange", linestyle=":")
+    counts.set_ylabel("entities", color="tab:orange")
+    counts.legend(loc="upper right")
     for a, b in summary.gaps:
         rates.axvspan(a, b, color="red", alpha=0.2)
     rates.set_title(f"{summary.name}: PDU rate and entities")

@@ -708,7 +708,7 @@ def entity_state_starts(
     payload = chunk.payload
     pick = (pdus.types(payload) == _ESPDU) & (pdus.length == ESPDU_SIZE)
     starts = pdus.start[pick]
-    return _keys_of(byte_columns(payload, starts + 12, 6), 0), starts, pdus.record[pick]
+    return packed_entity_keys(byte_columns(payload, starts + 12, 6), 0), starts, pdus.record[pick]
 
 
 def entity_state_rows(
@@ -789,7 +789,7 @@ class SessionState:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         if start is not None:
             rows = np.frombuffer(start.states, np.uint8).reshape(-1, ESPDU_SIZE)
-            self._pending.append((_keys_of(rows), rows))
+            self._pending.append((packed_entity_keys(rows), rows))
             self.channels.update(start.channels)
             for site, app, entity, owner_site, owner_app in start.owners.tolist():
                 self.owners[(site << 32) | (app << 16) | entity] = (owner_site, owner_app)
@@ -875,7 +875,7 @@ def _key(entity: Any) -> int:
     return (int(entity.site) << 32) | (int(entity.application) << 16) | int(entity.entity)
 
 
-def _keys_of(rows: np.ndarray, at: int = 12) -> np.ndarray:
+def packed_entity_keys(rows: np.ndarray, at: int = 12) -> np.ndarray:
     """Packed keys of the 6-byte entity ids at column ``at`` of byte rows."""
     ids = rows[:, at : at + 6].astype(np.int64)
     return (

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import random
 import shutil
 import signal
@@ -301,3 +302,181 @@ def _masked_pdus(datagrams: list[bytes]) -> list[bytes]:
     payload[(pdus.start[:, None] + np.arange(4, 8)).ravel()] = 0
     return [payload[a:a + n].tobytes() for a, n in zip(pdus.start.tolist(),
                                                        pdus.length.tolist(), strict=True)]
+
+
+# ---------------------------------------------------------------- the Replayer's controls
+
+
+def _synthetic(path: Path, seconds: float = 2.0, entities: int = 4, hz: float = 50.0,
+               extra: bytes | None = None) -> None:
+    """A session of ``entities`` moving along x at 1 m/s, one datagram per tick (plus, if
+    given, a foreign datagram at 0.5 s)."""
+    from dve.protocol.batch import EntityStateBatch, encode_entity_states
+    from dve.protocol.session_file import SessionEncoder, SessionHeader, StartState, ipv4_int
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_session_file import PLAN
+
+    batch = EntityStateBatch.zeros(entities)
+    batch.entity_id[:] = np.column_stack([np.ones(entities), np.ones(entities),
+                                          np.arange(1, entities + 1)])
+    start = StartState(100.0, {0: 0}, np.zeros((0, 5), np.int64), encode_entity_states(batch))
+    encoder = SessionEncoder()
+    out = bytearray(encoder.start(SessionHeader(exercise=1, group_plan=PLAN, world_hash="",
+                                                start_time_ns=time.time_ns(),
+                                                start_state=start)))
+    group, src = ipv4_int("239.255.1.7"), ipv4_int("127.0.0.1")
+    for tick in range(int(seconds * hz)):
+        batch.location[:, 0] = tick / hz
+        batch.timestamp[:] = 12345 << 1
+        encoder.add(round(tick / hz * 1e9), src, 3000, group, 3000,
+                    encode_entity_states(batch))
+        if extra is not None and tick == int(hz / 2):
+            encoder.add(round(tick / hz * 1e9) + 1, src, 3000, group, 3000, extra)
+        if tick % 25 == 24:
+            out += encoder.flush()
+    out += encoder.close()
+    path.write_bytes(bytes(out))
+
+
+class _Sink:
+    """A local UDP socket the replay sends to (--to 127.0.0.1:PORT)."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+
+    def take(self) -> list[bytes]:
+        out = []
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                out.append(self.sock.recv(65535))
+        return out
+
+
+def _options(sink: _Sink, **kw) -> ReplayOptions:
+    return ReplayOptions(serve=False, destination=sink.address, **kw)
+
+
+async def test_pause_seek_speed_and_position(tmp_path: Path) -> None:
+    path = tmp_path / "s.dvr"
+    _synthetic(path, seconds=2.0)
+    sink = _Sink()
+    replayer = Replayer(path, _options(sink, speed=2.0))
+    assert replayer.duration == pytest.approx(1.98) and replayer.speed == 2.0
+    task = asyncio.create_task(replayer.run())
+    await asyncio.sleep(0.2)
+    replayer.pause()
+    frozen = replayer.position
+    await asyncio.sleep(0.3)
+    assert replayer.paused and replayer.position == frozen and 0.25 < frozen < 0.7
+    sent = replayer.stats.records
+    await asyncio.sleep(0.1)
+    assert replayer.stats.records == sent
+    replayer.seek(1.5)  # ahead: what lies between is skipped, not sent
+    replayer.resume()
+    replayer.set_speed(4.0)
+    began = time.monotonic()
+    stats = await task
+    assert time.monotonic() - began < 0.5
+    received = sink.take()
+    assert stats.records == len(received) < 100
+    firsts = [float(np.frombuffer(d[48:56], ">f8")[0]) for d in received]
+    assert max(np.diff(firsts)) > 0.8  # the jump from ~0.5 to 1.5 s
+    assert firsts[-1] == pytest.approx(1.98)
+
+
+async def test_loop_window_exercise_and_timestamps(tmp_path: Path) -> None:
+    path = tmp_path / "s.dvr"
+    foreign = b"\x07\x01\xc8\x63\x00\x00\x00\x00\x00\x10\x00\x00" + b"WXYZ"  # type 200
+    _synthetic(path, seconds=2.0, extra=foreign)
+    sink = _Sink()
+    stats = await Replayer(path, _options(sink, speed=math.inf, start=0.4, end=0.8,
+                                          exercise=42)).run()
+    got = sink.take()
+    assert stats.records == len(got) == 21 + 1  # 0.40 .. 0.80 s at 50 Hz, and the foreign one
+    unknown = [d for d in got if d[2] == 200]
+    assert unknown[0][12:] == b"WXYZ" and unknown[0][1] == 42
+    states = [d for d in got if d[2] == 1]
+    assert {d[1] for d in states} == {42}
+    assert np.frombuffer(states[0][48:56], ">f8")[0] == pytest.approx(0.4)
+    now_units = int((time.time() % 3600.0) / (3600.0 / 2**31))
+    stamp = int.from_bytes(states[0][4:8], "big")
+    assert stamp & 1 == 0 and abs((stamp >> 1) - now_units) < 2**31 / 3600 * 2  # < 2 s
+
+
+async def test_loop_replays_the_window_again_until_stopped(tmp_path: Path) -> None:
+    path = tmp_path / "s.dvr"
+    _synthetic(path, seconds=0.5)
+    sink = _Sink()
+    replayer = Replayer(path, _options(sink, speed=4.0, loop=True))
+    task = asyncio.create_task(replayer.run())
+    await asyncio.sleep(0.45)  # a pass takes ~0.12 s
+    replayer.stop()
+    stats = await task
+    assert stats.loops >= 2 and stats.records == len(sink.take()) >= 3 * 25
+
+
+def test_entity_states_at_a_time_and_the_time_parsers(tmp_path: Path) -> None:
+    from dve.client.replayer import ReplayError, is_destination, parse_speed, parse_time
+
+    path = tmp_path / "s.dvr"
+    _synthetic(path, seconds=2.0)
+    replayer = Replayer(path, ReplayOptions(serve=False))
+    assert replayer.entity_states_at(0.0).location[:, 0].tolist() == [0.0] * 4
+    assert replayer.entity_states_at(1.0).location[:, 0].tolist() == [1.0] * 4
+    assert replayer.entity_states_at(-1).location[:, 0].tolist() == [0.0] * 4  # start state
+    start = 1_765_650_000.0  # 2025-12-13T18:20:00Z
+    assert parse_time("12.5", start) == 12.5
+    assert parse_time("18:20:30", start) == 30.0
+    assert parse_time("2025-12-13T18:21:00Z", start) == 60.0
+    assert parse_speed("max") == math.inf and parse_speed("10x") == 10.0
+    assert is_destination("127.0.0.1:4000") and not is_destination("10:30:00")
+    with pytest.raises(ReplayError):
+        parse_time("yesterday", start)
+    with pytest.raises(ReplayError):
+        ReplayOptions(speed=5000.0)
+
+
+@pytest.mark.netns
+async def test_observers_join_a_replay_and_rejoin_after_a_seek_back(netns, tmp_path: Path
+                                                                    ) -> None:
+    path = tmp_path / "s.dvr"
+    _synthetic(path, seconds=4.0, entities=3, hz=20.0)
+    replayer = Replayer(path, ReplayOptions(speed=1.0))
+    task = asyncio.create_task(replayer.run())
+    await asyncio.sleep(1.5)
+    config = ClientConfig(name="late", join_timeout=5.0, snapshot_timeout=5.0)
+    async with Client(config) as late:
+        # the snapshot holds the entities as replayed so far, not as recorded at the start
+        first = late.frame()
+        assert len(first) == 3 and 1.2 < first.position[:, 0].min() < 2.5
+        replayer.seek(0.2)
+        deadline = time.monotonic() + 5.0
+        while late.stats.rejoins == 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
+        assert late.stats.rejoins == 1 and late.failure is None
+        assert late.frame().position[:, 0].max() < 1.5
+    replayer.stop()
+    await task
+    assert replayer.stats.late_joins == 2
+
+
+def test_cells_and_region_pick_their_grid_groups() -> None:
+    from dve.client.recorder import RecordingError
+    from dve.protocol.extension import GroupPlan
+
+    plan = GroupPlan(25.0, "239.255.1.0/24", 256, 3000)
+    everything = selected_groups(plan, ClientConfig(), (), None)
+    assert len(everything) == 1 + 256 + 256 and everything[0] == ("239.255.0.1", 3000)
+    region = selected_groups(plan, ClientConfig(), (), (0.0, 0.0, 49.0, 20.0))  # 2 x 1 cells
+    cells = selected_groups(plan, ClientConfig(), ((0, 0), (1, 0)), None)
+    assert region == cells and len(region) == 1 + 2 + 256
+    with pytest.raises(RecordingError):
+        selected_groups(plan, ClientConfig(), (), (10.0, 0.0, 0.0, 5.0))
