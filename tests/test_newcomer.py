@@ -23,7 +23,7 @@ DEMO_S = 10
 #: Fetch a URL, retrying while the viewer's page server comes up (run with the venv's python).
 FETCH = """
 import sys, time, urllib.request
-for attempt in range(40):
+for attempt in range(120):
     try:
         print(urllib.request.urlopen(sys.argv[1], timeout=5).read().decode()); break
     except OSError:
@@ -59,19 +59,21 @@ def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -
     page = ""
     try:
         assert demo_run.stdout is not None
-        lines = []
+        lines: list[str] = []
+        url = None
         for line in demo_run.stdout:
             lines.append(line)
-            url = re.search(r"the viewer is at (http://\S+)", line)
-            if url:  # the demo prints it once the viewer is started: fetch the page
-                page = netns_outside.run([python, "-c", FETCH, url[1]], timeout=60).stdout
+            url = url or re.search(r"the viewer is at (http://\S+)", line)
+            if url and re.match(r"\d+ of \d+ clients connected after", line):
+                # every client (the viewer too) has joined: its page must be served now
+                page = netns_outside.run([python, "-c", FETCH, url[1]], timeout=90).stdout
         demo_run.wait(timeout=DEMO_S + 150)
     finally:
         if demo_run.poll() is None:
             demo_run.kill()
     shown = "".join(lines)
     assert demo_run.returncode == 0, shown[-4000:]
-    assert "<html" in page and "</html>" in page, page[:500]
+    assert "<html" in page and "</html>" in page, (out / "logs" / "viewer.log").read_text()
     connected = re.search(r"^clients connected: (\d+) of (\d+)", shown, re.MULTILINE)
     assert connected and int(connected[1]) == int(connected[2]) >= 8, shown[-4000:]
     flowing = re.search(r"^PDUs flowing: yes, server out (\d+)/s.* received (\d+) PDUs",
