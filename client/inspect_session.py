@@ -8,6 +8,7 @@ named; a pcap/pcapng capture is accepted as input too.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -91,8 +92,6 @@ class SessionSummary:
 
 
 def _utc(epoch: float) -> str:
-    import datetime as dt
-
     return dt.datetime.fromtimestamp(epoch, dt.UTC).isoformat(timespec="milliseconds")
 
 

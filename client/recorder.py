@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import mmap
 import os
 import signal
 import socket
@@ -32,6 +33,8 @@ import numpy as np
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import encode_entity_states
+from dve.protocol.codec import decode_datagram
+from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.session_file import (
     CHUNK_HEAD_SIZE,
@@ -53,6 +56,7 @@ from dve.protocol.transport import (
     TransportError,
     UdpEndpoint,
     join_group,
+    new_event_loop,
     open_receive_socket,
 )
 
@@ -303,6 +307,8 @@ class Recorder:
             self.sink = SessionSink(self._path(1))
             self.tap.join_all(pairs)
             self.stats.groups = len(pairs)
+            self.out(f"recording {len(pairs)} groups from {opts.config.server_host}:"
+                     f"{opts.config.control_port} to {self.sink.path}")
             for sock, port in self.tap.sockets:
                 loop.add_reader(sock.fileno(), self._readable, sock, port)
             snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
@@ -355,9 +361,6 @@ class Recorder:
 
     async def _pump(self) -> None:
         """Control replies: Welcome and heartbeat echoes (recorded, flagged unicast)."""
-        from dve.protocol.codec import decode_datagram
-        from dve.protocol.errors import ProtocolError
-
         assert self._control is not None
         local = ipv4_int(self._control.local_address[0]), self._control.local_address[1]
         server = self.options.config.control_address
@@ -448,6 +451,7 @@ class Recorder:
         self.start_ns = now_ns
         self.sink = SessionSink(self._path(header.part))
         self.sink.write(self.sink.encoder.start(header))
+        self.out(f"rotated to {self.sink.path}")
         self._part_started = time.monotonic()
 
     async def _upkeep(self, welcome: WelcomePdu, started: float) -> None:
@@ -506,8 +510,6 @@ class Recorder:
 
 def repair(path: Path) -> tuple[int, list[str]]:
     """Rewrite ``path`` with every readable chunk and a fresh index; (records, warnings)."""
-    import mmap
-
     try:
         with open(path, "rb") as handle:
             size = os.fstat(handle.fileno()).st_size
@@ -531,14 +533,12 @@ def repair(path: Path) -> tuple[int, list[str]]:
 
 def run_record(options: RecordOptions, out: Callable[[str], None] = print) -> RecordStats:
     """``dve record``'s main: SIGINT/SIGTERM end the recording cleanly."""
-    from dve.protocol.transport import new_event_loop
-
     async def main() -> RecordStats:
         recorder = Recorder(options, out)
         loop = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, recorder.stopping.set)
-        progress = loop.create_task(_progress(recorder, out))
+        progress = loop.create_task(_progress(recorder))
         try:
             return await recorder.run()
         finally:
@@ -548,7 +548,7 @@ def run_record(options: RecordOptions, out: Callable[[str], None] = print) -> Re
         return runner.run(main())
 
 
-async def _progress(recorder: Recorder, out: Callable[[str], None]) -> None:
+async def _progress(recorder: Recorder) -> None:
     """A live line (records, size, rate, drops) on a terminal; nothing otherwise."""
     if not sys.stderr.isatty():
         return

@@ -27,6 +27,7 @@ import math
 import mmap
 import os
 import re
+import signal
 import socket
 import sys
 import time
@@ -82,6 +83,7 @@ from dve.protocol.transport import (
     LOCAL_SCOPE,
     MulticastConfig,
     check_interface,
+    new_event_loop,
     open_send_socket,
     open_unicast_socket,
 )
@@ -131,10 +133,6 @@ class SessionSource:
     @property
     def duration_ns(self) -> int:
         return int(self.chunks["last_ns"].max()) if len(self.chunks) else 0
-
-    def load(self, i: int) -> RecordChunk:
-        """Chunk ``i``; :class:`DamagedChunk` if it fails its check."""
-        return self._loader(i)
 
     def readable(self, i: int, warn: Callable[[str], None]) -> RecordChunk | None:
         """Chunk ``i``, or None (reported through ``warn`` the first time) if damaged."""
@@ -366,8 +364,12 @@ class Replayer:
         self._changed = asyncio.Event()
         self._sock: socket.socket | None = None
         self._targets: dict[tuple[int, int], tuple[str, int]] = {}
+        #: True once :meth:`run` has returned (the viewer polls it).
         self.done = False
-        self.server = None
+        self.server: ReplayServer | None = None
+        self._quit = False
+        self._last_sent = 0  # session time of the newest record sent
+        self._idle: Callable[[], object] | None = None  # work for a long wait
         if self.source.duration_ns and self._start_ns > self.source.duration_ns:
             raise ReplayError(f"--from {self.options.start:g} s is past the end "
                               f"({self.duration:.3f} s)")
@@ -381,7 +383,7 @@ class Replayer:
     @property
     def position(self) -> float:
         """Seconds from the session's start that the replay has reached."""
-        return self._position_ns() / 1e9
+        return min(self._position_ns(), self._end_ns) / 1e9
 
     @property
     def paused(self) -> bool:
@@ -447,13 +449,14 @@ class Replayer:
         self._sock = self._open_socket()
         began = time.perf_counter()
         stack = contextlib.AsyncExitStack()
+        progress: asyncio.Task[None] | None = None
         try:
             if opts.serve:
                 self.server = await stack.enter_async_context(ReplayServer.serving(self))
             if opts.keyboard and sys.stdin.isatty():
                 stack.enter_context(_keyboard(self))
-            progress = asyncio.get_running_loop().create_task(self._progress()) \
-                if opts.progress else None
+            if opts.progress:
+                progress = asyncio.get_running_loop().create_task(self._progress())
             if self._start_ns:
                 self.state = self.state_at(self._start_ns - 1)
             self._anchor(self._start_ns)
@@ -463,16 +466,14 @@ class Replayer:
                     break
                 self.stats.loops += 1
                 self._restart(self._start_ns)
+        finally:
             if progress is not None:
                 progress.cancel()
-        finally:
             self.done = True
             self.stats.wall_seconds = time.perf_counter() - began
             await stack.aclose()
             self._sock.close()
         return self.stats
-
-    _quit = False
 
     def stop(self) -> None:
         """End the replay at the next record (the keyboard's q)."""
@@ -557,9 +558,6 @@ class Replayer:
                 floor = target
                 self._last_sent = target - 1
                 i = self.source.chunk_at(target)
-
-    _last_sent = 0
-    _idle: Callable[[], object] | None = None
 
     def _forward(self, target_ns: int) -> None:
         """A seek ahead: follow the skipped records' state without sending them."""
@@ -995,8 +993,6 @@ def realtime_priority() -> None:
 def run_replay(source: str, options: ReplayOptions, out: Callable[[str], None] = print,
                realtime: bool = False) -> ReplayStats:
     """``dve replay``'s main."""
-    from dve.protocol.transport import new_event_loop
-
     if realtime:
         realtime_priority()
 
@@ -1005,8 +1001,6 @@ def run_replay(source: str, options: ReplayOptions, out: Callable[[str], None] =
         for warning in replayer.stats.warnings:
             out(f"warning: {warning}")
         loop = asyncio.get_running_loop()
-        import signal
-
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, replayer.stop)
         return await replayer.run()
