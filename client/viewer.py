@@ -4,7 +4,8 @@ It joins like any other client (an observer: Interest PDU, the cell groups aroun
 focus, dead reckoning and smoothing from ``sim``) and serves a page on localhost that draws
 the world with three.js. Every tick it builds one binary frame of the smoothed entity states
 (:mod:`.viewer_feed`) and offers it to every page's latest-frame slot (:mod:`.viewer_http`),
-so many pages cost one frame build per tick and a slow page drops frames. With a recording
+so many pages cost one frame build per tick, a slow page drops frames, and while every
+page is still drawing no frame is built at all. With a recording
 (``--replay``) a :class:`Replayer` runs in-process on loopback and the viewer joins it as it
 would a live server; the page's timeline, play/pause and speed controls drive it.
 """
@@ -142,7 +143,7 @@ class Viewer:
             if deadline is not None and now >= deadline:
                 return
             self._watch_membership()
-            if len(self.hub):
+            if self.hub.wanted():
                 self.hub.broadcast(self.feed.build(self._frame_time(now)))
             if now >= next_stats:
                 self.out(f"{stats_line(client.summary())} pages={len(self.hub)} "

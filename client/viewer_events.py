@@ -1,36 +1,35 @@
-"""What Collision PDUs show in the viewer: a flash where bodies met, a force arrow on a tool.
+"""What the viewer marks besides poses: collision flashes, and haptic tools in contact.
 
-Flashes are kept with the time they happened, and every frame carries those younger than
-``FLASH_S`` with their age: a page that drops frames still sees every flash, faded by how
-late it is. A haptic tool's ForceFeedback goes by unicast to its own client only, so a
-third party cannot see the force itself; what it can see is the contact. A Collision PDU
-that involves a tool starts one, pinned to the other body (the contact point moves with
-it), and the contact ends once the tool is farther than its radius plus ``CONTACT_SLACK``
-from that point or either body is gone. The arrow points along the contact normal (the
-push on the tool) and scales with the impact's momentum.
+Flashes come from Collision PDUs and are kept with the time they happened; every frame
+carries those younger than ``FLASH_S`` with their age, so a page that drops frames still
+sees every flash, faded by how late it is. A haptic tool's ForceFeedback goes by unicast to
+its own client only, and a tool pressing or pushing steadily starts no new collision, so the
+viewer finds contacts itself: a tool touches a body when its centre is within its radius
+plus ``CONTACT_SLACK`` of the body's surface (the haptic renderer's distance fields of the
+shapes the world file gives). The force arrow points along that surface's normal: the way
+the body pushes the tool, which is the force the tool's user feels.
 """
 
 from __future__ import annotations
 
+import json
 from collections import deque
-from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from dve.protocol.pdus import CollisionPdu
+from dve.sim import quat
+from dve.sim.errors import SimError
+from dve.sim.haptics_shapes import DistanceField, field_for_shape
 
 from .remote import Frame, entity_key
+from .viewer_scene import Roster, WorldScene
 
 FLASH_S = 0.6  # s a collision flash stays visible
 MAX_FLASHES = 256  # the newest are kept when a pile-up sends more
-CONTACT_SLACK = 0.03  # m beyond the tool radius before a contact counts as over
-
-
-@dataclass
-class _Contact:
-    other: int  # key of the body touched
-    offset: np.ndarray  # contact point relative to that body's centre
-    strength: float
+CONTACT_SLACK = 0.01  # m between the tool's sphere and a surface that still count as touching
+MESH_FIELD_SPACING = 0.1  # m voxels of a mesh's distance field (built once, ~0.5 s for the ramp)
 
 
 def impact_momentum(pdu: CollisionPdu) -> float:
@@ -65,36 +64,43 @@ class CollisionFlashes:
 
 
 class ToolContacts:
-    """Haptic tools touching something, keyed by the tool's entity key."""
+    """Tools touching something in a frame, from the distance fields of the shapes around."""
 
     def __init__(self, tool_radius: float) -> None:
         self.reach = tool_radius + CONTACT_SLACK
-        self._contacts: dict[int, _Contact] = {}
+        self._fields: dict[str, DistanceField | None] = {}
 
-    def touch(self, pdu: CollisionPdu, frame: Frame, tools: set[int]) -> None:
-        """Start (or renew) a contact if the collision involves one of ``tools``."""
-        issuer, other = entity_key(pdu.issuing_entity_id), entity_key(pdu.colliding_entity_id)
-        point = collision_point(pdu, frame)
-        for tool, touched in ((issuer, other), (other, issuer)):
-            row = frame.find(touched)
-            if tool in tools and point is not None and row >= 0:
-                self._contacts[tool] = _Contact(touched, point - frame.position[row],
-                                                impact_momentum(pdu))
+    def _field(self, scene: WorldScene, shape: dict[str, Any]) -> DistanceField | None:
+        key = json.dumps(shape, sort_keys=True)
+        if key not in self._fields:
+            sim_shape = scene.sim_shape(shape)
+            try:
+                self._fields[key] = (None if sim_shape is None
+                                     else field_for_shape(sim_shape, MESH_FIELD_SPACING))
+            except SimError:  # a shape the haptic renderer has no field for (capsules)
+                self._fields[key] = None
+        return self._fields[key]
 
-    def block(self, frame: Frame) -> np.ndarray:
-        """``(k, 5)``: the tool's frame row, unit push direction, strength; ends stale ones."""
+    def block(self, frame: Frame, roster: Roster, scene: WorldScene) -> np.ndarray:
+        """``(k, 5)``: a touching tool's frame row, the unit normal pushing it, and its
+        centre's distance to that surface (m; negative inside, as extrapolation may put it)."""
+        tools = np.flatnonzero(roster.categories == "tool")
         rows = []
-        for tool, contact in list(self._contacts.items()):
-            at, other = frame.find(tool), frame.find(contact.other)
-            if at < 0 or other < 0:
-                del self._contacts[tool]
-                continue
-            centre = frame.position[at]
-            away = centre - (frame.position[other] + contact.offset)
-            distance = float(np.linalg.norm(away))
-            if distance > self.reach:
-                del self._contacts[tool]
-                continue
-            direction = away / distance if distance > 1e-9 else np.array([0.0, 0.0, 1.0])
-            rows.append((at, *direction, contact.strength))
+        for tool in tools.tolist():  # a handful of tools, each with the few bodies near it
+            centre = frame.position[tool]
+            gap = np.linalg.norm(frame.position - centre, axis=1) - roster.bounds
+            near = np.flatnonzero(gap < self.reach)
+            best: tuple[float, np.ndarray] | None = None
+            for row in near[near != tool].tolist():
+                field = self._field(scene, roster.entries[row].shape)
+                if field is None:
+                    continue
+                q = frame.orientation[row:row + 1]
+                local = quat.rotate(quat.conjugate(q), (centre - frame.position[row])[None])
+                distance, gradient = field.sample(local)
+                if distance[0] < self.reach and (best is None or distance[0] < best[0]):
+                    best = (float(distance[0]), quat.rotate(q, gradient)[0])
+            if best is not None:
+                normal = best[1] / max(float(np.linalg.norm(best[1])), 1e-12)
+                rows.append((tool, *normal, best[0]))
         return np.array(rows, np.float32).reshape(-1, 5)

@@ -76,18 +76,13 @@ class ViewerFeed:
 
     # ---------------------------------------------------------------- events
     def on_pdu(self, pdu: AnyPdu) -> None:
-        """Client listener: collisions become flashes and tool contacts."""
+        """Client listener: collisions become flashes."""
         if not isinstance(pdu, CollisionPdu):
             return
         now = self.client.clock()
-        frame = self.client.frame(now)
-        point = collision_point(pdu, frame)
-        if point is None:
-            return
-        self.flashes.add(now, point, impact_momentum(pdu))
-        tools = set(self.roster.keys[self.roster.categories == "tool"].tolist())
-        if tools:
-            self.contacts.touch(pdu, frame, tools)
+        point = collision_point(pdu, self.client.frame(now))
+        if point is not None:
+            self.flashes.add(now, point, impact_momentum(pdu))
 
     # ---------------------------------------------------------------- frames
     def scene(self) -> WorldScene:
@@ -118,7 +113,7 @@ class ViewerFeed:
             "rot ": frame.orientation,
             "age ": frame.age,
             "hits": self.flashes.block(now),
-            "tool": self.contacts.block(frame),
+            "tool": self.contacts.block(frame, self.roster, scene),
             "focs": self._focus_block(),
             "cell": self._cells_block(),
             "stat": self._stats_block(),

@@ -61,6 +61,10 @@ class PageHub:
         self.slots.discard(slot)
         slot.close()
 
+    def wanted(self) -> bool:
+        """Some page waits for a frame (none is built while every page is still drawing)."""
+        return any(slot.ready for slot in self.slots)
+
     def broadcast(self, item: FeedItem) -> None:
         for slot in self.slots:
             slot.put(item)

@@ -5,7 +5,8 @@ cultural feature) and the marking, but no shape, appearance bits or variable par
 The shape comes from the world file instead: the server numbers world bodies ``id + 1``, so
 an entity number inside the file's body range is that body (crate, ball, barrel, wall, the
 ramp mesh). Bodies the server adds per session are lifeforms (an avatar capsule named after
-its client, hands ``NAME-hand1``/``-hand2``) or platforms (haptic tools, ``tool``) with the
+its client, hands ``NAME-hand1``/``-hand2`` with NAME cut to 6 letters, so the digit falls
+off the 11-character marking of a 6-letter name) or platforms (haptic tools, ``tool``) with the
 server's fixed sizes. Anything else (a world the viewer was not given) is drawn as a small
 box of its kind.
 """
@@ -26,7 +27,8 @@ from dve.server.entities import (
     KIND_PLATFORM,
 )
 from dve.server.haptics import TOOL_RADIUS
-from dve.sim.shapes import ShapeType
+from dve.sim import shapes
+from dve.sim.shapes import Shape, ShapeType
 from dve.sim.world import BodyKind
 
 from .remote import SERVER_OWNED, key_to_id
@@ -34,7 +36,7 @@ from .view import marking_text
 from .world import LocalWorld
 
 TOOL_MARKING = b"tool"
-HAND_SUFFIXES = (b"-hand1", b"-hand2")
+HAND_MARK = b"-hand"
 _SHAPE_NAMES = {ShapeType.SPHERE: "sphere", ShapeType.CAPSULE: "capsule",
                 ShapeType.BOX: "box", ShapeType.PLANE: "plane", ShapeType.MESH: "mesh"}
 _DYNAMIC_CATEGORY = {ShapeType.BOX: "crate", ShapeType.SPHERE: "ball",
@@ -73,7 +75,7 @@ def session_category(marking: bytes, kind: int) -> str | None:
     """What a body outside the world file is, from its kind and the name the server gave it;
     None when it is none of the server's session bodies."""
     if kind == KIND_LIFEFORM:
-        return "hand" if marking.endswith(HAND_SUFFIXES) else "avatar"
+        return "hand" if HAND_MARK in marking[1:] else "avatar"
     if kind == KIND_PLATFORM and marking == TOOL_MARKING:
         return "tool"
     return None
@@ -152,6 +154,33 @@ class WorldScene:
         return RosterEntry(key, marking, owner, "static" if kind == KIND_CULTURAL else "dynamic",
                            _UNKNOWN_SHAPE)
 
+    def sim_shape(self, shape: dict[str, Any]) -> Shape:
+        """The sim shape a roster shape describes (for distance queries)."""
+        kind = shape["type"]
+        if kind == "sphere":
+            return shapes.sphere(shape["radius"])
+        if kind == "capsule":
+            return shapes.capsule(shape["radius"], shape["half_length"])
+        if kind == "box":
+            return shapes.box(shape["half_extents"])
+        if kind == "plane":
+            return shapes.plane()
+        return shapes.mesh(self.meshes[int(shape["mesh"])].mesh)
+
+    def bounding_radius(self, shape: dict[str, Any]) -> float:
+        """Radius of a sphere around the body's centre that holds it (planes: infinite)."""
+        kind = shape["type"]
+        if kind == "sphere":
+            return float(shape["radius"])
+        if kind == "capsule":
+            return float(shape["radius"] + shape["half_length"])
+        if kind == "box":
+            return float(np.linalg.norm(shape["half_extents"]))
+        if kind == "plane":
+            return float("inf")
+        vertices = self.meshes[int(shape["mesh"])].mesh.vertices
+        return float(np.linalg.norm(vertices, axis=1).max())
+
     def description(self) -> dict[str, Any]:
         """The static world as one JSON-ready message: rooms, portals, mesh geometry."""
         loaded = self.local.loaded if self.local is not None else None
@@ -182,6 +211,7 @@ class Roster:
         self.kind = np.zeros(0, np.int16)
         self.entries: list[RosterEntry] = []
         self.categories = np.zeros(0, "U9")
+        self.bounds = np.zeros(0)  # bounding radius of each row's shape
 
     def update(self, scene: WorldScene, keys: np.ndarray, marking: np.ndarray,
                owner: np.ndarray, kind: np.ndarray) -> bool:
@@ -195,6 +225,7 @@ class Roster:
                                                          owner.tolist(), kind.tolist(),
                                                          strict=True)]
         self.categories = np.array([e.category for e in self.entries], "U9")
+        self.bounds = np.array([scene.bounding_radius(e.shape) for e in self.entries])
         return True
 
     def message(self, version: int) -> dict[str, Any]:

@@ -37,6 +37,11 @@ class LatestFrameSlot(Generic[Item]):
     def waiting(self) -> bool:
         return self._item is not None
 
+    @property
+    def ready(self) -> bool:
+        """The page has asked for a frame and none is waiting for it."""
+        return self._credits > 0 and self._item is None and not self.closed
+
     def put(self, item: Item) -> None:
         """Offer the newest item; an undelivered older one is dropped."""
         if self._item is not None:

@@ -107,8 +107,10 @@ def test_frame_rejects_bad_tags_and_magic() -> None:
 
 async def test_slot_keeps_only_the_latest_frame_until_the_page_asks() -> None:
     slot: LatestFrameSlot[int] = LatestFrameSlot()
+    assert slot.ready
     slot.put(1)
-    assert await slot.take() == 1  # a fresh page may take one frame unasked
+    assert not slot.ready and await slot.take() == 1  # a fresh page may take one unasked
+    assert not slot.ready  # drawing it: no new frame is wanted until the page asks
     for item in range(2, 7):
         slot.put(item)  # the page is still drawing frame 1
     waiter = asyncio.create_task(slot.take())
@@ -117,8 +119,10 @@ async def test_slot_keeps_only_the_latest_frame_until_the_page_asks() -> None:
     slot.ack()
     assert await asyncio.wait_for(waiter, 1.0) == 6
     assert (slot.offered, slot.delivered, slot.dropped) == (6, 2, 4)
+    assert slot.ready is False
     slot.ack()
     slot.ack()  # credits do not pile up past the limit
+    assert slot.ready
     slot.put(7)
     assert await slot.take() == 7
     slot.put(8)
@@ -171,12 +175,15 @@ async def test_socket_sends_world_roster_then_frames_only_when_asked() -> None:
         assert kinds == ["world", "roster"]
         first = await ws.receive(1.0)
         assert first.type == WSMsgType.BINARY and decode_frame(first.data).sequence == 1
+        assert not hub.wanted()  # the page draws frame 1: the viewer need not build more
         for sequence in range(2, 9):
             hub.broadcast(_item(sequence))  # the page has not asked: these replace each other
         with pytest.raises(asyncio.TimeoutError):
             await ws.receive(0.2)
         await ws.send_str(json.dumps({"type": "next"}))
         latest = await ws.receive(1.0)
+        await ws.send_str(json.dumps({"type": "next"}))
+        await _until("the page's request", lambda: asyncio.sleep(0, hub.wanted()), 1.0, 0.01)
         assert decode_frame(latest.data).sequence == 8
         assert hub.dropped() == 6  # frames 2 .. 7, each replaced by the next
         hub.broadcast(_item(9, roster=2))
@@ -236,6 +243,7 @@ def test_scene_shapes_from_the_world_file_and_the_servers_names() -> None:
     beyond = entity_key((1, 1, 500))
     assert scene.entry(beyond, b"ann", -1, 3).shape["type"] == "capsule"
     assert scene.entry(beyond, b"ann-hand2", -1, 3).category == "hand"
+    assert scene.entry(beyond, b"tracke-hand", -1, 3).category == "hand"  # digit cut off
     assert scene.entry(beyond, b"tool", -1, 1).category == "tool"
     # a world the viewer was not given: small boxes of their kind, never avatars
     blind = WorldScene(None, 25.0)
@@ -307,7 +315,8 @@ def test_feed_frames_follow_the_roster_and_show_collisions_and_tool_contacts() -
     assert frame.roster == roster["version"] == item.roster.version
     np.testing.assert_allclose(frame.blocks["pos "], [[8.0, 2.0, 0.25], [8.0, 2.0, 0.55]])
     assert frame.blocks["stat"][0, 0] == 2 and frame.blocks["hits"].shape == (0, 5)
-    # the tool presses the crate: a flash where they met, an arrow pushing the tool up
+    np.testing.assert_allclose(frame.blocks["tool"], [[1, 0, 0, 1, 0.05]], atol=1e-6)
+    # the tool presses on the crate: an arrow pushing it up, and a flash where they met
     feed.on_pdu(CollisionPdu(issuing_entity_id=EntityId(1, 1, tool),
                              colliding_entity_id=EntityId(1, 1, crate),
                              event_id=EventId(1, 1, 1), collision_type=1,
@@ -318,7 +327,7 @@ def test_feed_frames_follow_the_roster_and_show_collisions_and_tool_contacts() -
     blocks = decode_frame(again.frame).blocks
     np.testing.assert_allclose(blocks["hits"][0, :3], [8.0, 2.0, 0.5], atol=1e-6)
     np.testing.assert_allclose(blocks["hits"][0, 4], 0.2, rtol=1e-6)
-    np.testing.assert_allclose(blocks["tool"], [[1, 0, 0, 1, 0.2]], atol=1e-6)
+    np.testing.assert_allclose(blocks["tool"], [[1, 0, 0, 1, 0.05]], atol=1e-6)
     # the tool lifts off: the contact ends; the flash fades out with time
     client.remote.apply_states(100.2, _states([tool], [(8.0, 2.0, 0.9)], [b"tool"]))
     later = decode_frame(feed.build(100.5).frame).blocks  # once the blend is over

@@ -138,7 +138,7 @@ function showWorld(world) {
     edges.material.transparent = true;
     edges.material.opacity = room.max[2] - room.min[2] > 5 ? 0.0 : 0.22;
     worldGroup.add(edges);
-    const name = label(room.name, '#cfe3f5', 0.7);
+    const name = label(room.name, '#cfe3f5', 0.55);
     name.position.set((x0 + x1) / 2, (y0 + y1) / 2, Math.min(room.max[2], 4) + 0.6);
     worldGroup.add(name);
     lo = lo ? lo.min(box.min) : box.min.clone();
@@ -207,6 +207,15 @@ function makeAvatar(entity) {
   return group;
 }
 
+function makeStylus(radius) {
+  // the device's pen above its tip, so a 5 cm tool can be found in a room
+  const pen = new THREE.Mesh(new THREE.CylinderGeometry(radius * 0.25, radius * 0.4, 0.24, 10),
+    material(0x30343c, { roughness: 0.4 }));
+  pen.rotation.x = Math.PI / 2;
+  pen.position.z = radius + 0.12;
+  return pen;
+}
+
 function makeEntity(entity) {
   let object;
   const geometry = entity.category === 'ground' ? null : geometryFor(entity.shape);
@@ -220,6 +229,7 @@ function makeEntity(entity) {
     if (entity.shape.type === 'mesh') colour = COLOURS.mesh;
     const extra = entity.category === 'tool' ? { emissive: 0x551133 } : {};
     object = new THREE.Mesh(geometry, material(colour, extra));
+    if (entity.category === 'tool') object.add(makeStylus(entity.shape.radius));
   }
   if (entity.category === 'tool') {
     const arrow = new THREE.ArrowHelper(new THREE.Vector3(0, 0, 1), new THREE.Vector3(), 0.4, 0xffe14d, 0.12, 0.07);
@@ -262,7 +272,7 @@ function showRoster(message) {
   state.hands = [];
   state.roster.forEach((e, i) => {
     if (e.category !== 'hand') return;
-    const owner = avatars.get(e.marking.replace(/-hand\d$/, ''));
+    const owner = avatars.get(e.marking.replace(/-hand\d?$/, ''));
     if (owner !== undefined) state.hands.push([owner, i]);
   });
   handLines.geometry.dispose();
@@ -431,7 +441,7 @@ function applyFrame(frame) {
     if (!arrow) continue;
     arrow.position.copy(object.position);
     arrow.setDirection(_v.set(tool.data[o + 1], tool.data[o + 2], tool.data[o + 3]));
-    arrow.setLength(0.25 + Math.min(tool.data[o + 4], 2) * 0.3, 0.1, 0.06);
+    arrow.setLength(0.3, 0.1, 0.06);
     arrow.visible = true;
   }
   const lines = handLines.geometry.getAttribute('position');
