@@ -67,7 +67,7 @@ services:
 
   haptic:
     <<: *client
-    command: ["haptic", "--server", "172.28.0.10", "--iface", "0.0.0.0"]
+    command: ["haptic", "--server", "172.28.0.10", "--iface", "0.0.0.0", "--path", "push"]
 
   recorder:
     <<: *client

@@ -1,11 +1,11 @@
 """``dve demo``: the whole system on one machine, from one command.
 
 The server on the embedded default world, bot avatars, a tracker client on the synthetic
-walker, a haptic client at a crate (``dve haptic``'s default stroke), a recorder and the
-browser viewer; each is its own ``python -m dve`` process started exactly as a user would
-start it, so the demo runs the real commands, not a shortcut. The demo itself joins as an
-observer for the dashboard's map and asks the server's control port for its live stats
-(what ``dve status`` prints).
+walker, a haptic client pushing a crate to and fro, a recorder and the browser viewer.
+Each is its own ``python -m dve`` process started exactly as a user would start it, so the
+demo runs the real commands, not a shortcut. The demo itself joins as an observer for the
+dashboard's map and asks the server's control port for its live stats (what ``dve
+status`` prints).
 
 Nothing leaves the host: loopback multicast, TTL 0, and ports the kernel reports free, so a
 demo never collides with a server already running on the default ports.
@@ -112,8 +112,8 @@ def plan_children(options: DemoOptions, ports: DemoPorts) -> tuple[ChildProcess,
         for i in range(options.bots)]
     clients.append(ChildProcess("tracker", ["tracker", "--source", "synthetic", "--name",
                                             "tracker", *session], logs / "tracker.log"))
-    clients.append(ChildProcess("haptic", ["haptic", "--name", "haptic", *session],
-                                logs / "haptic.log"))
+    clients.append(ChildProcess("haptic", ["haptic", "--name", "haptic", "--path", "push",
+                                           *session], logs / "haptic.log"))
     clients.append(ChildProcess("recorder", [
         "record", "-o", str(recording_path(options)), "--server", f"{HOST}:{ports.control}",
         "--port", str(ports.multicast), "--iface", HOST, "--join-timeout",

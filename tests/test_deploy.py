@@ -195,3 +195,4 @@ def test_the_demo_starts_real_dve_command_lines(tmp_path: Path) -> None:
             assert (params["server_host"], params["control_port"]) == ("127.0.0.1", 40001)
         assert (params["session_port"], params["interface"]) == (40000, "127.0.0.1"), child.name
     assert parse_dve(clients[-1].argv).params["http_port"] == 40004
+    assert parse_dve(clients[names.index("haptic")].argv).params["tool_path"] == "push"
