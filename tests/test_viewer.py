@@ -205,6 +205,42 @@ async def test_socket_sends_world_roster_then_frames_only_when_asked() -> None:
         assert len(hub) == 0
 
 
+async def test_many_pages_one_slow_page_drops_and_the_others_do_not() -> None:
+    hub = PageHub()
+
+    async def refuse(command: dict[str, Any]) -> None:
+        raise ViewerCommandError("no commands here")
+
+    async with TestClient(TestServer(viewer_app(hub, refuse))) as http:
+        fast, slow = await http.ws_connect("/ws"), await http.ws_connect("/ws")
+        await _until("both pages", lambda: asyncio.sleep(0, len(hub) == 2), 2.0, 0.01)
+        got: list[int] = []
+        for sequence in range(1, 11):
+            hub.broadcast(_item(sequence))
+            while True:  # the fast page takes every frame and asks for the next
+                message = await fast.receive(1.0)
+                if message.type == WSMsgType.BINARY:
+                    got.append(decode_frame(message.data).sequence)
+                    break
+            await fast.send_str(json.dumps({"type": "next"}))
+            await _until("the fast page's request", lambda: asyncio.sleep(
+                0, any(s.ready for s in hub.slots)), 1.0, 0.01)
+        assert got == list(range(1, 11))
+        slow_frames = []
+        while True:  # the slow page never asked again: one frame, then nothing
+            try:
+                message = await slow.receive(0.2)
+            except TimeoutError:
+                break
+            if message.type == WSMsgType.BINARY:
+                slow_frames.append(decode_frame(message.data).sequence)
+        assert slow_frames == [1]
+        assert sorted(slot.dropped for slot in hub.slots) == [0, 8]  # 2 .. 9 replaced by 10
+        assert all(slot.offered == 10 for slot in hub.slots)
+        await fast.close()
+        await slow.close()
+
+
 # ------------------------------------------------------------------ scene and feed
 
 

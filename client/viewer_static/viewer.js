@@ -304,7 +304,8 @@ function renderList() {
     swatch.className = 'swatch';
     const colour = entity.category === 'avatar'
       ? new THREE.Color().setHSL(hashHue(entity.marking || entity.id), 0.6, 0.55)
-      : new THREE.Color(COLOURS[entity.category] ?? COLOURS.dynamic);
+      : new THREE.Color(entity.category === 'ball' ? BALL_COLOURS[Number(entity.id.split(':')[2]) % BALL_COLOURS.length]
+        : COLOURS[entity.category] ?? COLOURS.dynamic);
     swatch.style.background = `#${colour.getHexString()}`;
     const name = document.createElement('span');
     name.className = 'name';
