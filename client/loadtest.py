@@ -39,6 +39,7 @@ from .loadtest_report import (
     dr_figures,
     failed_requirements,
     held,
+    histogram_quantile,
     knee,
     next_step,
     percentile,
@@ -50,6 +51,7 @@ from .loadtest_report import (
 from .loadtest_server import ServerAddress, ServerWatch, spawn_server, wait_until_answers
 from .loadtest_worker import WorkerPlan
 from .loadtest_world import write_world
+from .world import file_hash
 
 READY_TIMEOUT_S = 60.0
 #: Past the planned end, how long workers get to report and leave before they are killed.
@@ -105,7 +107,7 @@ class LoadTestOptions:
 
 
 def plan_workers(options: LoadTestOptions, host: str, control_port: int, session_group: str,
-                 session_port: int) -> list[WorkerPlan]:
+                 session_port: int, world_hash: str | None = None) -> list[WorkerPlan]:
     """Bots dealt round-robin over the processes, joins spread evenly over the ramp; the
     first ``trackers`` bots track hands, the last ``haptics`` bots hold a haptic tool."""
     n, p = options.clients, min(options.processes, options.clients)
@@ -117,7 +119,7 @@ def plan_workers(options: LoadTestOptions, host: str, control_port: int, session
                        trackers=[i for i in trackers if i % p == w],
                        haptics=[i for i in haptics if i % p == w], frame_hz=options.frame_hz,
                        server_host=host, control_port=control_port, session_group=session_group,
-                       session_port=session_port, seed=options.seed)
+                       session_port=session_port, seed=options.seed, world_hash=world_hash)
             for w in range(p)]
 
 
@@ -149,6 +151,7 @@ class LoadTest:
         self.run = _Run()
         self.faults = {"method": "none", "loss_pct": options.loss_pct,
                        "delay_ms": options.delay_ms}
+        self.world_hash: str | None = None  # of the generated world, when we spawn
 
     # ---------------------------------------------------------------- set-up
     @contextlib.asynccontextmanager
@@ -159,6 +162,7 @@ class LoadTest:
             yield o.server, None
             return
         world = await asyncio.to_thread(write_world, o.out, o.entities, o.prop_kind, o.seed)
+        self.world_hash = file_hash(world)
         profile = o.out / "server-profile.txt" if o.profile_server else None
         with spawn_server(world, o.tick_hz, o.clients + SPARE_SESSIONS, o.out / "server.log",
                           o.server_args, profile) as spawned:
@@ -235,6 +239,19 @@ class LoadTest:
                 rss += process.memory_info().rss / 2**20
         return {"cpu_percent": cpu, "rss_mb": rss}
 
+    def _tick_times(self, sample: dict[str, Any]) -> tuple[float | None, float | None]:
+        """This second's tick p50/p99 (ms) from the histogram's change since the last
+        sample; the StatusReport's (its last 600 ticks) when the metrics did not answer."""
+        earlier = next((s["metrics"] for s in reversed(self.run.server[:-1])
+                        if s.get("metrics")), None)
+        now = sample.get("metrics")
+        if earlier and now and now.get("tick_buckets"):
+            a, b = earlier["tick_buckets"], now["tick_buckets"]
+            p50, p99 = (histogram_quantile(q, a, b) for q in (0.5, 0.99))
+            return (None if p50 is None else p50 * 1e3), (None if p99 is None else p99 * 1e3)
+        status = sample.get("status") or {}
+        return status.get("tick_p50_ms"), status.get("tick_p99_ms")
+
     def _series_row(self, t: float, sample: dict[str, Any], before: dict[str, float]
                     ) -> dict[str, Any]:
         totals = self.run.totals()
@@ -243,9 +260,9 @@ class LoadTest:
         lost = totals["lost"] - before.get("lost", 0.0)
         seen = totals["rx_datagrams"] - before.get("rx_datagrams", 0.0)
         status = sample.get("status") or {}
+        p50, p99 = self._tick_times(sample)
         return {"t": round(t, 2), "connected": totals["connected"],
-                "tick_p50_ms": status.get("tick_p50_ms"), "tick_p99_ms": status.get("tick_p99_ms"),
-                "tick_rate": status.get("tick_rate"),
+                "tick_p50_ms": p50, "tick_p99_ms": p99, "tick_rate": status.get("tick_rate"),
                 "latency_p50_ms": percentile(recent, 50), "latency_p99_ms": percentile(recent, 99),
                 "down_bytes_per_s_per_client":
                     (totals["rx_bytes"] - before.get("rx_bytes", 0.0)) / connected / SAMPLE_S,
@@ -279,7 +296,8 @@ class LoadTest:
         o = self.options
         o.out.mkdir(parents=True, exist_ok=True)
         async with self._server() as (address, pid), self._faults(address) as (control, port):
-            plans = plan_workers(o, address.host, control, address.session_group, port)
+            plans = plan_workers(o, address.host, control, address.session_group, port,
+                                 self.world_hash)
             workers = await self._start_workers(plans)
             self.run.started = time.monotonic()
             readers = [asyncio.create_task(self._read_worker(p)) for p in workers]
@@ -338,24 +356,26 @@ def find_knee(options: LoadTestOptions, step: int | None = None, factor: float =
               max_clients: int = 5000, latency_limit_ms: float | None = None,
               join_rate: float | None = None,
               show: Callable[[dict[str, Any]], None] | None = None,
-              on_step: Callable[[int, bool, dict[str, Any]], None] | None = None
-              ) -> dict[str, Any]:
+              on_step: Callable[[int, bool, dict[str, Any]], None] | None = None,
+              holds: Callable[[dict[str, Any]], bool] | None = None) -> dict[str, Any]:
     """Run with ``options.clients``, then more (``next_step``), until a step does not hold
-    (tick p99 over the budget, loss over 0.1 %, a failed join, or latency over its limit);
-    the report in ``options.out`` is the last step that held, with the knee added. With
-    ``join_rate`` (joins per second) a step's ramp grows with its clients."""
+    (tick p99 over the budget, loss over 0.1 %, a failed join, or latency over its limit;
+    or ``holds(summary)`` false, when given); the report in ``options.out`` is the last
+    step that held, with the knee added. With ``join_rate`` (joins per second) a step's
+    ramp grows with its clients."""
     budget = 1000.0 / options.tick_hz
+    holds = holds or (lambda s: held(s, budget, LOSS_TARGET_PCT, latency_limit_ms))
     step = step or options.clients
     clients, steps, reports = options.clients, [], {}
     while True:
         ramp = max(options.ramp, clients / join_rate) if join_rate else options.ramp
         run = replace(options, clients=clients, ramp=ramp, out=options.out / f"step-{clients}")
         report = run_loadtest(run, show)
-        ok = held(report["summary"], budget, LOSS_TARGET_PCT, latency_limit_ms)
+        ok = holds(report["summary"])
         steps.append({"clients": clients, "held": ok,
                       **{k: report["summary"].get(k) for k in (
                           "tick_p99_ms", "latency_p99_ms", "loss_pct", "join_failures",
-                          "server_cpu_pct", "workers_cpu_pct")}})
+                          "server_cpu_pct", "server_cpu_ms_per_tick", "workers_cpu_pct")}})
         reports[clients] = report
         if on_step is not None:
             on_step(clients, ok, report)

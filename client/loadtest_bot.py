@@ -141,8 +141,8 @@ class LoadBot(Client):
             self._world_hash, self.world = known_world
         started = self.clock()
         await self.start()
-        self.join_s = self.started_at = self.clock()
-        self.join_s -= started
+        self.started_at = self.clock()
+        self.join_s = self.started_at - started
         welcome = self._require_avatar()
         self.own_id = tuple(welcome.avatar)
         here = self.focus.copy()

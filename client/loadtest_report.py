@@ -9,8 +9,9 @@ arithmetic is tested without sockets. Where each figure comes from:
   the upper bound of the highest bucket hit; ``status_tick_p99_ms`` the StatusReport's p99
   over the server's last 600 ticks, start-up included (a cross-check);
 - ``server_cpu_ms_per_tick``: the server process's CPU time (user + system) over the window
-  per published tick: what a tick costs, blind to the time the process waited for a core on
-  a shared machine (the tick times above include that wait);
+  per simulated tick (1/H s of simulated time, so a late tick's catch-up steps count as the
+  ticks they stand for): what a tick costs, blind to the time the process waited for a core
+  on a shared machine (the tick times above include that wait);
 - tick rate: simulation steps per wall second over the window (simulated time x H, catch-up
   steps included: what the fixed-rate tick promises); ``publish_rate`` counts the ticks
   that published; overruns: the server's counter over the window;
@@ -194,8 +195,9 @@ def server_figures(samples: Sequence[Mapping[str, Any]], window: Window, tick_hz
            if s.get("cpu_percent") is not None and first["t"] <= s["t"] <= last["t"]]
     rss = [s["rss_mb"] for s in samples if s.get("rss_mb") is not None]
     out["server_cpu_pct"] = float(np.mean(cpu)) if cpu else None
-    if first.get("cpu_seconds") is not None and last.get("cpu_seconds") is not None and ticks:
-        out["server_cpu_ms_per_tick"] = 1e3 * (last["cpu_seconds"] - first["cpu_seconds"]) / ticks
+    steps = simulated * tick_hz  # catch-up steps included: the work of 1/H s each
+    if first.get("cpu_seconds") is not None and last.get("cpu_seconds") is not None and steps:
+        out["server_cpu_ms_per_tick"] = 1e3 * (last["cpu_seconds"] - first["cpu_seconds"]) / steps
     out["server_rss_mb"] = max(rss) if rss else None
     return out
 
@@ -252,6 +254,24 @@ def worker_figures(usage: Sequence[Mapping[str, float]]) -> dict[str, float | No
         return {"workers_cpu_pct": None, "workers_rss_mb": None}
     return {"workers_cpu_pct": float(np.mean([u["cpu_percent"] for u in usage])),
             "workers_rss_mb": float(max(u["rss_mb"] for u in usage))}
+
+
+def known_figures() -> frozenset[str]:
+    """Every figure name a report's summary has (what ``--require`` may name)."""
+    names = {"tick_hz", "entities", "knee_clients"}
+    for figures in (server_figures([], Window(0.0, 0.0), 30.0), client_figures([], []),
+                    dr_figures([]), worker_figures([])):
+        names.update(figures)
+    return frozenset(names)
+
+
+def check_names(requirements: Sequence[Requirement]) -> None:
+    """Refuse, before any run, a requirement on a figure the report does not have."""
+    known = known_figures()
+    for r in requirements:
+        if r.name not in known:
+            raise RequirementError(f"--require {r}: no figure {r.name!r} "
+                                   f"(known: {', '.join(sorted(known))})")
 
 
 # ---------------------------------------------------------------------- the knee

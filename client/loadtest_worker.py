@@ -50,6 +50,10 @@ class WorkerPlan:
     snapshot_timeout: float = 20.0
     dr_sample_s: float = 2.0
     seed: int = 6
+    #: SHA-256 of the spawned server's generated world (it has no rooms): spares every
+    #: bot matching the Welcome's world; None (a server we did not start): the first
+    #: bot to join matches it and the others reuse that.
+    world_hash: str | None = None
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self)))
@@ -105,6 +109,9 @@ class Worker:
         self.joined: list[LoadBot] = []
         self.errors: dict[int, str] = {}
         self.known_world: tuple[str, LocalWorld] | None = None
+        if plan.world_hash is not None:
+            self.known_world = (plan.world_hash,
+                                LocalWorld(None, None, "the load test's world: no rooms"))
         self._latency_marks: dict[int, int] = {}
 
     def _config(self, index: int) -> ClientConfig:
@@ -122,7 +129,7 @@ class Worker:
         bot = self.bots[index] = LoadBot(self._config(index), role)
         try:
             await bot.start_timed(self.known_world)
-        except (ClientError, OSError) as exc:
+        except Exception as exc:  # one bot failing is a figure, not a crash
             self.errors[index] = f"{type(exc).__name__}: {exc}"
             return
         if self.known_world is None and bot.world is not None:

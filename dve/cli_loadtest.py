@@ -85,13 +85,14 @@ def loadtest_command(server: str | None, spawn_server: bool, metrics_port: int,
     )
     from dve.client.loadtest import find_knee as knee_search
     from dve.client.loadtest_progress import LiveProgress
-    from dve.client.loadtest_report import Requirement, RequirementError
+    from dve.client.loadtest_report import Requirement, RequirementError, check_names
     from dve.client.loadtest_server import ServerAddress, ServerStartError
 
     if server and spawn_server:
         raise click.UsageError("--server and --spawn-server exclude each other")
     try:
         requirements = tuple(Requirement.parse(r) for r in requires)
+        check_names(requirements)
         address = None
         if server:
             parsed = ServerAddress.parse(server, metrics_port)

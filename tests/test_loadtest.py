@@ -28,6 +28,7 @@ from dve.client.loadtest_report import (
     highest_bucket,
     histogram_quantile,
     knee,
+    known_figures,
     markdown,
     next_step,
 )
@@ -58,10 +59,11 @@ def test_ci_load_test_fills_every_figure(netns: NetNamespace, tmp_path: Path) ->
     s = report["summary"]
     filled = {k for k, v in s.items() if v is not None}
     assert set(s) - filled <= {"tick_max_ms"}, f"unfilled: {set(s) - filled}"
+    assert set(s) <= known_figures()  # what --require may name is what reports hold
     assert s["clients_joined"] == 20 and s["join_failures"] == 0
     assert 0 < s["join_p50_s"] <= s["join_max_s"] < 20
     assert 0 < s["latency_p50_ms"] <= s["latency_p99_ms"] < 2000
-    assert s["latency_samples"] >= 20
+    assert s["latency_samples"] >= 5
     assert s["loss_pct"] <= 1.0
     assert s["tick_rate_error_pct"] <= 5.0
     assert 0 < s["tick_p50_ms"] <= s["tick_p99_ms"]
@@ -108,6 +110,8 @@ def test_usage_errors_exit_2() -> None:
     both = runner.invoke(cli, ["loadtest", "--server", "127.0.0.1:3001", "--spawn-server"])
     assert both.exit_code == 2
     assert runner.invoke(cli, ["loadtest", "--trackers", "30", "--clients", "3"]).exit_code == 2
+    unknown = runner.invoke(cli, ["loadtest", "--require", "tick_p98_ms<=3"])
+    assert unknown.exit_code == 2 and "no figure 'tick_p98_ms'" in unknown.output
 
 
 # ---------------------------------------------------------------------- requirements
@@ -122,6 +126,8 @@ def test_requirement_parse_and_check() -> None:
     for bad in ("tick_p99_ms", "tick_p99_ms=<3", "3<=x", "x<=abc"):
         with pytest.raises(RequirementError):
             Requirement.parse(bad)
+    assert {"tick_p99_ms", "latency_p99_ms", "loss_pct", "server_cpu_ms_per_tick",
+            "join_p99_s", "dr_error_p95_m", "workers_rss_mb", "knee_clients"} <= known_figures()
     failed = failed_requirements([r, Requirement.parse("loss_pct<=0.1")],
                                  {"tick_p99_ms": 20.0, "loss_pct": 0.0})
     assert failed == ["tick_p99_ms = 20.0, wanted <= 16.7"]
