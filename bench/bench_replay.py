@@ -215,7 +215,7 @@ async def _record_replay(path: Path, out: Path, seconds: float
         recorded += int(((chunk.flags & FLAG_UNICAST) == 0).sum())
     drops = int(output.rsplit("kernel drops ", 1)[-1].split(")")[0].split(";")[0]) \
         if "kernel drops" in output else -1
-    return stats.records, recorded, drops, stats.pdus / max(1e-9, stats.wall_seconds)
+    return stats.records, recorded, drops, stats.pdus / seconds  # a 1x replay of `seconds`
 
 
 def _realtime(on: bool) -> bool:

@@ -363,7 +363,7 @@ class Replayer:
         self._seek_to: int | None = None
         self._changed = asyncio.Event()
         self._sock: socket.socket | None = None
-        self._targets: dict[tuple[int, int], tuple[str, int]] = {}
+        self._targets: dict[int, tuple[str, int]] = {}  # packed group and port
         #: True once :meth:`run` has returned (the viewer polls it).
         self.done = False
         self.server: ReplayServer | None = None
@@ -601,19 +601,23 @@ class Replayer:
                       event_records(chunk, pdus))
 
     def _addresses(self, chunk: RecordChunk) -> list[tuple[str, int]]:
+        """Each record's destination: its group (a unicast one goes to the session group),
+        resolved once per distinct (group, port) of the chunk."""
         if self.options.destination is not None:
             return [self.options.destination] * len(chunk)
+        pairs = (chunk.dst_addr.astype(np.int64) << 16) | chunk.dst_port
+        unique, which = np.unique(pairs, return_inverse=True)
         targets = self._targets
-        out = []
         session = (self.header.session_group, self.header.session_port)
-        for pair in zip(chunk.dst_addr.tolist(), chunk.dst_port.tolist(), strict=True):
+        resolved = []
+        for pair in unique.tolist():
             target = targets.get(pair)
             if target is None:
-                address = ipv4_str(pair[0])
-                multicast = int(pair[0]) >> 28 == 0xE
-                target = targets[pair] = (address, pair[1]) if multicast else session
-            out.append(target)
-        return out
+                address, port = pair >> 16, pair & 0xFFFF
+                target = targets[pair] = (ipv4_str(address), port) if address >> 28 == 0xE \
+                    else session
+            resolved.append(target)
+        return [resolved[i] for i in which.tolist()]
 
     async def _send(self, batch: _Batch) -> int | None:
         """Send a prepared chunk on time; returns a seek target if one interrupted it."""

@@ -274,15 +274,6 @@ def gather(payload: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> np.n
     return np.frombuffer(joined, np.uint8)
 
 
-def concat_chunks(chunks: list[RecordChunk]) -> RecordChunk:
-    """One chunk holding the records of several, in order."""
-    columns = {
-        name: np.concatenate([getattr(c, name) for c in chunks]).astype(code)
-        for name, code in RECORD_COLUMNS
-    }
-    return RecordChunk(**columns, payload=np.concatenate([c.payload for c in chunks]))
-
-
 def _frame(kind: int, body: bytes) -> bytes:
     return _CHUNK_HEAD.pack(CHUNK_MAGIC, kind, b"", len(body), zlib.crc32(body)) + body
 
@@ -508,13 +499,19 @@ def repaired(data: Any) -> tuple[bytes, SessionScan]:
     found = scan(view)
     _, start = decode_header(view)
     out = bytearray(view[:start])
-    entries = found.chunks.copy()
+    kept = []
     for i, offset in enumerate(found.chunks["offset"].tolist()):
-        body = read_chunk(view, offset, KIND_RECORDS)
-        entries["offset"][i] = len(out)
+        try:  # a closed file's index names chunks that were not checked yet
+            body = read_chunk(view, offset, KIND_RECORDS)
+        except DamagedChunk as exc:
+            found.damage.append(Damage(offset, 0, f"damaged chunk: {exc.args[0]}"))
+            continue
+        entry = found.chunks[i].copy()
+        entry["offset"] = len(out)
+        kept.append(entry)
         out += view[offset : offset + CHUNK_HEAD_SIZE + len(body)]
     index_offset = len(out)
-    out += encode_index(entries)
+    out += encode_index(np.array(kept, INDEX_DTYPE) if kept else np.zeros(0, INDEX_DTYPE))
     out += encode_trailer(index_offset)
     return bytes(out), found
 
@@ -591,6 +588,8 @@ class SessionEncoder:
         """A whole chunk of records given as columns (the synthetic-session fast path)."""
         if not len(records):
             return b""
+        if (np.diff(records.time_ns.astype(np.int64)) < 0).any():  # several sockets
+            records = records.take(np.argsort(records.time_ns, kind="stable"))
         data = encode_record_chunk(records)
         self.entries.append(
             (int(records.time_ns.min()), int(records.time_ns.max()), self.written, len(records))
@@ -654,8 +653,12 @@ def index_pdus(chunk: RecordChunk, max_parts: int = 512) -> PduIndex:
     """Walk the length fields of every datagram at once: one numpy pass per PDU position.
 
     The loop runs over the position of a PDU within its datagram (a bundle holds a few
-    dozen at most), never over records.
+    dozen at most), never over records. A chunk of nothing but 144-byte PDUs (what the
+    server's Entity State bundles are) is recognised in one step.
     """
+    fixed = _fixed_size_bundles(chunk)
+    if fixed is not None:
+        return fixed
     payload = chunk.payload
     n = len(chunk)
     starts = chunk.starts
@@ -690,13 +693,45 @@ def index_pdus(chunk: RecordChunk, max_parts: int = 512) -> PduIndex:
     start = np.concatenate(offsets)
     length = np.concatenate(lengths)
     keep = valid[record]
-    order = np.lexsort((start[keep], record[keep]))
+    order = np.argsort(start[keep], kind="stable")  # payload order is record order
     return PduIndex(record[keep][order], start[keep][order], length[keep][order], valid)
+
+
+def _fixed_size_bundles(chunk: RecordChunk) -> PduIndex | None:
+    """The PDU index when every datagram is whole 144-byte PDUs, else None.
+
+    Records are contiguous and each a multiple of 144 bytes long, so the payload tiles
+    into 144-byte rows that never straddle two datagrams; if every row's length field
+    says 144, walking the length fields would find exactly these rows.
+    """
+    payload, n = chunk.payload, len(chunk)
+    if not n or len(payload) % ESPDU_SIZE or (chunk.length % ESPDU_SIZE).any():
+        return None
+    rows = payload.reshape(-1, ESPDU_SIZE)
+    if not ((rows[:, 8] == 0) & (rows[:, 9] == ESPDU_SIZE)).all():
+        return None
+    count = len(rows)
+    return PduIndex(
+        np.repeat(np.arange(n), chunk.length // ESPDU_SIZE),
+        np.arange(0, count * ESPDU_SIZE, ESPDU_SIZE),
+        np.full(count, ESPDU_SIZE, np.int64),
+        np.ones(n, bool),
+    )
 
 
 def byte_columns(payload: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
     """(m, width) bytes of ``payload`` at each start (a gather, no Python loop)."""
     return payload[starts[:, None] + np.arange(width)]
+
+
+def espdu_rows(payload: np.ndarray, starts: np.ndarray, columns: slice = slice(None)
+               ) -> np.ndarray:
+    """Bytes ``columns`` of the 144-byte PDUs at ``starts``: rows of a (k, 144) view of the
+    payload when every start is a multiple of 144 (the usual case), a gather otherwise."""
+    if len(payload) % ESPDU_SIZE == 0 and not (starts % ESPDU_SIZE).any():
+        return payload.reshape(-1, ESPDU_SIZE)[starts // ESPDU_SIZE, columns]
+    first, stop, _ = columns.indices(ESPDU_SIZE)
+    return byte_columns(payload, starts + first, stop - first)
 
 
 def entity_state_starts(
@@ -708,7 +743,8 @@ def entity_state_starts(
     payload = chunk.payload
     pick = (pdus.types(payload) == _ESPDU) & (pdus.length == ESPDU_SIZE)
     starts = pdus.start[pick]
-    return packed_entity_keys(byte_columns(payload, starts + 12, 6), 0), starts, pdus.record[pick]
+    ids = espdu_rows(payload, starts, slice(12, 18))
+    return packed_entity_keys(ids, 0), starts, pdus.record[pick]
 
 
 def entity_state_rows(
@@ -716,7 +752,7 @@ def entity_state_rows(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Like :func:`entity_state_starts` with each PDU's (m, 144) bytes instead of offsets."""
     keys, starts, records = entity_state_starts(chunk, pdus)
-    return keys, byte_columns(chunk.payload, starts, ESPDU_SIZE), records
+    return keys, espdu_rows(chunk.payload, starts), records
 
 
 def latest_rows(
@@ -725,7 +761,7 @@ def latest_rows(
     """The last PDU of each key (sorted keys, (k, 144) bytes): only those are gathered."""
     unique, first = np.unique(keys[::-1], return_index=True)
     picked = starts[len(keys) - 1 - first]
-    return unique, byte_columns(payload, picked, ESPDU_SIZE)
+    return unique, espdu_rows(payload, picked)
 
 
 def event_records(chunk: RecordChunk, pdus: PduIndex | None = None) -> np.ndarray:

@@ -227,6 +227,11 @@ async def test_record_replay_inspect_export(netns, tmp_path: Path) -> None:
     assert again.returncode == 0 and f"replayed {killed.records - _unicast(killed_path)} " \
         "datagrams" in again.stdout, again.stdout + again.stderr
 
+    fixed = subprocess.run([*PYTHON, "record", "--repair", str(killed_path)],
+                           capture_output=True, text=True, timeout=60)
+    assert fixed.returncode == 0 and f"{killed.records} records indexed" in fixed.stdout, fixed
+    assert scan(killed_path.read_bytes()).closed
+
     # pcap round trip: every PDU a datagram tshark decodes as DIS, replayed back unchanged
     pcap = tmp_path / "live.pcap"
     exported = subprocess.run([*PYTHON, "export", str(live_path), "--pcap", str(pcap)],

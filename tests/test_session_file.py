@@ -86,7 +86,8 @@ def test_records_round_trip_closed_and_unclosed(chunks, close) -> None:
     data = _file(chunks, close)
     found = scan(data)
     assert found.closed is close and not found.damage
-    assert _records(data) == [r for chunk in chunks for r in chunk]
+    # the writer keeps each chunk in time order (a stable sort of what it was given)
+    assert _records(data) == [r for chunk in chunks for r in sorted(chunk, key=lambda r: r[0])]
 
 
 def test_header_round_trip_keeps_plan_snapshot_and_times() -> None:
@@ -166,6 +167,15 @@ def test_repair_rebuilds_the_index_of_a_killed_or_damaged_file() -> None:
     again = scan(fixed)
     assert again.closed and not again.damage
     assert _records(fixed) == chunks[0]
+
+
+def test_repair_drops_a_damaged_chunk_that_a_closed_file_still_indexes() -> None:
+    data = _file([[(1, 1, 2, 3, 4, b"abc" * 30, 0)], [(5, 1, 2, 3, 4, b"xyz" * 30, 0)]])
+    flipped = bytearray(data)
+    flipped[int(scan(data).chunks["offset"][0]) + CHUNK_HEAD_SIZE + 10] ^= 1
+    fixed, found = repaired(bytes(flipped))
+    assert len(found.damage) == 1 and scan(fixed).closed
+    assert [r[5] for r in _records(fixed)] == [b"xyz" * 30]
 
 
 def test_periodic_index_chunks_are_walked_over() -> None:
