@@ -158,7 +158,8 @@ class Client:
         now = self.clock()
         out = self.stats.summary(now, now - self.remote.table.last_update)
         out["rtt"] = self.session.rtt if self.session.rtt is not None else -1.0
-        out["groups"] = float(len(self.membership.subscribed())) if self.membership else 0.0
+        cells = self.membership is not None and self.session.multicast  # none in relay mode
+        out["groups"] = float(len(self.membership.subscribed())) if cells else 0.0
         out["nacks"] = float(self.recovery.nacks_sent())
         out["duplicates"] = float(self.recovery.duplicates())
         out["relay"] = 0.0 if self.session.multicast else 1.0

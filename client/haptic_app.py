@@ -35,7 +35,7 @@ from .haptic_keyboard import HELP, TerminalDevice
 from .terminal_input import terminal_input
 
 Vec3 = tuple[float, float, float]
-HOVER = 0.03  # m above the surface where a stroke starts
+HOVER = 0.03  # m between the surface and the tool tip where a stroke starts
 
 
 @dataclass(frozen=True)
@@ -79,21 +79,24 @@ def pick_crate(world: LoadedWorld, name: str | None = None) -> Crate:
                  (float(half[0]), float(half[1]), float(half[2])))
 
 
-def default_target(client: Client, crate: str | None = None) -> Vec3:
-    """Just above the lightest (or the named) crate's top."""
+def default_target(client: Client, crate: str | None = None,
+                   tip_radius: float = HapticSettings.tip_radius) -> Vec3:
+    """Where the tool tip (of ``tip_radius``) hovers just above the lightest (or the named)
+    crate's top."""
     world = client.world.loaded if client.world else None
     if world is None:
         raise ClientError("the server's world is unknown here: give --at X,Y,Z or --world")
     box = pick_crate(world, crate)
     x, y, z = box.centre
-    return (x, y, z + box.half_extents[2] + HOVER)
+    return (x, y, z + box.half_extents[2] + tip_radius + HOVER)
 
 
 def make_device(options: HapticOptions, client: Client) -> HapticDevice:
     if options.driver == "udp":
         return UdpBridgeDevice(options.udp_port, options.config.interface)
     if options.driver == "keyboard":
-        return TerminalDevice(options.at or default_target(client, options.crate))
+        return TerminalDevice(options.at or default_target(client, options.crate,
+                                                           options.settings.tip_radius))
     if options.driver != "virtual":
         raise ClientError(f"unknown haptic driver {options.driver!r}: virtual, keyboard or udp")
     if options.path == "push":
@@ -104,7 +107,7 @@ def make_device(options: HapticOptions, client: Client) -> HapticDevice:
             raise ClientError("the server's world is unknown here: give --world")
         box = pick_crate(world, options.crate)
         return VirtualDevice(push_path(box.centre, box.half_extents))
-    target = options.at or default_target(client, options.crate)
+    target = options.at or default_target(client, options.crate, options.settings.tip_radius)
     if options.path == "press":
         return VirtualDevice(press_path(target, depth=options.depth))
     if options.path == "circle":

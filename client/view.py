@@ -31,6 +31,7 @@ def stats_line(summary: dict[str, float]) -> str:
         f"rtt={summary['rtt'] * 1e3:.1f}ms groups={summary['groups']:.0f} "
         f"nacks={summary['nacks']:.0f} resyncs={summary['resyncs']:.0f} "
         f"dropped={summary['dropped']:.0f} rejoins={summary['rejoins']:.0f}"
+        + (" relay" if summary.get("relay") else "")
     )
 
 

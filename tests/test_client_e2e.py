@@ -80,6 +80,7 @@ async def test_server_two_avatars_tracker_and_haptic(netns: NetNamespace,
         )
         watcher.cancel()
         tracker_stats, haptic_stats = results[2], results[3]
+        assert not [c.relay_reason for c in clients if c.relayed]  # multicast works here
         assert not missing, missing[:5]
         assert len(worst) > 50 and max(worst) < THRESHOLD, max(worst)
         assert tracker_stats.published > 100 and haptic_stats.servo.ticks > 5000

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import os
+import select
 import termios
 import time
 
@@ -129,8 +130,10 @@ async def test_the_terminal_is_restored_whatever_happens() -> None:
                 await asyncio.sleep(0.01)
             raise RuntimeError("boom")
         assert termios.tcgetattr(slave) == before
-        written = os.read(master, 1024)
-        assert written.startswith(MOUSE_ON) and written.endswith(MOUSE_OFF)
+        written = b""
+        while select.select([master], [], [], 1.0)[0] and not written.endswith(MOUSE_OFF):
+            written += os.read(master, 1024)
+        assert written == MOUSE_ON + MOUSE_OFF
     finally:
         os.close(master)
         os.close(slave)
