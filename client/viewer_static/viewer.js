@@ -22,6 +22,7 @@ const BALL_COLOURS = [0xe4572e, 0x29c4a9, 0xf3c623, 0x4f8fe6, 0xb86bd8];
 const $ = (id) => document.getElementById(id);
 const state = {
   world: null, roster: [], rosterVersion: -1, objects: [], rows: new Map(), pending: null,
+  pendingRoster: null, hands: [],
   frames: 0, dropped: 0, lastSequence: -1, stats: new Float32Array(7), follow: null,
   lastFocus: null, connected: false, play: null, cellsKey: '', lastDom: 0, time: 0,
 };
@@ -427,6 +428,7 @@ function applyFrame(frame) {
   if (b['cell'] && state.world) showCells(b['cell'].data, state.world.cell_size);
   showFlashes(b['hits'].data, b['hits'].rows);
   const pos = b['pos '], rot = b['rot '];
+  state.frameRoster = frame.roster;
   if (frame.roster !== state.rosterVersion || pos.rows !== state.objects.length) return;
   state.positions = pos.data;
   for (let i = 0; i < pos.rows; i++) {
@@ -527,7 +529,7 @@ function connect() {
     if (typeof event.data === 'string') {
       const message = JSON.parse(event.data);
       if (message.type === 'world') showWorld(message);
-      else if (message.type === 'roster') showRoster(message);
+      else if (message.type === 'roster') state.pendingRoster = message; // drawn with its frame
       else if (message.type === 'error') console.warn('viewer:', message.message);
       return;
     }
@@ -544,6 +546,11 @@ function connect() {
 function animate(now) {
   requestAnimationFrame(animate);
   if (state.pending) {
+    // a new roster's objects appear with the first frame that places them, never at the origin
+    if (state.pendingRoster && state.pending.roster === state.pendingRoster.version) {
+      showRoster(state.pendingRoster);
+      state.pendingRoster = null;
+    }
     applyFrame(state.pending);
     state.pending = null;
     send({ type: 'next' });
@@ -559,6 +566,8 @@ function animate(now) {
 window.dveViewer = {
   get entityCount() { return state.roster.length; },
   get frames() { return state.frames; },
+  get rosterVersion() { return state.rosterVersion; },
+  get frameRoster() { return state.frameRoster; },
   get dropped() { return state.dropped; },
   get connected() { return state.connected; },
   get worldName() { return state.world ? state.world.name : null; },
