@@ -34,10 +34,6 @@ class LatestFrameSlot(Generic[Item]):
         self.dropped = 0  # items replaced before the page asked for them
 
     @property
-    def waiting(self) -> bool:
-        return self._item is not None
-
-    @property
     def ready(self) -> bool:
         """The page has asked for a frame and none is waiting for it."""
         return self._credits > 0 and self._item is None and not self.closed
