@@ -388,8 +388,8 @@ function showFlashes(block, rows) {
     const fade = Math.max(0, 1 - age / FLASH_S);
     flash.visible = fade > 0;
     flash.position.set(block[o], block[o + 1], block[o + 2]);
-    flash.scale.setScalar((0.12 + Math.min(strength, 4) * 0.08) * (1 + 2.5 * (1 - fade)));
-    flash.material.opacity = 0.9 * fade;
+    flash.scale.setScalar((0.08 + Math.min(strength, 4) * 0.04) * (1 + 1.5 * (1 - fade)));
+    flash.material.opacity = 0.7 * fade;
   }
 }
 
