@@ -47,6 +47,7 @@ class PageHub:
         self.slots: set[LatestFrameSlot[FeedItem]] = set()
         self.rejected: Counter[str] = Counter()
         self.pages_seen = 0
+        self._dropped_by_gone = 0  # frames the pages that left had dropped
 
     def __len__(self) -> int:
         return len(self.slots)
@@ -58,7 +59,9 @@ class PageHub:
         return slot
 
     def detach(self, slot: LatestFrameSlot[FeedItem]) -> None:
-        self.slots.discard(slot)
+        if slot in self.slots:
+            self.slots.discard(slot)
+            self._dropped_by_gone += slot.dropped
         slot.close()
 
     def wanted(self) -> bool:
@@ -70,7 +73,8 @@ class PageHub:
             slot.put(item)
 
     def dropped(self) -> int:
-        return sum(slot.dropped for slot in self.slots)
+        """Frames dropped for slow pages, those gone included."""
+        return self._dropped_by_gone + sum(slot.dropped for slot in self.slots)
 
 
 async def _send_items(ws: web.WebSocketResponse, slot: LatestFrameSlot[FeedItem]) -> None:

@@ -239,6 +239,8 @@ async def test_many_pages_one_slow_page_drops_and_the_others_do_not() -> None:
         assert all(slot.offered == 10 for slot in hub.slots)
         await fast.close()
         await slow.close()
+        await _until("both pages gone", lambda: asyncio.sleep(0, not len(hub)), 2.0, 0.01)
+        assert hub.dropped() == 8 and hub.pages_seen == 2  # counts outlive the pages
 
 
 # ------------------------------------------------------------------ scene and feed
