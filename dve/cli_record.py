@@ -178,8 +178,8 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
     ends = [t for t in to if not is_destination(t)] + ([until] if until else [])
     if len(destinations) > 1 or len(ends) > 1:
         raise click.UsageError("give at most one end time and one ADDR:PORT destination")
+    head = _runtime(lambda: open_source(source, capture_port).header)  # a bad file: exit 1
     try:
-        head = open_source(source, capture_port).header
         destination = _host_port(destinations[0], 3000) if destinations else None
         interactive = not quiet and sys.stdout.isatty()
         options = ReplayOptions(
