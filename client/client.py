@@ -449,8 +449,8 @@ class Client:
 
     def _check_multicast(self, now: float) -> None:
         """Raise :class:`_RelayNeeded` when the probe finds the joined groups silent."""
-        if self.config.multicast != "auto" or not self.session.multicast:
-            return
+        if self.config.multicast != "auto" or not self.session.multicast or not self.probe.pending:
+            return  # checked once per session: nothing to compute once multicast was heard
         position = self.remote.table.state.position
         in_view = bool(len(position)) and bool(
             (np.linalg.norm(position - self.focus, axis=1) <= self.config.view_radius).any())

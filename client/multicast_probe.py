@@ -33,6 +33,11 @@ class MulticastProbe:
         """No probe (relay mode, or the session is gone)."""
         self.deadline = None
 
+    @property
+    def pending(self) -> bool:
+        """Started and no verdict yet: the caller should keep asking :meth:`overdue`."""
+        return self.deadline is not None and not self.heard
+
     def hear(self) -> None:
         """A valid datagram arrived on a multicast group: multicast works."""
         self.heard = True
@@ -43,7 +48,7 @@ class MulticastProbe:
         While nothing is due (no heartbeat echo yet, nothing in view) the window restarts,
         so it always measures silence that the server's heartbeats would have broken.
         """
-        if self.heard or self.deadline is None:
+        if not self.pending:
             return False
         if not due:
             self.deadline = max(self.deadline, now + self.window)

@@ -244,11 +244,11 @@ async def test_tool_pushes_a_crate_the_observer_sees_move(netns: NetNamespace,
 
             # the stroke dve haptic runs with no options: push along +x, over, push back
             device = VirtualDevice(push_path(crate.centre, crate.half_extents))
-            stats = await run_haptic(hand, device, HapticSettings(), duration=5.0,
+            stats = await run_haptic(hand, device, HapticSettings(), duration=7.0,
                                      on_publish=watch)
             moved = np.array(seen) - crate.centre[0]
             assert moved.max() > 0.1, moved.max()  # pushed along +x, as the observer sees it
-            assert moved[-1] < moved.max() - 0.05  # and on its way back
+            assert moved[-1] < moved.max() - 0.05, moved[-1]  # and back (from 5 to 6.5 s)
             assert stats.contacts > 0 and stats.peak_local_force > 0.5  # felt it locally
             assert stats.feedbacks > 0  # and the server reported the coupling's pull
     finally:

@@ -46,9 +46,11 @@ def test_probe_waits_for_due_traffic_only() -> None:
     assert not probe.overdue(4.9, due=True)
     assert probe.overdue(5.0, due=True)  # 2 s of due silence
     assert not probe.overdue(6.0, due=True)  # one verdict per session
+    assert not probe.pending
     probe.start(10.0)
+    assert probe.pending
     probe.hear()
-    assert not probe.overdue(20.0, due=True)  # multicast heard: never overdue
+    assert not probe.pending and not probe.overdue(20.0, due=True)  # heard: never overdue
     with pytest.raises(ValueError):
         MulticastProbe(0.0)
 
