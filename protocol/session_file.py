@@ -808,6 +808,10 @@ def chunk_from_datagrams(
 # --------------------------------------------------------------------------- state at a time
 
 
+#: Entity State rows a SessionState collects before it merges them into its table.
+MERGE_ROWS = 65536
+
+
 class SessionState:
     """What a late joiner needs at some point of a session: each entity's latest Entity
     State PDU, the last sequence per event channel and the owners.
@@ -823,19 +827,13 @@ class SessionState:
         #: entity key -> (owner site, owner application)
         self.owners: dict[int, tuple[int, int]] = {}
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_rows = 0
         if start is not None:
             rows = np.frombuffer(start.states, np.uint8).reshape(-1, ESPDU_SIZE)
-            self._pending.append((packed_entity_keys(rows), rows))
+            self.add_states(packed_entity_keys(rows), rows)
             self.channels.update(start.channels)
             for site, app, entity, owner_site, owner_app in start.owners.tolist():
                 self.owners[(site << 32) | (app << 16) | entity] = (owner_site, owner_app)
-
-    def copy(self) -> SessionState:
-        twin = SessionState()
-        self._merge()
-        twin.keys, twin.rows = self.keys, self.rows
-        twin.channels, twin.owners = dict(self.channels), dict(self.owners)
-        return twin
 
     def update(self, chunk: RecordChunk, pdus: PduIndex | None = None) -> None:
         """Follow the records of ``chunk`` (in order)."""
@@ -850,6 +848,9 @@ class SessionState:
         """Entity State PDUs (packed keys, (m, 144) bytes), later ones winning."""
         if len(keys):
             self._pending.append((keys, rows))
+            self._pending_rows += len(keys)
+            if self._pending_rows > max(MERGE_ROWS, 2 * len(self.keys)):
+                self._merge()  # bounded memory: a long replay nobody joins stays small
 
     def apply_event(self, datagram: bytes) -> tuple[int, int] | None:
         """Follow one EventSequence + event datagram; its (channel, sequence), or None for
@@ -883,6 +884,7 @@ class SessionState:
         keys = np.concatenate([self.keys, *(k for k, _ in self._pending)])
         rows = np.concatenate([self.rows, *(r for _, r in self._pending)])
         self._pending = []
+        self._pending_rows = 0
         # the last occurrence of each key wins: unique on the reversed arrays
         unique, first = np.unique(keys[::-1], return_index=True)
         self.keys = unique

@@ -226,3 +226,14 @@ def test_state_follows_states_events_and_removals() -> None:
     assert locations.tolist() == [100.0, 101.0, 3.0]
     assert state.channels == {0: 4}
     assert state.start_state(20.0).entities == 3
+
+
+def test_state_merges_as_it_goes_so_a_long_session_stays_small() -> None:
+    from dve.protocol.session_file import MERGE_ROWS
+
+    state = SessionState()
+    rows = np.frombuffer(_states(4), np.uint8).reshape(-1, 144)
+    keys = np.arange(4, dtype=np.int64)
+    for _ in range(MERGE_ROWS // 4 + 10):
+        state.add_states(keys, rows)
+    assert len(state._pending) < 20 and len(state.keys) == 4
