@@ -12,6 +12,8 @@ from typing import Any
 
 import click
 
+from dve.client.multicast_probe import DEFAULT_WINDOW as PROBE_WINDOW
+
 
 def _vec(text: str | None) -> tuple[float, float, float] | None:
     if text is None:
@@ -45,7 +47,7 @@ def session_options(command: Callable[..., Any]) -> Callable[..., Any]:
                           "off: relay only."),
         click.option("--relay", is_flag=True, help="Same as --multicast off."),
         click.option("--multicast-probe", type=click.FloatRange(min=0.0, min_open=True),
-                     default=6.0, show_default=True,
+                     default=PROBE_WINDOW, show_default=True,
                      help="Seconds of silence on the joined groups that prove multicast "
                           "unavailable (auto)."),
         click.option("--secret", envvar="DVE_SECRET",
@@ -212,7 +214,8 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
               help="The virtual tool's stroke: push a crate to and fro, press down, circle.")
 @click.option("--crate", help="The crate to push or press (default: the world's lightest).")
 @click.option("--at", metavar="X,Y,Z",
-              help="Where a press or circle stroke starts (default: above the crate).")
+              help="Where a press or circle stroke, or the keyboard's tool, starts "
+                   "(default: above the crate).")
 @click.option("--depth", type=click.FloatRange(min=0.0), default=0.05, show_default=True,
               help="How far the press stroke goes down, metres.")
 @click.option("--rate", type=click.FloatRange(min=100.0, max=4000.0), default=1000.0,
