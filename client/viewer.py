@@ -16,13 +16,14 @@ import asyncio
 import contextlib
 import signal
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from aiohttp import web
 
 from .client import Client
 from .config import ClientConfig
+from .errors import ClientError
 from .view import stats_line
 from .viewer_feed import ViewerFeed
 from .viewer_http import PageHub, ViewerCommandError, viewer_app
@@ -42,6 +43,19 @@ class ViewerOptions:
     duration: float | None = None
     stats_interval: float = 5.0
     replay: str | None = None  # a recording (.dvr or pcap) to replay instead of a server
+
+
+class ViewerError(ClientError):
+    """Settings the viewer cannot work with."""
+
+
+def observer_config(config: ClientConfig) -> ClientConfig:
+    """The viewer needs multicast: the server relays Entity State only around an avatar,
+    and the viewer has none, so ``auto`` (which may fall back to the relay) becomes ``on``."""
+    if config.multicast == "off":
+        raise ViewerError("the viewer needs multicast: the server relays no Entity State to "
+                          "a client without an avatar (drop --relay / --multicast off)")
+    return replace(config, multicast="on")
 
 
 def _vector(command: dict[str, Any], key: str) -> tuple[float, float, float]:
@@ -64,7 +78,7 @@ class Viewer:
         self.url = ""
         self.stop = asyncio.Event()
         self._view: ViewMembership | None = None
-        self._join(options.config)
+        self._join(observer_config(options.config))
 
     def _join(self, config: ClientConfig) -> None:
         """The client (and its feed) for ``config``; a replay's server is known only once
@@ -104,7 +118,8 @@ class Viewer:
         try:
             if self.replay is not None:
                 control = await self.replay.start()
-                self._join(self.replay.client_config(self.options.config, control))
+                self._join(self.replay.client_config(observer_config(self.options.config),
+                                                     control))
             return await self._serve()
         finally:
             if self.replay is not None:

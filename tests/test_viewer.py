@@ -243,6 +243,14 @@ async def test_many_pages_one_slow_page_drops_and_the_others_do_not() -> None:
         assert hub.dropped() == 8 and hub.pages_seen == 2  # counts outlive the pages
 
 
+def test_the_viewer_insists_on_multicast() -> None:
+    from dve.client.viewer import ViewerError, observer_config
+
+    assert observer_config(ClientConfig(multicast="auto")).multicast == "on"
+    with pytest.raises(ViewerError, match="needs multicast"):
+        observer_config(ClientConfig(multicast="off"))
+
+
 # ------------------------------------------------------------------ scene and feed
 
 
