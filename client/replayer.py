@@ -645,17 +645,11 @@ class Replayer:
                 return target
             if self.options.rewrite_timestamps and absolute is not None:
                 self._stamp(batch, stamp_pos, absolute, k, m)
-            for a, b, target in zip(batch.starts[k:m], batch.ends[k:m], batch.addresses[k:m],
-                                    strict=True):
-                while True:
-                    try:
-                        sock.sendto(view[a:b], target)
-                        break
-                    except (BlockingIOError, InterruptedError):
-                        await asyncio.sleep(0.0002)
-                    except OSError as exc:
-                        raise ReplayError(f"cannot send to {target[0]}:{target[1]}: "
-                                          f"{exc.strerror or exc}") from exc
+            i = k
+            while i < m:  # a full send buffer only pauses the loop; then it goes on at i
+                i = _send_range(sock, view, batch, i, m)
+                if i < m:
+                    await asyncio.sleep(0.0002)
             self._follow(batch, k, m)
             self.stats.records += m - k
             self.stats.pdus += int(batch.pdu_count[k:m].sum())
@@ -935,6 +929,25 @@ class ReplayServer:
             self.replayer._sock.sendto(stop.encode(), target)
         for session in list(self.sessions):
             self.sessions.drop(session)
+
+
+def _send_range(sock: socket.socket, view: memoryview, batch: _Batch, k: int, m: int) -> int:
+    """Send records [k, m) as fast as the socket takes them; the index where a full send
+    buffer stopped it (m when all went)."""
+    sendto = sock.sendto
+    i = k
+    try:
+        for a, b, target in zip(batch.starts[k:m], batch.ends[k:m], batch.addresses[k:m],
+                                strict=True):
+            sendto(view[a:b], target)
+            i += 1
+    except (BlockingIOError, InterruptedError):
+        return i
+    except OSError as exc:
+        target = batch.addresses[i]
+        raise ReplayError(f"cannot send to {target[0]}:{target[1]}: {exc.strerror or exc}"
+                          ) from exc
+    return m
 
 
 @contextlib.contextmanager
