@@ -12,7 +12,7 @@ const FLASH_S = 0.6;
 const MAX_FLASHES = 64;
 const FOCUS_STEP = 2.0; // m the camera target moves before the viewer's interest follows
 const DOM_PERIOD_MS = 250;
-const STAT = { entities: 0, pdus: 1, ageMean: 2, ageMax: 3, bytes: 4, groups: 5, rtt: 6 };
+const STAT = { pdus: 1, ageMean: 2, ageMax: 3, groups: 5 }; // columns of the stat block
 const COLOURS = {
   static: 0xb0644e, ground: 0x3d4a3c, kinematic: 0x6fa8dc, crate: 0xc8924f, barrel: 0x7d5230,
   hand: 0xf1c7a0, tool: 0xff3ea5, dynamic: 0x9aa0a6, mesh: 0x8e9196,
@@ -381,10 +381,11 @@ for (let i = 0; i < MAX_FLASHES; i++) {
   scene.add(flash);
 }
 function showFlashes(block, rows) {
+  const first = Math.max(0, rows - MAX_FLASHES); // rows run oldest to newest: show the newest
   for (let i = 0; i < MAX_FLASHES; i++) {
     const flash = flashes[i];
-    if (i >= rows) { flash.visible = false; continue; }
-    const o = i * 5, age = block[o + 3], strength = block[o + 4];
+    if (first + i >= rows) { flash.visible = false; continue; }
+    const o = (first + i) * 5, age = block[o + 3], strength = block[o + 4];
     const fade = Math.max(0, 1 - age / FLASH_S);
     flash.visible = fade > 0;
     flash.position.set(block[o], block[o + 1], block[o + 2]);
@@ -430,7 +431,6 @@ function applyFrame(frame) {
   const pos = b['pos '], rot = b['rot '];
   state.frameRoster = frame.roster;
   if (frame.roster !== state.rosterVersion || pos.rows !== state.objects.length) return;
-  state.positions = pos.data;
   for (let i = 0; i < pos.rows; i++) {
     const object = state.objects[i];
     object.position.set(pos.data[3 * i], pos.data[3 * i + 1], pos.data[3 * i + 2]);
