@@ -485,3 +485,26 @@ def test_cells_and_region_pick_their_grid_groups() -> None:
     assert region == cells and len(region) == 1 + 2 + 256
     with pytest.raises(RecordingError):
         selected_groups(plan, ClientConfig(), (), (10.0, 0.0, 0.0, 5.0))
+
+
+def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
+    import json
+
+    from dve.client.inspect_session import export_jsonl, plot, summarise
+
+    path = tmp_path / "s.dvr"
+    foreign = b"\x07\x01\xc8\x63\x00\x00\x00\x00\x00\x10\x00\x00" + b"WXYZ"
+    _synthetic(path, seconds=1.0, entities=4, hz=20.0, extra=foreign)
+    summary = summarise(path, tracks=True)
+    assert summary.records == 21 and summary.pdus == 20 * 4 + 1
+    assert summary.by_type["EntityState"] == 80 and summary.by_type["unknown(200/99)"] == 1
+    assert summary.entities == 4 and summary.start_entities == 4 and not summary.gaps
+    assert summary.known_per_s.tolist() == [4.0]
+    assert len(summary.tracks) == 4 and "duration 0.950 s" in "\n".join(summary.lines())
+    plot(summary, tmp_path / "s.png")
+    assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+    assert export_jsonl(path, tmp_path / "s.jsonl") == 81
+    lines = [json.loads(line) for line in (tmp_path / "s.jsonl").read_text().splitlines()]
+    assert lines[0]["pdu"] == "EntityState" and lines[0]["dst"] == "239.255.1.7:3000"
+    odd = [line for line in lines if "error" in line]
+    assert len(odd) == 1 and odd[0]["raw"].endswith(b"WXYZ".hex())
