@@ -508,3 +508,26 @@ def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
     assert lines[0]["pdu"] == "EntityState" and lines[0]["dst"] == "239.255.1.7:3000"
     odd = [line for line in lines if "error" in line]
     assert len(odd) == 1 and odd[0]["raw"].endswith(b"WXYZ".hex())
+
+
+async def test_captures_on_any_port_and_pcapng_replay(tmp_path: Path) -> None:
+    from dve.client.replayer import ReplayError
+    from dve.protocol.pcap import write_pcap
+
+    states = [bytes([7, 1, 1, 1]) + bytes(4) + (144).to_bytes(2, "big") + bytes(134)
+              for _ in range(5)]
+    capture = tmp_path / "other.pcap"
+    capture.write_bytes(write_pcap([(1000.0 + i * 0.01, d) for i, d in enumerate(states)],
+                                   src=("10.1.2.3", 5000), dst=("239.1.2.3", 4000)))
+    with pytest.raises(ReplayError, match="port 3000"):
+        Replayer(capture, ReplayOptions(serve=False))
+    sink = _Sink()
+    stats = await Replayer(capture, _options(sink, port=4000, speed=math.inf)).run()
+    assert stats.records == 5 and len(sink.take()) == 5
+    if shutil.which("editcap"):
+        pcapng = tmp_path / "other.pcapng"
+        subprocess.run(["editcap", "-F", "pcapng", str(capture), str(pcapng)], check=True,
+                       capture_output=True, timeout=30)
+        replayer = Replayer(pcapng, _options(sink, port=4000, speed=math.inf))
+        assert replayer.duration == pytest.approx(0.04)
+        assert (await replayer.run()).records == 5 and len(sink.take()) == 5
