@@ -108,8 +108,10 @@ class Client:
         try:
             self._control = await UdpEndpoint.open(0, self.config.interface)
             self._spawn(self._pump(self._control, unicast=True))
-            await self._join(self.config.join_timeout)
-            self._spawn(self._maintain())
+            self._spawn(self._maintain())  # heartbeats from the Welcome on, late join or not
+            self._busy = asyncio.get_running_loop().create_task(
+                self._join(self.config.join_timeout))
+            await self._busy
         except BaseException:
             await self.close()
             raise
@@ -421,12 +423,15 @@ class Client:
     async def _maintain(self) -> None:
         while True:
             await asyncio.sleep(self.config.maintenance_interval)
-            if not self.session.joined or (self._busy is not None and not self._busy.done()):
+            if not self.session.joined:
                 continue
             now = self.clock()
-            if now >= self._next_heartbeat:
+            if now >= self._next_heartbeat:  # also during a slow late join or resync, or
+                # the server drops the session before its snapshot has arrived
                 await self._send_raw(self.session.heartbeat_datagram(now))
                 self._next_heartbeat = now + self._require_welcome().heartbeat_interval
+            if self._busy is not None and not self._busy.done():
+                continue
             if self.session.server_lost(now):
                 self._server_stopped("server silent past its time-out")
                 continue

@@ -52,7 +52,8 @@ async def test_join_heartbeat_and_trailer(server: FakeServer) -> None:
         assert client.stats.join_latency is not None and client.stats.join_latency >= 0
         await eventually(lambda: client.session.rtt is not None, what="heartbeat echo")
         assert server.rejects == {}
-        assert any(p.__class__.__name__ == "InterestPdu" for p in server.received)
+        await eventually(lambda: any(p.__class__.__name__ == "InterestPdu"
+                                     for p in server.received), what="Interest")
     await eventually(lambda: not server.clients, what="Leave")
 
 
