@@ -7,9 +7,8 @@ send those lines to stderr as ``event key=value ...``, the format of dve.server.
 from __future__ import annotations
 
 import logging
-import sys
 
-from dve.server.logs import _Formatter as LineFormatter
+from dve.server.logs import configure
 
 LOGGER_NAME = "dve.client"
 
@@ -20,10 +19,4 @@ def client_logger() -> logging.Logger:
 
 def log_to_stderr(level: str = "info", as_json: bool = False) -> None:
     """Send the client's log lines to stderr (replacing earlier handlers of ours)."""
-    logger = client_logger()
-    logger.handlers.clear()
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(LineFormatter(as_json))
-    logger.addHandler(handler)
-    logger.propagate = False
-    logger.setLevel(level.upper())
+    configure(as_json, level, LOGGER_NAME)

@@ -58,9 +58,10 @@ class EventLog:
         self.logger.setLevel(level.upper())
 
 
-def configure(as_json: bool, level: str) -> EventLog:
-    """Log to stderr in the chosen format (replacing earlier handlers of ours)."""
-    logger = logging.getLogger(LOGGER_NAME)
+def configure(as_json: bool, level: str, name: str = LOGGER_NAME) -> EventLog:
+    """Log ``name``'s lines to stderr in the chosen format (replacing earlier handlers of
+    ours); the clients use it too, for their own logger."""
+    logger = logging.getLogger(name)
     logger.handlers.clear()
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_Formatter(as_json))
