@@ -251,6 +251,8 @@ class ReplayOptions:
     rewrite_timestamps: bool = True
     #: Answer Join and serve snapshots like a server (needs the control/snapshot ports).
     serve: bool = True
+    #: At the end, stay (paused) for a seek instead of returning: what a viewer wants.
+    hold_at_end: bool = False
     control_port: int = 3001
     snapshot_port: int = 3002
     keyboard: bool = False
@@ -395,7 +397,7 @@ class Replayer:
 
     def pause(self) -> None:
         if not self._paused:
-            self._anchor(self._position_ns())
+            self._anchor(min(self._position_ns(), self._end_ns))
             self._paused = True
             self._changed.set()
 
@@ -462,10 +464,15 @@ class Replayer:
             self._anchor(self._start_ns)
             while True:
                 await self._play()
-                if not opts.loop or self._quit:
+                if self._quit:
                     break
-                self.stats.loops += 1
-                self._restart(self._start_ns)
+                if self._seek_to is None and opts.loop:
+                    self.stats.loops += 1
+                    self._restart(self._start_ns)
+                    continue
+                if self._seek_to is None and not opts.hold_at_end:
+                    break
+                await self._held()
         finally:
             if progress is not None:
                 progress.cancel()
@@ -474,6 +481,21 @@ class Replayer:
             await stack.aclose()
             self._sock.close()
         return self.stats
+
+    async def _held(self) -> None:
+        """At the window's end: paused until a seek (or stop); then play from there."""
+        if self._seek_to is None:
+            self._anchor(self._end_ns)
+            self._paused = True
+        while self._seek_to is None and not self._quit:
+            self._changed.clear()
+            await self._changed.wait()
+        if self._seek_to is not None:
+            target, self._seek_to = self._seek_to, None
+            if target <= self._last_sent:
+                self._restart(target)
+            else:
+                self._forward(target)
 
     def stop(self) -> None:
         """End the replay at the next record (the keyboard's q)."""

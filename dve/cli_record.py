@@ -143,6 +143,8 @@ def record_command(output: Path | None, server: str, session_group: str, session
                    "by unicast instead of to its multicast group (may be given twice).")
 @click.option("--until", metavar="TIME", help="End time (same as --to TIME).")
 @click.option("--loop", is_flag=True, help="Start again at --from after the end.")
+@click.option("--hold", is_flag=True,
+              help="At the end, stay paused (serving late joiners) until a seek or q.")
 @click.option("--exercise", type=click.IntRange(0, 255), help="Rewrite the exercise id.")
 @click.option("--port", "capture_port", type=click.IntRange(1, 65535),
               help="For pcap/pcapng input: the UDP port that carries DIS (default 3000).")
@@ -156,9 +158,10 @@ def record_command(output: Path | None, server: str, session_group: str, session
 @click.option("--realtime", is_flag=True,
               help="Run with SCHED_FIFO priority (root): sub-ms timing on a busy machine.")
 def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ...],
-                   until: str | None, loop: bool, exercise: int | None, capture_port: int | None,
-                   interface: str, keep_timestamps: bool, no_serve: bool, control_port: int,
-                   snapshot_port: int, quiet: bool, realtime: bool) -> None:
+                   until: str | None, loop: bool, hold: bool, exercise: int | None,
+                   capture_port: int | None, interface: str, keep_timestamps: bool,
+                   no_serve: bool, control_port: int, snapshot_port: int, quiet: bool,
+                   realtime: bool) -> None:
     """Re-emit a recorded session or a DIS capture with its original timing.
 
     Keys (on a terminal): space pauses/resumes, arrows seek 10 s, + and - change speed,
@@ -185,6 +188,7 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
         options = ReplayOptions(
             speed=parse_speed(speed), start=parse_time(start, head.start_time) if start else 0.0,
             end=parse_time(ends[0], head.start_time) if ends else None, loop=loop,
+            hold_at_end=hold,
             exercise=exercise, destination=destination, port=capture_port,
             interface=interface, rewrite_timestamps=not keep_timestamps, serve=not no_serve,
             control_port=control_port, snapshot_port=snapshot_port, keyboard=interactive,

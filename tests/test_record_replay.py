@@ -531,3 +531,20 @@ async def test_captures_on_any_port_and_pcapng_replay(tmp_path: Path) -> None:
         replayer = Replayer(pcapng, _options(sink, port=4000, speed=math.inf))
         assert replayer.duration == pytest.approx(0.04)
         assert (await replayer.run()).records == 5 and len(sink.take()) == 5
+
+
+async def test_hold_at_end_waits_for_a_seek(tmp_path: Path) -> None:
+    path = tmp_path / "s.dvr"
+    _synthetic(path, seconds=0.5)
+    sink = _Sink()
+    replayer = Replayer(path, _options(sink, speed=math.inf, hold_at_end=True))
+    task = asyncio.create_task(replayer.run())
+    await asyncio.sleep(0.3)
+    assert not task.done() and replayer.paused and replayer.position == replayer.duration
+    assert replayer.stats.records == 25
+    replayer.seek(0.3)
+    replayer.resume()
+    await asyncio.sleep(0.3)
+    replayer.stop()
+    stats = await task
+    assert stats.records == 25 + 10 == len(sink.take())
