@@ -57,7 +57,7 @@ from .entities import KIND_LIFEFORM, EntityTable, Identity, Thresholds
 from .haptics import HapticTools
 from .metrics import ServerMetrics
 from .ownership import Ownership
-from .publishing import Publisher, group_plan, interest_config
+from .publishing import Outgoing, Publisher, group_plan, interest_config
 from .reliability import SESSION_CHANNEL, EventChannel
 from .sessions import Session, SessionLimitError, SessionTable
 from .snapshot import disk_snapshot, late_join_frames
@@ -139,7 +139,8 @@ class Server:
                                         settings.room_pool, settings.port)
         self.publisher = Publisher(self.interest, building)
         self.relay_bodies = np.zeros(0, np.int64)
-        self.relay_sessions: list[Session] = []
+        self.relay_sessions: list[Session] = []  # relayed by their avatar's interest
+        self.group_relays: list[Session] = []  # relayed by the groups they name (no avatar)
         self.pending = Outbox()
         #: Where the late-join snapshot is served (the daemon sets the bound port).
         self.world_url = f"tcp://{settings.iface}:{settings.snapshot_port}"
@@ -189,6 +190,8 @@ class Server:
         if not multicast and session.avatar is not None:
             self.relay_sessions.append(session)
             self._update_relay()
+        elif not multicast:
+            self.group_relays.append(session)
         session.welcome = WelcomePdu(
             nonce=nonce, session_token=session.token, site=session.site,
             application=session.application, avatar=avatar_entity,
@@ -209,6 +212,8 @@ class Server:
         if session in self.relay_sessions:
             self.relay_sessions.remove(session)
             self._update_relay()
+        if session in self.group_relays:
+            self.group_relays.remove(session)
         bodies = list(session.hands.values())
         for body in bodies:
             self.avatars.remove(body)
@@ -397,12 +402,11 @@ class Server:
         decision = self.table.decide()
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
         groups = self.publisher.groups(self.table, decision.rows)
-        for address, datagrams, n in (
-            (o.address, o.datagrams, o.pdus)
-            for o in self.publisher.multicast(self.table, decision, groups)
-        ):
-            outbox.multicast.append((address, datagrams, n))
+        outgoing = self.publisher.multicast(self.table, decision, groups)
+        for o in outgoing:
+            outbox.multicast.append((o.address, o.datagrams, o.pdus))
         self.metrics.groups.set(len(outbox.multicast))
+        self._relay_groups(outbox, outgoing)
         if len(self.relay_sessions):
             for session, datagrams in zip(self.relay_sessions,
                                           self.publisher.relay(self.table, decision),
@@ -411,6 +415,17 @@ class Server:
                     outbox.unicast.append((session.address, datagrams))
                     outbox.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // 144
         return outbox
+
+    def _relay_groups(self, outbox: Outbox, outgoing: list[Outgoing]) -> None:
+        """Relayed clients without an avatar (observers, viewers) have no position for
+        interest management to filter by: they get the datagrams of the groups their
+        Interest PDU names, as if they had joined them."""
+        for session in self.group_relays:
+            datagrams = [d for o in outgoing if o.group in session.interest_groups
+                         for d in o.datagrams]
+            if datagrams:
+                outbox.unicast.append((session.address, datagrams))
+                outbox.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // 144
 
     def _cull(self) -> None:
         """Remove server-owned bodies that left the world or went non-finite (a sim fault

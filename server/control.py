@@ -153,7 +153,9 @@ class ControlHandler:
         elif isinstance(pdu, StatusRequestPdu):
             server.pending.reply(address, server.status(pdu.nonce))
         elif isinstance(pdu, InterestPdu):
-            pass  # clients pick their own groups from the group plan; nothing to change here
+            # Clients pick their own groups from the group plan; a relayed client without
+            # an avatar gets by unicast the groups it names here.
+            session.interest_groups = frozenset(int(c) for c in pdu.cells)
         else:
             self.reject("unexpected_pdu", address, now, type(pdu).__name__)
 

@@ -38,6 +38,7 @@ class Outgoing:
     address: tuple[str, int]
     datagrams: list[bytes]
     pdus: int
+    group: int  # global group id (what an Interest PDU names)
 
 
 def interest_config(cell_size: float, grid_pool: str, room_pool: str, port: int
@@ -110,7 +111,8 @@ class Publisher:
                                      ends.tolist(), strict=True):
             part = block[start * ESPDU_SIZE:end * ESPDU_SIZE]
             out.append(Outgoing(self._endpoint(group),
-                                bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start))
+                                bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start,
+                                group))
         return out
 
     def relay(self, table: EntityTable, decision: PublishDecision) -> list[list[bytes]]:

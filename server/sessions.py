@@ -41,6 +41,8 @@ class Session:
     counter: int = 0  # last AuthTrailer counter accepted
     owned: set[int] = field(default_factory=set)  # world ids of objects it owns
     hands: dict[int, int] = field(default_factory=dict)  # tracker sensor -> hand body
+    #: Global group ids of its last Interest PDU: what a relayed observer gets by unicast.
+    interest_groups: frozenset[int] = frozenset()
 
 
 class SessionTable:

@@ -153,6 +153,24 @@ async def test_relay_mode_receives_by_unicast(server: subprocess.Popen) -> None:
                          what="relayed updates of the own avatar")
 
 
+async def test_relayed_observer_gets_the_groups_it_names(server: subprocess.Popen) -> None:
+    # An observer has no avatar to filter by: the server relays the groups of its Interest.
+    async with Client(config(name="walker", wants_avatar=True)) as walker, \
+            Client(config(name="watcher", multicast="off")) as watcher:
+        assert watcher.welcome.avatar is None and not watcher._groups.joined
+        key = walker.avatar_key
+        for _ in range(20):  # walk past the 1 m threshold: fresh Entity States must come
+            await walker.control_avatar((2.0, 0.0, 0.0))
+            await asyncio.sleep(0.05)
+
+        def fresh() -> bool:
+            frame = watcher.frame()
+            row = frame.find(key)
+            return row >= 0 and frame.age[row] < 0.5
+
+        await eventually(fresh, what="the walker's live Entity State at the relayed observer")
+
+
 def test_cli_client_headless_bot_and_log(server: subprocess.Popen, netns: NetNamespace,
                                          tmp_path: Path) -> None:
     log = tmp_path / "seen.jsonl"
