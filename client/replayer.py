@@ -8,9 +8,9 @@ the length fields give), and PDU types the codec does not know pass through unto
 A replay also stands in for the server: :class:`ReplayServer` answers Join, Heartbeat,
 Leave, Nack and StatusRequest on the control port and serves the late-join snapshot
 from the recorded start state plus every Entity State and event replayed so far, so
-``dve client`` observers (and the viewer) treat it like a live server. A seek backwards
-or a loop multicasts Stop/Freeze, which makes clients rejoin and fetch the world as it
-was at the new position.
+``dve client`` observers (and the viewer) treat it like a live server. A seek (either way)
+or a loop multicasts Stop/Freeze, which makes clients rejoin and fetch the world as it is
+at the new position.
 
 Public API (the viewer drives it): ``Replayer(source, options)``, ``await run()``,
 ``pause()``, ``resume()``, ``seek(seconds)``, ``set_speed(factor)``, ``position``,
@@ -594,6 +594,8 @@ class Replayer:
             if keep.any():
                 self.state.update(chunk.take(keep))
         self._anchor(target_ns)
+        if self.server is not None:  # the world jumped: clients fetch it as it is now
+            self.server.announce_restart()
 
     def _prepare(self, chunk: RecordChunk, floor_ns: int) -> _Batch | None:
         t = chunk.time_ns.astype(np.int64)

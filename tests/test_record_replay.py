@@ -449,7 +449,7 @@ def test_entity_states_at_a_time_and_the_time_parsers(tmp_path: Path) -> None:
 
 
 @pytest.mark.netns
-async def test_observers_join_a_replay_and_rejoin_after_a_seek_back(netns, tmp_path: Path
+async def test_observers_join_a_replay_and_rejoin_after_seeks(netns, tmp_path: Path
                                                                     ) -> None:
     path = tmp_path / "s.dvr"
     _synthetic(path, seconds=4.0, entities=3, hz=20.0)
@@ -468,9 +468,15 @@ async def test_observers_join_a_replay_and_rejoin_after_a_seek_back(netns, tmp_p
         await asyncio.sleep(0.3)
         assert late.stats.rejoins == 1 and late.failure is None
         assert late.frame().position[:, 0].max() < 1.5
+        replayer.seek(3.0)  # ahead: rejoin too, and see the world as it is there
+        deadline = time.monotonic() + 5.0
+        while late.stats.rejoins == 1 and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.3)
+        assert late.stats.rejoins == 2 and late.frame().position[:, 0].min() > 2.9
     replayer.stop()
     await task
-    assert replayer.stats.late_joins == 2
+    assert replayer.stats.late_joins == 3
 
 
 def test_cells_and_region_pick_their_grid_groups() -> None:
