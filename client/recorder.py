@@ -489,15 +489,21 @@ class Recorder:
             loop.remove_reader(sock.fileno())
         sink = self.sink
         if sink is not None:
-            # what is still queued in the kernel belongs to the recording
+            # what is still queued in the kernel belongs to the recording (bounded in time,
+            # since a flood would refill the queues forever)
+            deadline = time.monotonic() + 0.5
             for sock, port in self.tap.sockets:
-                while self.tap.drain(sock, port, self.start_ns, self._add):
+                while (self.tap.drain(sock, port, self.start_ns, self._add)
+                       and time.monotonic() < deadline):
                     pass
             try:
                 sink.close(finish=self._failure is None and sink.encoder.header is not None)
             except (RecordingError, OSError) as exc:
                 self._failure = self._failure or RecordingError(str(exc))
-            self.stats.files.append(sink.path)
+            if sink.good:
+                self.stats.files.append(sink.path)
+            else:  # failed before the header (no snapshot): leave no empty file behind
+                sink.path.unlink(missing_ok=True)
             self.stats.bytes = sink.good
         self.tap.close()
         if self._control is not None:
