@@ -459,9 +459,10 @@ def _kind_at(view: memoryview, pos: int) -> int:
 
 def _resync(view: memoryview, pos: int) -> int | None:
     """The next offset at or after ``pos`` where a whole, CRC-valid chunk starts."""
-    raw = view.obj if isinstance(view.obj, bytes) else view
+    whole = view.obj if len(view) == len(memoryview(view.obj)) else None
+    raw = whole if hasattr(whole, "find") else bytes(view)  # bytes, bytearray, mmap search
     while True:
-        found = _find(raw, CHUNK_MAGIC, pos)
+        found = raw.find(CHUNK_MAGIC, pos)
         if found < 0:
             return None
         try:
@@ -470,12 +471,6 @@ def _resync(view: memoryview, pos: int) -> int | None:
             pos = found + 1
             continue
         return found
-
-
-def _find(raw: Any, needle: bytes, pos: int) -> int:
-    if hasattr(raw, "find"):
-        return raw.find(needle, pos)
-    return bytes(raw).find(needle, pos)
 
 
 def _closed_index(view: memoryview, start: int) -> np.ndarray | None:
