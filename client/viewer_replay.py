@@ -25,7 +25,6 @@ from .viewer_http import ViewerCommandError
 
 #: A replay may stay paused for as long as the user likes: entities never time out.
 REPLAY_ENTITY_TIMEOUT = 365 * 86400.0
-SEEK_SETTLE_S = 0.1  # s for the replay task to apply a jump before clients re-sync
 SERVING_TIMEOUT_S = 10.0
 
 
@@ -99,12 +98,7 @@ class ReplayControl:
             self._paused_at = None
             replayer.resume()
         elif kind == "seek":
-            seconds = _number(command, "seconds")
-            forward = seconds > replayer.position
-            replayer.seek(seconds)
-            if forward and replayer.server is not None:
-                await asyncio.sleep(SEEK_SETTLE_S)
-                replayer.server.announce_restart()
+            replayer.seek(_number(command, "seconds"))  # it tells clients to rejoin
         elif kind == "speed":
             try:
                 replayer.set_speed(_number(command, "factor"))
