@@ -375,11 +375,12 @@ class Server:
         return StatusReportPdu(nonce=nonce, stats=stats)
 
     # ------------------------------------------------------------------ the tick
-    def tick(self, physics_steps: int = 1) -> Outbox:
+    def tick(self, physics_steps: int = 1, wall: float | None = None) -> Outbox:
         """Intents, ``physics_steps`` fixed steps, collisions, publishing; returns the outbox.
 
         Catch-up steps (``physics_steps > 1``) advance physics but publish once: rendering
-        work is what an overloaded server skips, never simulated time.
+        work is what an overloaded server skips, never simulated time. ``wall`` (the loop's
+        clock) keeps the dead-reckoning heartbeat on time when simulated time lags.
         """
         dt = self.settings.tick_period
         events = []
@@ -399,7 +400,7 @@ class Server:
             self._collisions(found)
         self._cull()
         outbox = self.take_pending()
-        decision = self.table.decide()
+        decision = self.table.decide(wall)
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
         groups = self.publisher.groups(self.table, decision.rows)
         outgoing = self.publisher.multicast(self.table, decision, groups)

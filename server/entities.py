@@ -143,12 +143,13 @@ class EntityTable:
         self.world.remove(bodies)
 
     # ------------------------------------------------------------------ state
-    def decide(self) -> PublishDecision:
-        """Which rows publish now (dead reckoning thresholds, heartbeats, discontinuities)."""
+    def decide(self, wall: float | None = None) -> PublishDecision:
+        """Which rows publish now (dead reckoning thresholds, heartbeats, discontinuities);
+        ``wall`` keeps heartbeats on the wall clock when simulated time lags."""
         w = self.world
         decision = self.publisher.decide(
             w.time, w.position, w.orientation, w.linear_velocity, w.angular_velocity,
-            discontinuous=self.discontinuous,
+            discontinuous=self.discontinuous, wall=wall,
         )
         self.discontinuous[:] = False
         return decision

@@ -120,7 +120,7 @@ class TickLoop:
             schedule = plan(now, deadline, period)
             started = time.perf_counter()
             self.drain(now)
-            outbox = server.tick(schedule.steps)
+            outbox = server.tick(schedule.steps, wall=now)
             await self.send(outbox)
             spent = time.perf_counter() - started
             metrics.tick(spent)

@@ -131,6 +131,7 @@ class DeadReckoningPublisher:
         self.heartbeat = np.zeros(0)
         self.published = DRState.empty(0)
         self._fresh = np.zeros(0, bool)  # never published: must publish (created)
+        self._published_wall = np.zeros(0)  # wall-clock time of the last publication
         self._prev_time = np.zeros(0)
         self._prev_velocity = np.zeros((0, 3))
         self._accel_history = np.zeros((3, 0, 3))
@@ -178,6 +179,7 @@ class DeadReckoningPublisher:
             **{k: np.concatenate((v, new.fields()[k])) for k, v in self.published.fields().items()}
         )
         self._fresh = grow(self._fresh, True)
+        self._published_wall = grow(self._published_wall, -np.inf)
         self._prev_time = grow(self._prev_time, np.nan)
         self._prev_velocity = grow(self._prev_velocity, 0.0)
         self._accel_history = grow(self._accel_history, 0.0, axis=1)
@@ -209,6 +211,7 @@ class DeadReckoningPublisher:
             self.orientation_threshold,
             self.heartbeat,
             self._fresh,
+            self._published_wall,
             self._prev_time,
             self._prev_velocity,
             *self.published.fields().values(),
@@ -229,6 +232,7 @@ class DeadReckoningPublisher:
             "orientation_threshold",
             "heartbeat",
             "_fresh",
+            "_published_wall",
             "_prev_time",
             "_prev_velocity",
         ):
@@ -250,12 +254,15 @@ class DeadReckoningPublisher:
         angular_velocity: np.ndarray,
         acceleration: np.ndarray | None = None,
         discontinuous: np.ndarray | None = None,
+        wall: float | None = None,
     ) -> PublishDecision:
         """Compare every entity's true state at ``now`` with what receivers believe.
 
         Velocities, acceleration and angular velocity are in world axes (as the physics
         keeps them); rows that publish have their published state replaced, so the call
-        both decides and records.
+        both decides and records. ``wall`` is the wall-clock time where simulated time can
+        run slower (an overloaded server): receivers time entities out by the wall clock,
+        so the heartbeat is due by whichever of the two clocks says so first.
         """
         if len(position) != self.count:
             raise DeadReckoningError(f"{len(position)} states for {self.count} entities")
@@ -271,7 +278,10 @@ class DeadReckoningPublisher:
         reasons = np.zeros(self.count, np.uint8)
         reasons[pos_err > self.position_threshold] |= np.uint8(PublishReason.POSITION)
         reasons[ori_err > self.orientation_threshold] |= np.uint8(PublishReason.ORIENTATION)
-        reasons[age >= self.heartbeat] |= np.uint8(PublishReason.HEARTBEAT)
+        due = age >= self.heartbeat
+        if wall is not None:
+            due |= wall - self._published_wall >= self.heartbeat
+        reasons[due] |= np.uint8(PublishReason.HEARTBEAT)
         reasons[jump] |= np.uint8(PublishReason.DISCONTINUITY)
 
         self._score_shadows(now, position, orientation, age)
@@ -284,6 +294,8 @@ class DeadReckoningPublisher:
                 else acceleration[rows]
             self._record(now, rows, position, orientation, velocity, accel, angular_velocity)
         self._fresh[rows] = False
+        if wall is not None:
+            self._published_wall[rows] = wall
         return PublishDecision(rows, reasons[rows], self.published.take(rows))
 
     def _acceleration_history(self, now: float, velocity: np.ndarray,

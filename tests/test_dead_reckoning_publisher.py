@@ -135,6 +135,25 @@ def test_heartbeat_every_five_seconds_for_uniform_motion():
     assert len(beats) == 3
 
 
+def test_heartbeat_follows_the_wall_clock_when_simulated_time_lags():
+    # An overloaded server's simulated time runs at a tenth of the wall clock: receivers
+    # time entities out by the wall clock, so the heartbeat must come by that clock.
+    pub = DeadReckoningPublisher(1, DRAlgorithm.FPW, adaptive=False)
+    still = (np.zeros((1, 3)), np.array([quat.IDENTITY]), np.zeros((1, 3)), np.zeros((1, 3)))
+    wall_beats, sim_only_beats = [], []
+    for k in range(100):  # 10 s of wall time, 1 s of simulated time
+        decision = pub.decide(0.01 * k, *still, wall=0.1 * k)
+        if k and len(decision.rows) and decision.reasons[0] & PublishReason.HEARTBEAT:
+            wall_beats.append(0.1 * k)
+    sim_only = DeadReckoningPublisher(1, DRAlgorithm.FPW, adaptive=False)
+    for k in range(100):
+        decision = sim_only.decide(0.01 * k, *still)
+        if k and len(decision.rows) and decision.reasons[0] & PublishReason.HEARTBEAT:
+            sim_only_beats.append(k)
+    assert wall_beats == pytest.approx([5.0])  # 5 s after the creation update
+    assert sim_only_beats == []
+
+
 def test_discontinuity_flag_publishes_at_once():
     pub = DeadReckoningPublisher(3)
     still = (np.zeros((3, 3)), np.tile(quat.IDENTITY, (3, 1)), np.zeros((3, 3)), np.zeros((3, 3)))
