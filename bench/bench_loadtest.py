@@ -129,19 +129,19 @@ def server_alone(entities: int, clients: int, ticks: int, seed: int = 6,
 
                 profiler = Profiler(interval=0.0005)
                 profiler.start()
-            started = time.process_time()
             turning = rng.random(clients) < 1.0 / (3.0 * TICK_HZ)
             heading[turning] = rng.uniform(-np.pi, np.pi, int(turning.sum()))
-            due = np.flatnonzero((np.arange(clients) + tick) % int(TICK_HZ) == 0) \
-                if clients else np.zeros(0, int)
+            due = np.flatnonzero((np.arange(clients) + tick) % int(TICK_HZ) == 0)
+            inbound = []  # the bots' datagrams are made before the clock starts
             for i in np.union1d(due, np.flatnonzero(turning)).tolist():
                 session, address = bots[i]
                 velocity = (1.5 * math.cos(heading[i]), 1.5 * math.sin(heading[i]), 0.0)
-                handler.handle(session.seal([AvatarControlPdu(
-                    entity_id=session.welcome.avatar, velocity=velocity).encode()]), address, now)
-            for i in due.tolist():
-                session, address = bots[i]
-                handler.handle(session.heartbeat_datagram(now), address, now)
+                inbound.append((session.seal([AvatarControlPdu(
+                    entity_id=session.welcome.avatar, velocity=velocity).encode()]), address))
+            inbound += [(bots[i][0].heartbeat_datagram(now), bots[i][1]) for i in due.tolist()]
+            started = time.process_time()
+            for datagram, address in inbound:
+                handler.handle(datagram, address, now)
             outbox = server.tick()
             target = sink.getsockname()
             for datagrams in ([outbox.events] + [d for _, d, _ in outbox.multicast]
@@ -200,7 +200,7 @@ def main() -> int:
                            behaviour="wander", processes=1 if quick else 2, quiet=True,
                            out=args.out / "default")
     started = time.monotonic()
-    counts = [10, 20, 40] if quick else [100, 200, 400, 800, 1600, 3200]
+    counts = [10, 20, 40] if quick else [100, 200, 400, 800, 1000, 1200, 1600, 2400, 3200]
     alone, alone_rows, alone_profile = server_alone_knee(base.entities, counts,
                                                          20 if quick else 90)
     alone_plain, plain_rows, _ = server_alone_knee(base.entities, counts, 20 if quick else 90,

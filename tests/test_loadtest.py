@@ -308,3 +308,26 @@ def test_socket_drops_reads_proc_net_udp(tmp_path: Path) -> None:
 def test_netem_only_inside_a_named_namespace(tmp_path: Path) -> None:
     assert private_netns_name(str(tmp_path)) is None  # no namespace of ours listed
     assert private_netns_name(str(tmp_path / "missing")) is None
+
+
+def test_server_figures_over_the_window() -> None:
+    from dve.client.loadtest_report import Window, server_figures
+
+    def sample(t: float, ticks: float, sim: float, cpu: float, slow: float) -> dict:
+        status = {"ticks": ticks, "simulation_time": sim, "tick_p50_ms": 5.0,
+                  "tick_p99_ms": 9.0, "overruns": slow, "rejects": 0.0,
+                  "pdus_out_per_s": 100.0, "bytes_out_per_s": 1e4, "pdus_in_per_s": 10.0}
+        buckets = {0.01: ticks - slow, 0.05: ticks, math.inf: ticks}
+        return {"t": t, "status": status, "status_at": t, "cpu_percent": 50.0, "rss_mb": 80.0,
+                "cpu_seconds": cpu, "metrics": {"tick_buckets": buckets}}
+
+    samples = [sample(0.0, 0, 0.0, 0.0, 0), sample(1.0, 30, 1.0, 0.3, 0),
+               sample(11.0, 330, 11.0, 3.3, 3)]
+    f = server_figures(samples, Window(1.0, 11.0), 30.0)
+    assert f["tick_rate"] == pytest.approx(30.0) and f["tick_rate_error_pct"] == pytest.approx(0.0)
+    assert f["server_cpu_ms_per_tick"] == pytest.approx(10.0)  # 3 s of CPU over 300 ticks
+    assert f["overruns"] == 3 and f["overrun_pct"] == pytest.approx(1.0)
+    assert f["tick_p50_ms"] <= 10.0 and f["tick_max_ms"] == pytest.approx(50.0)
+    assert f["status_tick_p99_ms"] == 9.0
+    lagging = [sample(0.0, 0, 0.0, 0.0, 0), sample(10.0, 200, 8.0, 1.0, 0)]
+    assert server_figures(lagging, Window(0.0, 10.0), 30.0)["tick_rate"] == pytest.approx(24.0)
