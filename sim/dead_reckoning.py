@@ -202,14 +202,14 @@ def extrapolate(
     out_q = np.array(orientation, dtype=float, copy=True)
     second = _SECOND_ORDER[codes]
 
-    world = np.flatnonzero(_MOVES[codes] & ~_BODY_AXES[codes])
-    if world.size:
+    world = _rows(_MOVES[codes] & ~_BODY_AXES[codes])
+    if world is not None:
         t = dt[world, None]
         accel = np.where(second[world, None], acceleration[world], 0.0)
         out_p[world] += velocity[world] * t + 0.5 * accel * t * t
 
-    body = np.flatnonzero(_BODY_AXES[codes])
-    if body.size:
+    body = _rows(_BODY_AXES[codes])
+    if body is not None:
         w = angular_velocity[body]
         c = _coefficients(w, dt[body])
         local = _apply(c.r1_outer, c.r1_identity, c.r1_omega, w, velocity[body])
@@ -217,11 +217,20 @@ def extrapolate(
         local += _apply(c.r2_outer, c.r2_identity, c.r2_omega, w, accel)
         out_p[body] += quat.rotate(orientation[body], local)
 
-    spin = np.flatnonzero(_ROTATES[codes])
-    if spin.size:
+    spin = _rows(_ROTATES[codes])
+    if spin is not None:
         turn = from_rotation_vector(angular_velocity[spin] * dt[spin, None])
         out_q[spin] = quat.normalize(quat.multiply(orientation[spin], turn))
     return out_p, out_q
+
+
+def _rows(mask: np.ndarray) -> np.ndarray | slice | None:
+    """The rows of ``mask``: None when none, a whole slice when all (most worlds use one
+    model for everything: no gathers and scatters then), else their indices."""
+    if mask.all():
+        return slice(None) if mask.size else None
+    rows = np.flatnonzero(mask)
+    return rows if rows.size else None
 
 
 def extrapolate_velocity(

@@ -12,7 +12,7 @@ entity dead-reckons the same published state with every candidate algorithm and 
 when each of them would have crossed a threshold. At the next publication the entity
 switches to the candidate that would have lasted longest (ties: the algorithm it has,
 then the lowest peak error, then the earlier, simpler candidate). The shadows of a large
-world are scored in slices, every ``shadow_stride``-th entity per tick. Uniform motion
+world are scored in slices, a bounded number of entities per tick. Uniform motion
 keeps FPW, accelerating and falling bodies move to RVW, steady turns to the body-axis
 models, spinning bodies to a rotating model, because that is what the recent past rewarded;
 a single interval of history is enough and costs one extrapolation per candidate per
@@ -47,6 +47,8 @@ DEFAULT_HEARTBEAT = 5.0  # s
 #: Candidates of the shadow policy, simplest first (the order breaks ties).
 #: Ticks over which every entity's shadow models get scored once (see ``_score_shadows``).
 DEFAULT_SHADOW_STRIDE = 4
+#: Entities whose shadow models are scored per tick at most (about): bounds the cost.
+DEFAULT_SHADOW_BUDGET = 1000
 #: Peak error of a shadow not scored since its entity last published.
 _UNSCORED = -1.0
 
@@ -117,11 +119,14 @@ class DeadReckoningPublisher:
         orientation_threshold: float | np.ndarray = DEFAULT_ORIENTATION_THRESHOLD,
         heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
         shadow_stride: int = DEFAULT_SHADOW_STRIDE,
+        shadow_budget: int = DEFAULT_SHADOW_BUDGET,
     ) -> None:
-        if shadow_stride < 1:
-            raise DeadReckoningError(f"shadow_stride must be at least 1, got {shadow_stride}")
+        if shadow_stride < 1 or shadow_budget < 1:
+            raise DeadReckoningError(f"shadow_stride and shadow_budget must be at least 1, "
+                                     f"got {shadow_stride} and {shadow_budget}")
         self.candidates = np.array(candidates, np.int8)
         self.shadow_stride = shadow_stride
+        self.shadow_budget = shadow_budget
         self._ticks = 0
         self.count = 0
         self.algorithm = np.zeros(0, np.int8)
@@ -300,35 +305,39 @@ class DeadReckoningPublisher:
 
     def _acceleration_history(self, now: float, velocity: np.ndarray,
                               jump: np.ndarray) -> np.ndarray:
-        """The last three finite-difference accelerations of every entity, newest first.
+        """The last three finite-difference accelerations of every entity, in a ring (the
+        newest overwrites the oldest: their median does not care about the order).
 
         Their median (taken only for the rows that publish) rejects the one-tick spike of
         a contact impulse.
         """
         dt = now - self._prev_time
         ok = np.isfinite(dt) & (dt > 0.0) & ~jump
-        latest = np.zeros_like(velocity)
-        latest[ok] = (velocity[ok] - self._prev_velocity[ok]) / dt[ok, None]
-        hist = np.roll(self._accel_history, 1, axis=0)
-        hist[0] = latest
+        hist = self._accel_history
+        latest = hist[self._ticks % 3]
+        np.divide(velocity - self._prev_velocity, dt[:, None], out=latest, where=ok[:, None])
+        latest[~ok] = 0.0
         hist[:, jump] = 0.0
-        self._accel_history = hist
         self._prev_velocity = np.array(velocity, dtype=float, copy=True)
         self._prev_time = np.full(self.count, float(now))
         return hist
 
     def _score_shadows(self, now, position, orientation, age) -> None:
-        """Score every ``shadow_stride``-th entity (a different slice each tick).
+        """Score a slice of the entities, a different one each tick: every
+        ``shadow_stride``-th, or sparser so that at most about ``shadow_budget`` are
+        scored per tick.
 
-        Each candidate costs a full extrapolation, so a 10,000-entity world scores its
-        shadows in slices; an entity is then sampled at the tick rate over the stride,
-        which is fine for choosing an algorithm, and one not scored since it last
-        published keeps its algorithm.
+        Each candidate costs an extrapolation per scored entity, so a large world scores
+        its shadows in slices at a bounded cost per tick; an entity is then sampled at the
+        tick rate over the stride, which is fine for choosing an algorithm (a 10,000-entity
+        world at 60 Hz scores each entity 6 times a second), and one not scored since it
+        last published keeps its algorithm.
         """
         self._ticks += 1
         if not len(self.candidates):
             return
-        rows = np.arange(self._ticks % self.shadow_stride, self.count, self.shadow_stride)
+        stride = max(self.shadow_stride, -(-self.count // self.shadow_budget))
+        rows = np.arange(self._ticks % stride, self.count, stride)
         s = self._shadow
         pub = self.published.take(rows)
         truth_p, truth_q = position[rows], orientation[rows]

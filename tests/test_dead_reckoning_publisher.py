@@ -179,10 +179,12 @@ def test_per_entity_thresholds():
     assert counts[0] > 2 * counts[1]
 
 
-@pytest.mark.parametrize("stride", [1, DEFAULT_SHADOW_STRIDE, 8])
-def test_adaptive_policy_picks_second_order_and_rotation_and_saves_updates(stride):
+@pytest.mark.parametrize(("stride", "budget"), [(1, 1000), (DEFAULT_SHADOW_STRIDE, 1000),
+                                               (1, 1)])  # budget 1: every 4th tick
+def test_adaptive_policy_picks_second_order_and_rotation_and_saves_updates(stride, budget):
     fixed = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=False)
-    smart = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=True, shadow_stride=stride)
+    smart = DeadReckoningPublisher(4, DRAlgorithm.FPW, adaptive=True, shadow_stride=stride,
+                                   shadow_budget=budget)
     _, sent_fixed = run(fixed, 12.0)
     _, sent_smart = run(smart, 12.0)
     n_fixed = sum(len(r) for _, r, _ in sent_fixed)
@@ -206,6 +208,8 @@ def test_an_entity_not_scored_since_it_published_keeps_its_algorithm():
     assert pub.algorithm[2] == DRAlgorithm.RVW
     with pytest.raises(DeadReckoningError):
         DeadReckoningPublisher(1, shadow_stride=0)
+    with pytest.raises(DeadReckoningError):
+        DeadReckoningPublisher(1, shadow_budget=0)
 
 
 def test_estimated_acceleration_ignores_a_one_tick_spike():
