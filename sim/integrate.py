@@ -38,9 +38,10 @@ def integrate_positions(world: World, dt: float, displacement: np.ndarray,
     if backend is not None and backend.name == "opencl":
         backend.integrate(world.position, world.orientation, displacement, rotation, rows)
     else:
-        world.position[rows] += displacement[rows]
-        world.orientation[rows] = quat.integrate(world.orientation[rows], rotation[rows] / dt,
-                                                 dt)
+        every = slice(None) if len(rows) == world.count else rows  # no gathers when all move
+        world.position[every] += displacement[every]
+        world.orientation[every] = quat.integrate(world.orientation[every],
+                                                  rotation[every] / dt, dt)
     world.position[targets] = world.target_position[targets]
     world.orientation[targets] = world.target_orientation[targets]
     world.has_target[targets] = False
