@@ -9,7 +9,7 @@ import pytest
 from dve.protocol.extension import GonePdu, LeavePdu
 from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu
 
-from test_server_support import TestClient, late_join_snapshot, run_server
+from test_server_support import DEFAULT_WORLD_ENTITIES, TestClient, late_join_snapshot, run_server
 
 pytestmark = pytest.mark.netns
 ARGS = ("--tick-hz", "30", "--recovery-window", "64")
@@ -64,7 +64,7 @@ async def test_late_joiner_gets_a_consistent_snapshot_then_the_stream(netns) -> 
         assert header["v"] == 1 and header["entities"] == len(states)
         assert header["world_hash"] == welcome.world_hash
         ids = {tuple(s.entity_id) for s in states}
-        assert len(ids) == len(states) == 56 + 2  # the world plus both avatars
+        assert len(ids) == len(states) == DEFAULT_WORLD_ENTITIES + 2  # plus both avatars
         assert tuple(welcome.avatar) in ids
         after = sorted(s for s in late.events.by_sequence if s > seq)
         # no gap and no duplicate from the snapshot's sequence on

@@ -13,7 +13,7 @@ import pytest
 
 from dve.protocol.extension import HeartbeatPdu
 
-from test_server_support import TestClient, run_server
+from test_server_support import DEFAULT_WORLD_ENTITIES, TestClient, run_server
 
 pytestmark = pytest.mark.netns
 
@@ -35,7 +35,7 @@ async def test_status_metrics_pidfile_and_reload(netns, tmp_path) -> None:
                                                        "--json"], timeout=20)
             assert done.returncode == 0, done.stderr
             stats = json.loads(done.stdout)
-            assert stats["entities"] == 57 and stats["clients"] == 1
+            assert stats["entities"] == DEFAULT_WORLD_ENTITIES + 1 and stats["clients"] == 1
             assert 5 < stats["tick_rate"] <= 31 and stats["tick_p99_ms"] > 0
             assert stats["rejects"] >= 1 and stats["pdus_out_per_s"] > 0
             text = await asyncio.to_thread(

@@ -41,6 +41,7 @@ from dve.protocol.extension import (
 from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
 from dve.server.auth import sign
+from dve.sim.worldfile import load_default_world
 
 from netns import NetNamespace
 
@@ -50,6 +51,8 @@ SESSION_GROUP = "239.255.0.1"
 #: The default world's rooms publish to these groups (yard, hall, kitchen, study).
 ROOM_GROUPS = ("239.255.2.0", "239.255.2.1", "239.255.2.2", "239.255.2.3")
 START_TIMEOUT_S = 20.0
+#: Bodies of the embedded default world: the server's entities before any client joins.
+DEFAULT_WORLD_ENTITIES = load_default_world().world.count
 
 
 @dataclass
