@@ -39,9 +39,9 @@ WORLD_CENTRE = (12.0, -0.5, 0.0)
 VIEW_RADIUS = 30.0
 #: Seconds the clients wait for the server's Welcome on a loaded machine.
 JOIN_TIMEOUT_S = 30.0
-#: Seconds of silence before the server drops a client (its default is 12). A client sends
-#: no heartbeat until its late join is done, which on a loaded machine, in a fresh venv
-#: that still compiles its bytecode, can take longer than 12 s.
+#: Seconds of silence before the server drops a client (its default is 12). The demo starts
+#: eight processes at once, which on a loaded two-core machine, in a fresh venv that still
+#: compiles its bytecode, can starve a client's event loop for longer than that.
 SESSION_TIMEOUT_S = 30.0
 #: Seconds the server has to answer its first status query.
 READY_TIMEOUT_S = 60.0
