@@ -18,6 +18,7 @@ import asyncio
 import math
 import os
 import random
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -58,7 +59,15 @@ INTENT_TIMEOUT_S = 5.0
 #: Entities the probe compares: updated within a DR heartbeat (5 s) and some slack.
 FRESH_S = 6.0
 UPKEEP_S = 1.0
-_ENTITY_STATE = int(PduType.ENTITY_STATE)
+#: Memberships are recomputed when the avatar has walked this far since the last time (a
+#: fifth of the default 25 m cell, inside the half-cell hysteresis margin): a
+#: thousand bots recomputing them every second cost the load generator most of a core.
+MEMBERSHIP_STEP_M = 5.0
+_STATE_TYPE = bytes([int(PduType.ENTITY_STATE)])
+_TYPE_AT = ESPDU_DTYPE.fields["pdu_type"][1]
+_LENGTH_AT = ESPDU_DTYPE.fields["length"][1]
+_LENGTH_HIGH, _LENGTH_LOW = bytes([ESPDU_SIZE >> 8]), bytes([ESPDU_SIZE & 0xFF])
+_ENTITY_ID_AT = ESPDU_DTYPE.fields["entity_id"][1]
 _LIFEFORM = 3
 _EMPTY_FRAME = Frame(0.0, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
                      np.zeros(0, "S11"), np.zeros(0, np.int64), np.zeros(0))
@@ -98,6 +107,25 @@ class BotRole:
     seed: int = 0
 
 
+def is_state_bundle(data: bytes, count: int) -> bool:
+    """``count`` back-to-back 144-byte Entity State PDUs (type byte 1, length 144)? Strided
+    byte slices compare in C: this runs for every datagram every bot receives."""
+    return (data[_TYPE_AT::ESPDU_SIZE] == _STATE_TYPE * count
+            and data[_LENGTH_AT::ESPDU_SIZE] == _LENGTH_HIGH * count
+            and data[_LENGTH_AT + 1::ESPDU_SIZE] == _LENGTH_LOW * count)
+
+
+def own_state_offset(data: bytes, entity_id: bytes) -> int:
+    """Start of the last PDU in a state bundle whose Entity ID is ``entity_id`` (the 6
+    big-endian bytes), -1 if none: a byte search, decoding nothing else."""
+    end = len(data)
+    while (at := data.rfind(entity_id, 0, end)) >= 0:
+        if at % ESPDU_SIZE == _ENTITY_ID_AT:
+            return at - _ENTITY_ID_AT
+        end = at + len(entity_id) - 1  # an earlier match may overlap this one
+    return -1
+
+
 def socket_inode(endpoint: object) -> int | None:
     """The inode of an endpoint's socket (the key of its row in /proc/net/udp)."""
     transport = getattr(endpoint, "_transport", None)
@@ -128,6 +156,7 @@ class LoadBot(Client):
         self.started_at: float | None = None
         self.dr_errors: list[dict[str, float]] = []
         self._inodes: list[int] = []
+        self._membership_at: np.ndarray | None = None
         self._last_intent = -math.inf
         self.listeners.append(self._count_feedback)
 
@@ -154,29 +183,26 @@ class LoadBot(Client):
     # ---------------------------------------------------------------- receiving
     def _on_datagram(self, data: bytes, unicast: bool) -> None:
         self.datagrams_received += 1
-        if not unicast and self.session.joined and len(data) and not len(data) % ESPDU_SIZE:
-            view = np.frombuffer(data, ESPDU_DTYPE)
-            if (view["pdu_type"] == _ENTITY_STATE).all() and (view["length"] == ESPDU_SIZE).all():
-                self._on_states(data, view)
-                return
+        count, rest = divmod(len(data), ESPDU_SIZE)
+        if not unicast and self.session.joined and count and not rest and is_state_bundle(
+                data, count):
+            self._on_states(data, count)
+            return
         if not unicast:
             self._note_sequence(data)
         super()._on_datagram(data, unicast)
 
-    def _on_states(self, data: bytes, view: np.ndarray) -> None:
+    def _on_states(self, data: bytes, count: int) -> None:
         now = self.clock()
-        self.stats.count_received(now, len(view), len(data))
+        self.stats.count_received(now, count, len(data))
         if self.role.probe:
             self.remote.apply_states(now, decode_entity_states(data))
         if self.own_id is None:
             return
-        ids = view["entity_id"]
-        site, application, entity = self.own_id
-        mine = np.flatnonzero((ids[:, 2] == entity) & (ids[:, 0] == site)
-                              & (ids[:, 1] == application))
-        if not mine.size:
+        offset = own_state_offset(data, struct.pack(">3H", *self.own_id))
+        if offset < 0:
             return
-        row = view[mine[-1:]]
+        row = np.frombuffer(data, ESPDU_DTYPE, count=1, offset=offset)
         velocity = world_velocity(row["linear_velocity"], row["orientation"],
                                   row["dr_algorithm"])[0]
         position = row["location"][0].astype(np.float64)
@@ -201,6 +227,13 @@ class LoadBot(Client):
     async def _send_raw(self, datagram: bytes) -> None:
         await super()._send_raw(datagram)
         self.bytes_sent += len(datagram)
+
+    async def _follow_focus(self, force: bool = False) -> None:
+        moved = (np.inf if self._membership_at is None
+                 else float(np.hypot(*(self.focus - self._membership_at)[:2])))
+        if force or moved >= MEMBERSHIP_STEP_M:
+            self._membership_at = np.array(self.focus, np.float64)
+            await super()._follow_focus(force)
 
     # ---------------------------------------------------------------- walking
     def position(self, now: float) -> np.ndarray:

@@ -331,3 +331,24 @@ def test_server_figures_over_the_window() -> None:
     assert f["status_tick_p99_ms"] == 9.0
     lagging = [sample(0.0, 0, 0.0, 0.0, 0), sample(10.0, 200, 8.0, 1.0, 0)]
     assert server_figures(lagging, Window(0.0, 10.0), 30.0)["tick_rate"] == pytest.approx(24.0)
+
+
+def test_state_bundle_fast_path_finds_the_own_avatar() -> None:
+    from dve.client.loadtest_bot import is_state_bundle, own_state_offset
+    from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
+
+    batch = EntityStateBatch.zeros(3)
+    batch.entity_id[:] = [[1, 1, 7], [1, 1, 8], [1, 1, 7]]
+    batch.linear_velocity[:] = [[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]]
+    batch.location[:, 0] = [1.0, 2.0, 3.0]
+    block = encode_entity_states(batch)
+    assert is_state_bundle(block, 3)
+    assert own_state_offset(block, b"\x00\x01\x00\x01\x00\x07") == 2 * ESPDU_SIZE  # the last
+    assert own_state_offset(block, b"\x00\x01\x00\x01\x00\x08") == ESPDU_SIZE
+    assert own_state_offset(block, b"\x00\x01\x00\x01\x00\x09") == -1
+    forged = bytearray(block)
+    forged[ESPDU_SIZE + 2] = 2  # a Fire PDU's type byte in the middle
+    assert not is_state_bundle(bytes(forged), 3)
+    short = bytearray(block)
+    short[2 * ESPDU_SIZE + 9] = 100  # a length field that is not 144
+    assert not is_state_bundle(bytes(short), 3)
