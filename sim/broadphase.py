@@ -170,18 +170,15 @@ def shape_aabbs(shape_type: np.ndarray, dims: np.ndarray, pos: np.ndarray,
     return pos - ext, pos + ext
 
 
-def auto_cell_size(lo: np.ndarray, hi: np.ndarray) -> float:
-    """A cell edge of twice the 95th percentile of the movers' box sizes.
+def auto_cell_size(lo: np.ndarray, hi: np.ndarray, scale: float = 1.0) -> float:
+    """A cell edge just above the 95th percentile of the movers' box sizes, times ``scale``.
 
-    A box then overlaps 1.5 cells per axis on average (at most 2 for most bodies), 3.4
-    cells in all, instead of nearly 8 with cells as small as the boxes: in a sparse world
-    of 10,000 spheres the sort has a third of the entries and the broad phase runs 2.7x
-    faster, while a dense pile pays with a few more candidate pairs per cell. The value is
-    rounded up to a multiple of 1/16 of its power of two so it rarely changes from step to
-    step (a change rebuilds the static grid).
+    Most bodies then overlap at most 2 cells per axis. The value is rounded up to a
+    multiple of 1/16 of its power of two so it rarely changes from step to step (a change
+    rebuilds the static grid).
     """
     if lo.shape[0] == 0:
         return 1.0
-    size = 2.0 * max(float(np.percentile((hi - lo).max(axis=1), 95)), 1e-3)
+    size = scale * max(float(np.percentile((hi - lo).max(axis=1), 95)), 1e-3)
     quantum = 2.0 ** np.floor(np.log2(size)) / 16.0
     return float(np.ceil(size / quantum) * quantum)

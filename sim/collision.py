@@ -46,11 +46,28 @@ class Snapshot:
                         world.shape_dims.copy(), world.shape_type.astype(np.int64))
 
 
+#: Candidate pairs per moving body below which the world counts as sparse, and above
+#: which as dense again (hysteresis, so the cell size and the static grid stay put).
+_SPARSE_PAIRS, _DENSE_PAIRS = 0.25, 1.0
+
+
 class CollisionCache:
-    """State kept between steps by the detector (the static grid)."""
+    """State kept between steps by the detector (the static grid, the grid's coarseness)."""
 
     def __init__(self) -> None:
         self.static_grid: StaticGrid | None = None
+        # Sparse worlds use cells twice the bodies' size: a box then overlaps 3.4 cells
+        # instead of nearly 8, so the sort has a third of the entries (2.7x faster for
+        # 10,000 scattered spheres); in a dense pile the bigger cells hold so many bodies
+        # that their pairs cost twice as much, so it is chosen from last step's pair count.
+        self.coarse = False
+
+    def observe(self, pairs: int, movers: int) -> None:
+        density = pairs / max(movers, 1)
+        if density < _SPARSE_PAIRS:
+            self.coarse = True
+        elif density > _DENSE_PAIRS:
+            self.coarse = False
 
 
 def _on_device(backend: Any) -> bool:
@@ -69,10 +86,12 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
     hi_m = hi + np.maximum(motion, 0.0) + config.margin
     movers = np.nonzero(finite & (kind != BodyKind.STATIC))[0]
     statics = np.nonzero(finite & (kind == BodyKind.STATIC))[0]
-    cell = config.cell_size or auto_cell_size(lo_m[movers], hi_m[movers])
+    cell = config.cell_size or auto_cell_size(lo_m[movers], hi_m[movers],
+                                              2.0 if cache.coarse else 1.0)
 
     grid_pairs = backend.self_pairs if _on_device(backend) else self_pairs
     i, j = grid_pairs(lo_m[movers], hi_m[movers], cell)
+    cache.observe(i.shape[0], movers.shape[0])
     pa, pb = [movers[i]], [movers[j]]
     grid = cache.static_grid
     if grid is None or grid.version != world.static_version or grid.cell != cell \

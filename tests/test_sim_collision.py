@@ -6,8 +6,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim import quat
+from dve.sim import World, quat, sphere, step
 from dve.sim.broadphase import self_pairs
+from dve.sim.collision import CollisionCache
 from dve.sim.geometry import box_signed_distance
 from dve.sim.narrow_box import box_box, box_closest, box_plane
 from dve.sim.narrow_mesh import box_triangle, round_triangle
@@ -216,3 +217,30 @@ def test_capsule_lying_on_box_gets_two_contacts() -> None:
                           np.array([0.02]), closest, np.array([True]))
     assert len(con) >= 2
     assert np.allclose(con.depth, 0.01) and np.allclose(con.normal, [0, 0, -1])
+
+
+def _spheres(spacing: float, side: int) -> World:
+    """``side`` x ``side`` spheres of radius 0.5 on a grid, zero gravity."""
+    world = World(capacity=side * side, gravity=(0.0, 0.0, 0.0))
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)
+    position = np.column_stack((grid * spacing, np.ones(side * side)))
+    n = side * side
+    world.add_bodies(np.full(n, sphere(0.5).type), np.tile(sphere(0.5).dims, (n, 1)),
+                     position)
+    return world
+
+
+def test_grid_coarseness_follows_how_crowded_the_world_is() -> None:
+    sparse, dense = _spheres(10.0, 20), _spheres(1.0, 20)  # far apart / touching
+    for world in (sparse, dense):
+        for _ in range(3):
+            step(world, 1 / 60)
+    assert sparse.contact_cache.collision.coarse
+    assert not dense.contact_cache.collision.coarse
+    cache = CollisionCache()
+    cache.observe(pairs=10, movers=100)  # 0.1 a body: sparse
+    assert cache.coarse
+    cache.observe(pairs=50, movers=100)  # in the hysteresis band: unchanged
+    assert cache.coarse
+    cache.observe(pairs=200, movers=100)
+    assert not cache.coarse
