@@ -140,12 +140,20 @@ def _filter(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _pair_margin(world: World, snap: Snapshot, a: np.ndarray, b: np.ndarray, dt: float,
                  base: float) -> np.ndarray:
     """Speculative distance per pair: base margin plus how far the pair can close in dt."""
-    rows = np.concatenate((a, b))  # only the pairs' bodies: a large world has few pairs
+    rows = np.concatenate((a, b))
+    if rows.shape[0] < world.count:  # few pairs (a sparse world): only their bodies
+        speed = _closing_speed(world, snap, rows)
+        return base + dt * (speed[: a.shape[0]] + speed[a.shape[0]:])
+    speed = _closing_speed(world, snap, slice(None))  # a pile: every body once
+    return base + dt * (speed[a] + speed[b])
+
+
+def _closing_speed(world: World, snap: Snapshot, rows: np.ndarray | slice) -> np.ndarray:
+    """Fastest speed of any point of each body: linear plus angular times its reach."""
     radius = bounding_radius(snap.shape[rows], snap.dims[rows])
     radius = np.where(np.isfinite(radius), radius, 0.0)
-    speed = (np.linalg.norm(world.linear_velocity[rows], axis=1)
-             + np.linalg.norm(world.angular_velocity[rows], axis=1) * radius)
-    return base + dt * (speed[: a.shape[0]] + speed[a.shape[0]:])
+    return (np.linalg.norm(world.linear_velocity[rows], axis=1)
+            + np.linalg.norm(world.angular_velocity[rows], axis=1) * radius)
 
 
 def find_contacts(world: World, dt: float, config: CollisionConfig,
