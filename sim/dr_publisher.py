@@ -336,8 +336,9 @@ class DeadReckoningPublisher:
         self._ticks += 1
         if not len(self.candidates):
             return
-        stride = max(self.shadow_stride, -(-self.count // self.shadow_budget))
-        rows = np.arange(self._ticks % stride, self.count, stride)
+        adaptive = np.flatnonzero(self.adaptive)  # static props never switch: not scored
+        stride = max(self.shadow_stride, -(-adaptive.shape[0] // self.shadow_budget))
+        rows = adaptive[self._ticks % stride::stride]
         s = self._shadow
         pub = self.published.take(rows)
         truth_p, truth_q = position[rows], orientation[rows]
