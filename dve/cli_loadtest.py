@@ -50,7 +50,8 @@ import click
               help="Extra argument for the spawned `dve server` (repeat; e.g. "
                    "--server-arg=--no-dr-adaptive).")
 @click.option("--profile-server", is_flag=True,
-              help="Run the spawned server under pyinstrument (server-profile.txt in --out).")
+              help="Run the spawned server under pyinstrument (server-profile.txt in --out; "
+                   "pyinstrument comes with the [bench] extra).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
               default=Path("loadtest-report"), show_default=True,
               help="Folder for report.json, report.md and the plots.")
