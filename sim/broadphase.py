@@ -179,6 +179,9 @@ def auto_cell_size(lo: np.ndarray, hi: np.ndarray, scale: float = 1.0) -> float:
     """
     if lo.shape[0] == 0:
         return 1.0
-    size = scale * max(float(np.percentile((hi - lo).max(axis=1), 95)), 1e-3)
+    extent = hi - lo
+    largest = np.maximum(np.maximum(extent[:, 0], extent[:, 1]), extent[:, 2])
+    k = min(int(0.95 * largest.shape[0]), largest.shape[0] - 1)  # no full percentile sort
+    size = scale * max(float(np.partition(largest, k)[k]), 1e-3)
     quantum = 2.0 ** np.floor(np.log2(size)) / 16.0
     return float(np.ceil(size / quantum) * quantum)

@@ -48,7 +48,7 @@ DEFAULT_HEARTBEAT = 5.0  # s
 #: Ticks over which every entity's shadow models get scored once (see ``_score_shadows``).
 DEFAULT_SHADOW_STRIDE = 4
 #: Entities whose shadow models are scored per tick at most (about): bounds the cost.
-DEFAULT_SHADOW_BUDGET = 1000
+DEFAULT_SHADOW_BUDGET = 500
 #: Peak error of a shadow not scored since its entity last published.
 _UNSCORED = -1.0
 
@@ -330,7 +330,7 @@ class DeadReckoningPublisher:
         Each candidate costs an extrapolation per scored entity, so a large world scores
         its shadows in slices at a bounded cost per tick; an entity is then sampled at the
         tick rate over the stride, which is fine for choosing an algorithm (a 10,000-entity
-        world at 60 Hz scores each entity 6 times a second), and one not scored since it
+        world at 60 Hz scores each entity 3 times a second), and one not scored since it
         last published keeps its algorithm.
         """
         self._ticks += 1
