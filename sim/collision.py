@@ -13,6 +13,7 @@ import numpy as np
 from . import quat
 from .broadphase import StaticGrid, auto_cell_size, self_pairs, shape_aabbs
 from .contacts import Contacts
+from .geometry import norm
 from .narrow_box import box_box, box_closest, box_plane
 from .narrow_mesh import box_triangle, round_triangle
 from .narrow_round import core_segments, round_plane, round_round, round_vs_convex
@@ -152,8 +153,8 @@ def _closing_speed(world: World, snap: Snapshot, rows: np.ndarray | slice) -> np
     """Fastest speed of any point of each body: linear plus angular times its reach."""
     radius = bounding_radius(snap.shape[rows], snap.dims[rows])
     radius = np.where(np.isfinite(radius), radius, 0.0)
-    return (np.linalg.norm(world.linear_velocity[rows], axis=1)
-            + np.linalg.norm(world.angular_velocity[rows], axis=1) * radius)
+    return (norm(world.linear_velocity[rows])
+            + norm(world.angular_velocity[rows]) * radius)
 
 
 def find_contacts(world: World, dt: float, config: CollisionConfig,

@@ -37,6 +37,7 @@ from .dead_reckoning import (
     dr_parameters,
     validate_algorithms,
 )
+from .geometry import norm
 from .orientation import angle_between
 from .world import BodyKind
 
@@ -277,7 +278,7 @@ class DeadReckoningPublisher:
         history = self._acceleration_history(now, velocity, jump)
 
         believed_p, believed_q = self.published.at(now)
-        pos_err = np.linalg.norm(believed_p - position, axis=1)
+        pos_err = norm(believed_p - position)
         ori_err = angle_between(believed_q, orientation)
         age = now - self.published.time
         reasons = np.zeros(self.count, np.uint8)
@@ -353,7 +354,7 @@ class DeadReckoningPublisher:
                 pub.angular_velocity,
             ).at(now)
             err = np.maximum(
-                np.linalg.norm(p - truth_p, axis=1) / self.position_threshold[rows],
+                norm(p - truth_p) / self.position_threshold[rows],
                 angle_between(q, truth_q) / self.orientation_threshold[rows],
             )
             crossed = (err > 1.0) & np.isinf(s.cross_time[i, rows])

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import quat
+from .geometry import norm
 
 
 def euler_to_quat(euler: np.ndarray) -> np.ndarray:
@@ -74,7 +75,7 @@ def matrix_to_euler(world_to_body: np.ndarray) -> np.ndarray:
 
 def from_rotation_vector(r: np.ndarray) -> np.ndarray:
     """Quaternions rotating by ``|r|`` radians about ``r``; the zero vector gives the identity."""
-    angle = np.linalg.norm(r, axis=-1)
+    angle = norm(r)
     half = 0.5 * angle
     # sin(half)/angle without dividing by zero: 0.5 * sinc(half / pi).
     scale = 0.5 * np.sinc(half / np.pi)
@@ -84,7 +85,7 @@ def from_rotation_vector(r: np.ndarray) -> np.ndarray:
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Smallest rotation angle (radians, in [0, pi]) taking orientation ``a`` to ``b``."""
     d = quat.multiply(quat.conjugate(a), b)
-    return 2.0 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3]))
+    return 2.0 * np.arctan2(norm(d[..., :3]), np.abs(d[..., 3]))
 
 
 def slerp(a: np.ndarray, b: np.ndarray, weight: np.ndarray | float) -> np.ndarray:

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import norm
+
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def normalize(q: np.ndarray) -> np.ndarray:
     """Return ``q`` scaled to unit length along the last axis."""
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / norm(q)[..., None]
 
 
 def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -77,7 +79,7 @@ def integrate(q: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
     Uses the exact rotation of the constant angular velocity (exponential map), which stays
     accurate for fast spins where the first-order ``q + dt/2 * w*q`` update drifts.
     """
-    speed = np.linalg.norm(omega, axis=-1)
+    speed = norm(omega)
     angle = speed * dt
     half = 0.5 * angle
     # sin(half)/speed, with the limit dt/2 for tiny speeds.

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import norm
 from .world import BodyKind, World
 
 
@@ -43,8 +44,8 @@ def islands(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def wake_touched(world: World, a: np.ndarray, b: np.ndarray, config: SleepConfig) -> None:
     """Wake sleeping bodies touched by an awake dynamic body or a moving kinematic one."""
     kind, awake = world.kind, world.awake
-    speed = np.linalg.norm(world.linear_velocity, axis=1) + np.linalg.norm(
-        world.angular_velocity, axis=1)
+    speed = norm(world.linear_velocity) + norm(
+        world.angular_velocity)
     pusher = ((kind == BodyKind.DYNAMIC) & awake) | (
         (kind == BodyKind.KINEMATIC) & (speed > config.linear_threshold))
     sleeper = (kind == BodyKind.DYNAMIC) & ~awake
@@ -60,8 +61,8 @@ def update_sleep(world: World, dt: float, a: np.ndarray, b: np.ndarray,
         return
     dyn = world.kind == BodyKind.DYNAMIC
     awake_dyn = dyn & world.awake
-    quiet = (np.linalg.norm(world.linear_velocity, axis=1) < config.linear_threshold) & (
-        np.linalg.norm(world.angular_velocity, axis=1) < config.angular_threshold)
+    quiet = (norm(world.linear_velocity) < config.linear_threshold) & (
+        norm(world.angular_velocity) < config.angular_threshold)
     world.sleep_time[:] = np.where(awake_dyn & quiet, world.sleep_time + dt,
                                    np.where(awake_dyn, 0.0, world.sleep_time))
     link = dyn[a] & dyn[b]
