@@ -395,10 +395,13 @@ class DeadReckoningPublisher:
             ),
         )
         s = self._shadow
-        for i, code in enumerate(self.candidates):
-            cv, ca, _ = dr_parameters(code, q, v_world, a_world, w_world)
-            s.velocity[i, rows] = cv
-            s.acceleration[i, rows] = ca
+        c, k = len(self.candidates), len(rows)
+        if c:  # every candidate's parameters in one call (candidate-major rows)
+            cv, ca, _ = dr_parameters(np.repeat(self.candidates, k), np.tile(q, (c, 1)),
+                                      np.tile(v_world, (c, 1)), np.tile(a_world, (c, 1)),
+                                      np.tile(w_world, (c, 1)))
+            s.velocity[:, rows] = cv.reshape(c, k, 3)
+            s.acceleration[:, rows] = ca.reshape(c, k, 3)
         s.cross_time[:, rows] = np.inf
         s.peak[:, rows] = _UNSCORED
 
