@@ -37,6 +37,7 @@ import numpy as np
 
 from . import quat
 from .errors import SimError
+from .geometry import cross
 from .orientation import euler_to_quat, from_rotation_vector, quat_to_euler
 
 
@@ -137,7 +138,7 @@ def _apply(outer, identity, omega_coeff, w: np.ndarray, v: np.ndarray) -> np.nda
     """``(outer * w w^T + identity * I + omega_coeff * Omega) @ v`` row by row."""
     dot = np.sum(w * v, axis=-1)
     return (
-        (outer * dot)[:, None] * w + identity[:, None] * v + omega_coeff[:, None] * np.cross(w, v)
+        (outer * dot)[:, None] * w + identity[:, None] * v + omega_coeff[:, None] * cross(w, v)
     )
 
 
@@ -294,7 +295,7 @@ def dr_parameters(
     body = np.flatnonzero(_BODY_AXES[codes])
     if body.size:
         v[body] = quat.rotate(inverse[body], velocity[body])
-        a[body] = quat.rotate(inverse[body], acceleration[body]) - np.cross(w_body[body], v[body])
+        a[body] = quat.rotate(inverse[body], acceleration[body]) - cross(w_body[body], v[body])
     return v, a, w_body
 
 

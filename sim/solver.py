@@ -27,7 +27,7 @@ import numpy as np
 
 from . import quat
 from .contacts import Contacts
-from .geometry import dot
+from .geometry import cross, dot
 from .world import BodyKind, World
 
 _TINY = 1e-30  # N s: tangent impulses below this count as zero (no overflow in 1/mag)
@@ -114,9 +114,9 @@ def match_previous(pair: np.ndarray, anchor: np.ndarray, cache: SolverCache,
 def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit tangents per normal, chosen deterministically."""
     helper = np.where((np.abs(n[:, 0]) < 0.57)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    t1 = np.cross(n, helper)
+    t1 = cross(n, helper)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(n, t1)
+    return t1, cross(n, t1)
 
 
 class _Bodies:
@@ -144,14 +144,14 @@ class _Bodies:
         """Velocity change of every body from impulses at contacts (summed by bincount)."""
         idx = np.concatenate((a, b))
         lin = np.concatenate((-impulse, impulse))
-        ang = np.concatenate((-np.cross(ra, impulse), np.cross(rb, impulse)))
+        ang = np.concatenate((-cross(ra, impulse), cross(rb, impulse)))
         dp = np.stack([np.bincount(idx, lin[:, k], self.n) for k in range(3)], axis=1)
         dl = np.stack([np.bincount(idx, ang[:, k], self.n) for k in range(3)], axis=1)
         return dp * self.inv_mass[:, None], np.einsum("nij,nj->ni", self.inv_inertia, dl)
 
     def relative_velocity(self, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
                           rb: np.ndarray) -> np.ndarray:
-        return (self.v[b] + np.cross(self.w[b], rb)) - (self.v[a] + np.cross(self.w[a], ra))
+        return (self.v[b] + cross(self.w[b], rb)) - (self.v[a] + cross(self.w[a], ra))
 
 
 def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.ndarray]:
@@ -188,8 +188,8 @@ class _Jacobians:
     def __init__(self, bodies: _Bodies, a: np.ndarray, b: np.ndarray, ra: np.ndarray,
                  rb: np.ndarray, n: np.ndarray, t1: np.ndarray, t2: np.ndarray) -> None:
         self.d = np.stack((n, t1, t2), axis=1)
-        self.ca = np.cross(ra[:, None, :], self.d)
-        self.cb = np.cross(rb[:, None, :], self.d)
+        self.ca = cross(ra[:, None, :], self.d)
+        self.cb = cross(rb[:, None, :], self.d)
         # ia[m, k] = I_a^-1 ca[m, k] as a batched matmul (much faster than einsum here).
         self.ia = self.ca @ bodies.inv_inertia[a].transpose(0, 2, 1)
         self.ib = self.cb @ bodies.inv_inertia[b].transpose(0, 2, 1)
@@ -257,8 +257,8 @@ class _Targets:
 
     def __call__(self, disp: np.ndarray, turn: np.ndarray) -> np.ndarray:
         a, b = self.a, self.b
-        closing = dot((disp[b] + np.cross(turn[b], self.rb))
-                      - (disp[a] + np.cross(turn[a], self.ra)), self.n)
+        closing = dot((disp[b] + cross(turn[b], self.rb))
+                      - (disp[a] + cross(turn[a], self.ra)), self.n)
         depth = self.depth - closing
         push = np.minimum(self.baumgarte * np.maximum(depth - self.slop, 0.0) / self.h,
                           self.max_push)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from dve.sim import World, quat, sphere, step
 from dve.sim.broadphase import self_pairs
 from dve.sim.collision import CollisionCache
-from dve.sim.geometry import box_signed_distance
+from dve.sim.geometry import box_signed_distance, cross, norm
 from dve.sim.narrow_box import box_box, box_closest, box_plane
 from dve.sim.narrow_mesh import box_triangle, round_triangle
 from dve.sim.narrow_round import round_round, round_vs_convex
@@ -244,3 +244,15 @@ def test_grid_coarseness_follows_how_crowded_the_world_is() -> None:
     assert cache.coarse
     cache.observe(pairs=200, movers=100)
     assert not cache.coarse
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e6, 1e6), min_size=6, max_size=6), st.integers(1, 4))
+def test_fast_cross_and_norm_match_numpy(values: list[float], rows: int) -> None:
+    a = np.tile(np.array(values[:3]), (rows, 1))
+    b = np.array(values[3:]) * np.arange(1, rows + 1)[:, None]
+    assert np.allclose(cross(a, b), np.cross(a, b), rtol=1e-12, atol=1e-3)
+    assert np.allclose(cross(a[:, None, :], b[None]), np.cross(a[:, None, :], b[None]),
+                       rtol=1e-12, atol=1e-3)  # broadcasting, as the solver uses it
+    assert np.allclose(norm(a), np.linalg.norm(a, axis=-1), rtol=1e-12)
+    assert cross(a.astype(np.float32), b.astype(np.float32)).dtype == np.float32
