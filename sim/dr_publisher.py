@@ -50,6 +50,8 @@ DEFAULT_HEARTBEAT = 5.0  # s
 DEFAULT_SHADOW_STRIDE = 4
 #: Entities whose shadow models are scored per tick at most (about): bounds the cost.
 DEFAULT_SHADOW_BUDGET = 500
+#: Fractional part of the golden ratio: row * it mod 1 spreads rows evenly over [0, 1).
+_GOLDEN = 0.6180339887498949
 #: Peak error of a shadow not scored since its entity last published.
 _UNSCORED = -1.0
 
@@ -138,6 +140,7 @@ class DeadReckoningPublisher:
         self.published = DRState.empty(0)
         self._fresh = np.zeros(0, bool)  # never published: must publish (created)
         self._published_wall = np.zeros(0)  # wall-clock time of the last publication
+        self._first_beat = np.zeros(0, bool)  # not published since its creation update
         self._prev_time = np.zeros(0)
         self._prev_velocity = np.zeros((0, 3))
         self._accel_history = np.zeros((3, 0, 3))
@@ -186,6 +189,7 @@ class DeadReckoningPublisher:
         )
         self._fresh = grow(self._fresh, True)
         self._published_wall = grow(self._published_wall, -np.inf)
+        self._first_beat = grow(self._first_beat, True)
         self._prev_time = grow(self._prev_time, np.nan)
         self._prev_velocity = grow(self._prev_velocity, 0.0)
         self._accel_history = grow(self._accel_history, 0.0, axis=1)
@@ -218,6 +222,7 @@ class DeadReckoningPublisher:
             self.heartbeat,
             self._fresh,
             self._published_wall,
+            self._first_beat,
             self._prev_time,
             self._prev_velocity,
             *self.published.fields().values(),
@@ -239,6 +244,7 @@ class DeadReckoningPublisher:
             "heartbeat",
             "_fresh",
             "_published_wall",
+            "_first_beat",
             "_prev_time",
             "_prev_velocity",
         ):
@@ -284,9 +290,10 @@ class DeadReckoningPublisher:
         reasons = np.zeros(self.count, np.uint8)
         reasons[pos_err > self.position_threshold] |= np.uint8(PublishReason.POSITION)
         reasons[ori_err > self.orientation_threshold] |= np.uint8(PublishReason.ORIENTATION)
-        due = age >= self.heartbeat
+        beat = self._heartbeat_limit()
+        due = age >= beat
         if wall is not None:
-            due |= wall - self._published_wall >= self.heartbeat
+            due |= wall - self._published_wall >= beat
         reasons[due] |= np.uint8(PublishReason.HEARTBEAT)
         reasons[jump] |= np.uint8(PublishReason.DISCONTINUITY)
 
@@ -299,10 +306,23 @@ class DeadReckoningPublisher:
             accel = _median_of_three(history[:, rows]) if acceleration is None \
                 else acceleration[rows]
             self._record(now, rows, position, orientation, velocity, accel, angular_velocity)
+        self._first_beat[rows[~self._fresh[rows]]] = False
         self._fresh[rows] = False
         if wall is not None:
             self._published_wall[rows] = wall
         return PublishDecision(rows, reasons[rows], self.published.take(rows))
+
+    def _heartbeat_limit(self) -> np.ndarray:
+        """Each entity's heartbeat interval; the first one after creation is shortened to a
+        staggered 50-100 % of it.
+
+        Entities created together (a world loaded at start) would otherwise all beat in the
+        same tick every interval, a burst of the whole world's Entity State that stalls the
+        tick and every receiver; staggered once, they stay spread, since each heartbeat
+        counts from that entity's previous update.
+        """
+        spread = 0.5 + 0.5 * ((np.arange(self.count) * _GOLDEN) % 1.0)
+        return np.where(self._first_beat, self.heartbeat * spread, self.heartbeat)
 
     def _acceleration_history(self, now: float, velocity: np.ndarray,
                               jump: np.ndarray) -> np.ndarray:

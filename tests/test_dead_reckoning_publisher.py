@@ -131,8 +131,23 @@ def test_heartbeat_every_five_seconds_for_uniform_motion():
     assert ticks[0] == (0.0, PublishReason.DISCONTINUITY)  # created
     beats = [t for t, why in ticks[1:]]
     assert all(why == PublishReason.HEARTBEAT for _, why in ticks[1:])
-    np.testing.assert_allclose(np.diff([0.0, *beats]), 5.0, atol=TICK + 1e-9)
+    gaps = np.diff([0.0, *beats])
+    assert 2.5 - TICK <= gaps[0] <= 5.0 + TICK  # the first one staggered (see below)
+    np.testing.assert_allclose(gaps[1:], 5.0, atol=TICK + 1e-9)
     assert len(beats) == 3
+
+
+def test_entities_created_together_spread_their_heartbeats():
+    # A world loaded at once must not send every entity's heartbeat in the same tick.
+    n = 1000
+    pub = DeadReckoningPublisher(n, DRAlgorithm.FPW, adaptive=False)
+    still = (np.zeros((n, 3)), np.tile(quat.IDENTITY, (n, 1)), np.zeros((n, 3)),
+             np.zeros((n, 3)))
+    per_tick = [len(pub.decide(k * TICK, *still).rows) for k in range(int(12.0 / TICK))]
+    assert per_tick[0] == n  # the creation updates
+    beats = np.array(per_tick[1:])
+    assert beats.max() <= 0.05 * n  # no burst: at most 5 % of the world in one tick
+    assert beats.sum() >= 2 * n  # and still a heartbeat at least every 5 s each
 
 
 def test_heartbeat_follows_the_wall_clock_when_simulated_time_lags():
@@ -150,7 +165,8 @@ def test_heartbeat_follows_the_wall_clock_when_simulated_time_lags():
         decision = sim_only.decide(0.01 * k, *still)
         if k and len(decision.rows) and decision.reasons[0] & PublishReason.HEARTBEAT:
             sim_only_beats.append(k)
-    assert wall_beats == pytest.approx([5.0])  # 5 s after the creation update
+    # row 0's first heartbeat is staggered to half the interval, then every 5 s
+    assert wall_beats == pytest.approx([2.5, 7.5])
     assert sim_only_beats == []
 
 
