@@ -314,14 +314,14 @@ class DeadReckoningPublisher:
 
     def _heartbeat_limit(self) -> np.ndarray:
         """Each entity's heartbeat interval; the first one after creation is shortened to a
-        staggered 50-100 % of it.
+        staggered fraction of it, spread evenly over (0, 1].
 
         Entities created together (a world loaded at start) would otherwise all beat in the
         same tick every interval, a burst of the whole world's Entity State that stalls the
         tick and every receiver; staggered once, they stay spread, since each heartbeat
         counts from that entity's previous update.
         """
-        spread = 0.5 + 0.5 * ((np.arange(self.count) * _GOLDEN) % 1.0)
+        spread = 1.0 - (np.arange(self.count) * _GOLDEN) % 1.0
         return np.where(self._first_beat, self.heartbeat * spread, self.heartbeat)
 
     def _acceleration_history(self, now: float, velocity: np.ndarray,

@@ -132,8 +132,8 @@ def test_heartbeat_every_five_seconds_for_uniform_motion():
     beats = [t for t, why in ticks[1:]]
     assert all(why == PublishReason.HEARTBEAT for _, why in ticks[1:])
     gaps = np.diff([0.0, *beats])
-    assert 2.5 - TICK <= gaps[0] <= 5.0 + TICK  # the first one staggered (see below)
-    np.testing.assert_allclose(gaps[1:], 5.0, atol=TICK + 1e-9)
+    # the first one is staggered (see below); row 0's stagger is the whole interval
+    np.testing.assert_allclose(gaps, 5.0, atol=TICK + 1e-9)
     assert len(beats) == 3
 
 
@@ -146,7 +146,7 @@ def test_entities_created_together_spread_their_heartbeats():
     per_tick = [len(pub.decide(k * TICK, *still).rows) for k in range(int(12.0 / TICK))]
     assert per_tick[0] == n  # the creation updates
     beats = np.array(per_tick[1:])
-    assert beats.max() <= 0.05 * n  # no burst: at most 5 % of the world in one tick
+    assert beats.max() <= 0.02 * n  # no burst: at most 2 % of the world in one tick
     assert beats.sum() >= 2 * n  # and still a heartbeat at least every 5 s each
 
 
@@ -165,8 +165,7 @@ def test_heartbeat_follows_the_wall_clock_when_simulated_time_lags():
         decision = sim_only.decide(0.01 * k, *still)
         if k and len(decision.rows) and decision.reasons[0] & PublishReason.HEARTBEAT:
             sim_only_beats.append(k)
-    # row 0's first heartbeat is staggered to half the interval, then every 5 s
-    assert wall_beats == pytest.approx([2.5, 7.5])
+    assert wall_beats == pytest.approx([5.0])  # 5 s after the creation update
     assert sim_only_beats == []
 
 
