@@ -9,7 +9,6 @@ import logging
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,17 +23,10 @@ from dve.client.logs import LOGGER_NAME
 from dve.client.multicast_probe import MulticastProbe
 
 from netns import NetNamespace
+from waiting import eventually
 
 CLIENT_IFACE = "10.9.0.1"  # one end of a veth pair, multicast off: the server's groups are on lo
 PROBE_S = 2.0
-
-
-async def eventually(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.05)
 
 
 def test_probe_waits_for_due_traffic_only() -> None:

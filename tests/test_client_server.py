@@ -11,8 +11,8 @@ import json
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -26,19 +26,14 @@ from dve.protocol.pdus import AcknowledgePdu, CreateEntityPdu, RemoveEntityPdu
 from dve.sim.worldfile import load_default_world
 
 from netns import NetNamespace
+from waiting import eventually as wait_until
 
 pytestmark = pytest.mark.netns
 START_S = 40.0  # a cold server imports numpy, trimesh, the sim: seconds, more on a loaded machine
 WAIT_S = 8.0
 
 
-async def eventually(condition: Callable[[], bool], timeout: float = WAIT_S,
-                     what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.02)
+eventually = partial(wait_until, timeout=WAIT_S)
 
 
 def start_server(ns: NetNamespace, log: Path) -> subprocess.Popen:

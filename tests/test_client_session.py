@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 import pytest
@@ -21,18 +21,13 @@ from dve.protocol.records import EntityId
 
 from client_fake_server import FakeServer
 from netns import NetNamespace
+from waiting import eventually as wait_until
 
 pytestmark = pytest.mark.netns
 WAIT_S = 5.0
 
 
-async def eventually(condition: Callable[[], bool], timeout: float = WAIT_S,
-                     what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.01)
+eventually = partial(wait_until, timeout=WAIT_S)
 
 
 def config_for(server: FakeServer, **changes) -> ClientConfig:
