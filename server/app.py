@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dve.interest_mgmt.building import Building, building_from_world
+from dve.protocol.batch import ESPDU_SIZE
 from dve.protocol.codec import AnyPdu
 from dve.protocol.extension import (
     GonePdu,
@@ -97,6 +98,12 @@ class Outbox:
     def event(self, datagram: bytes, pdu: AnyPdu) -> None:
         self.events.append(datagram)
         self.kinds[type(pdu).__name__] += 1
+
+    def relay(self, address: Address, datagrams: list[bytes]) -> None:
+        """Entity State bundles (ESPDUs only) by unicast to a relayed client."""
+        if datagrams:
+            self.unicast.append((address, datagrams))
+            self.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // ESPDU_SIZE
 
 
 class OutOfWorld(ValueError):
@@ -223,12 +230,7 @@ class Server:
         if session.avatar is not None:
             self.avatars.remove(session.avatar)
             bodies.append(session.avatar)
-        entities = [self.table.entity_id(b) for b in bodies]
-        self.table.remove(bodies)
-        for entity in entities:
-            self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
-                                      receiving_id=entity, request_id=self._next_request()))
-        self._count_entities()
+        self._remove_announced(bodies)
         self.metrics.totals[f"left_{reason}"] += 1
 
     def expire(self, now: float) -> list[Session]:
@@ -412,9 +414,7 @@ class Server:
             for session, datagrams in zip(self.relay_sessions,
                                           self.publisher.relay(self.table, decision),
                                           strict=True):
-                if datagrams:
-                    outbox.unicast.append((session.address, datagrams))
-                    outbox.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // 144
+                outbox.relay(session.address, datagrams)
         return outbox
 
     def _relay_groups(self, outbox: Outbox, outgoing: list[Outgoing]) -> None:
@@ -422,11 +422,9 @@ class Server:
         interest management to filter by: they get the datagrams of the groups their
         Interest PDU names, as if they had joined them."""
         for session in self.group_relays:
-            datagrams = [d for o in outgoing if o.group in session.interest_groups
-                         for d in o.datagrams]
-            if datagrams:
-                outbox.unicast.append((session.address, datagrams))
-                outbox.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // 144
+            outbox.relay(session.address, [d for o in outgoing
+                                           if o.group in session.interest_groups
+                                           for d in o.datagrams])
 
     def _cull(self) -> None:
         """Remove server-owned bodies that left the world or went non-finite (a sim fault
@@ -446,8 +444,12 @@ class Server:
         if not lost:
             return
         self.metrics.reject("body_left_world", len(lost))
-        entities = [self.table.entity_id(b) for b in lost]
-        self.table.remove(lost)
+        self._remove_announced(lost)
+
+    def _remove_announced(self, bodies: list[int]) -> None:
+        """Remove bodies from the world and announce each with a Remove Entity PDU."""
+        entities = [self.table.entity_id(b) for b in bodies]
+        self.table.remove(bodies)
         for entity in entities:
             self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
                                       receiving_id=entity, request_id=self._next_request()))
