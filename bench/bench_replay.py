@@ -54,7 +54,7 @@ from dve.protocol.session_file import (
     load_records,
     scan,
 )
-from dve.protocol.transport import MulticastConfig, open_send_socket
+from dve.protocol.transport import MulticastConfig, free_port, open_send_socket
 
 PORT = 3900
 TICK_HZ = 30
@@ -189,7 +189,7 @@ def throughput(path: Path) -> tuple[float, int, float]:
 
 async def _record_replay(path: Path, out: Path, seconds: float
                          ) -> tuple[int, int, int, float]:
-    control, snapshot = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
+    control, snapshot = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     replayer = Replayer(path, ReplayOptions(speed=1.0, control_port=control,
                                             snapshot_port=snapshot))
     replayer.pause()
@@ -229,12 +229,6 @@ def _realtime(on: bool) -> bool:
     except (OSError, AttributeError):
         return False
     return True
-
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def main() -> int:

@@ -22,13 +22,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dve.protocol.transport import new_event_loop
+from dve.protocol.transport import free_port, new_event_loop
 from dve.server.status import StatusUnavailable, query_status
 
 from .client import Client
 from .config import ClientConfig
 from .demo_dashboard import DashboardState, progress_line, render_dashboard
-from .demo_processes import ChildProcess, free_port, stop_children
+from .demo_processes import ChildProcess, stop_children
 from .errors import ClientError
 
 HOST = "127.0.0.1"

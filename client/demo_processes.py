@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,13 +27,6 @@ KILL_WAIT_S = 2.0
 _POLL_S = 0.05
 #: What click prints when Ctrl-C comes before a command's own handling is in place.
 CLICK_ABORT_LINE = "Aborted!"
-
-
-def free_port(kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> int:
-    """A port the kernel considers free right now (closed again before it is used)."""
-    with socket.socket(socket.AF_INET, kind) as probe:
-        probe.bind((host, 0))
-        return probe.getsockname()[1]
 
 
 @dataclass

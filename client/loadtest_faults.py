@@ -33,9 +33,8 @@ from dve.protocol.transport import (
     MulticastSender,
     TransportError,
     UdpEndpoint,
+    free_port,
 )
-
-from .loadtest_server import free_port
 
 GRID_POOL = "239.255.1.0/24"
 ROOM_POOL = "239.255.2.0/24"

@@ -24,6 +24,7 @@ from pathlib import Path
 import psutil
 from prometheus_client.parser import text_string_to_metric_families
 
+from dve.protocol.transport import free_port
 from dve.server.status import StatusUnavailable, query_status
 
 START_TIMEOUT_S = 60.0
@@ -52,13 +53,6 @@ class ServerAddress:
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise ValueError(f"{text!r} is not HOST:PORT")
         return cls(host=host, control_port=int(port), metrics_port=metrics_port)
-
-
-def free_port(kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> int:
-    """A port the kernel has free right now (UDP or TCP)."""
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind((host, 0))
-        return sock.getsockname()[1]
 
 
 @dataclass

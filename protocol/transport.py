@@ -220,6 +220,14 @@ def open_send_socket(config: MulticastConfig) -> socket.socket:
     return sock
 
 
+def free_port(kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> int:
+    """A port the kernel has free right now (UDP or TCP), for a child process to bind:
+    closed again before it is used, so another process could still take it first."""
+    with socket.socket(socket.AF_INET, kind) as probe:
+        probe.bind((host, 0))
+        return probe.getsockname()[1]
+
+
 def open_unicast_socket(
     port: int = 0, host: str = DEFAULT_INTERFACE, recv_buffer: int | None = None
 ) -> socket.socket:
