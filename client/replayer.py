@@ -3,7 +3,9 @@
 Datagrams are re-emitted, bytes as recorded, to their multicast groups (or one unicast
 destination) with their original timing scaled by ``speed``; exercise ids and DIS
 timestamps are rewritten in place, a whole batch at a time (numpy over the byte offsets
-the length fields give), and PDU types the codec does not know pass through untouched.
+the length fields give). PDU types the codec does not know pass through: their bodies are
+sent byte for byte, and only the common DIS header is rewritten like every other PDU's
+(so ``--exercise`` moves the whole stream, foreign PDUs included).
 
 A replay also stands in for the server: :class:`ReplayServer` answers Join, Heartbeat,
 Leave, Nack and StatusRequest on the control port and serves the late-join snapshot
