@@ -11,6 +11,10 @@ Each figure is PDUs per second for encode + decode. The three codecs run in inte
 rounds (batch, scalar, opendis, batch, ...), so that load from other processes on this
 shared machine hits all of them alike, and the headline rate is each codec's best round
 (the least disturbed one, as ``timeit`` recommends); the medians are in the JSON too.
+As in ``timeit``, a round lasts at least 0.2 s: the batch codec is called several times
+back to back and timed per call (its steady state, as in a server encoding every tick);
+its first call of each round, after the other codecs ran, is reported apart as the
+cold figure (``batch_cold_*``), which is mostly first-touch page faults.
 The garbage collector is paused inside each timed phase, as ``timeit`` does. Before timing,
 a sample of rows is checked to give identical bytes from all three codecs (and to decode
 back to the values); the script exits with status 1 if it does not.
@@ -21,12 +25,15 @@ Usage: ``python bench/bench_codec.py [--quick] [--n N] [--repeats R] [--json PAT
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import gc
 import io
 import json
 import statistics
 import sys
 import time
+import timeit
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -63,6 +70,12 @@ DEFAULT_N = 100_000
 QUICK_N = 2_000
 SANITY_SAMPLE = 500
 TARGETS = {"batch_vs_opendis": 200, "scalar_vs_opendis": 10}
+#: glibc's mallopt parameters, and values that keep a 29 MB working set in the heap (32 MiB
+#: is the largest mmap threshold glibc accepts on 64-bit).
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_BYTES, MMAP_BYTES = 512 << 20, 32 << 20
+#: A round of a fast phase lasts at least this long (``timeit``'s autorange uses 0.2 s).
+MIN_ROUND_S = 0.2
 
 
 def progress(message: str) -> None:
@@ -224,9 +237,51 @@ def _first_difference(a: bytes, b: bytes) -> int | None:
 # --- timing -------------------------------------------------------------------------------
 
 
-def timed_rounds(phases: dict[str, Callable[[], int]], repeats: int) -> dict[str, list[float]]:
-    """Seconds per run of each phase, the phases interleaved round by round."""
+def calls_per_round(function: Callable[[], int], minimum_s: float = MIN_ROUND_S) -> int:
+    """How many back-to-back calls make a round last ``minimum_s`` (``timeit.autorange``)."""
+    return timeit.Timer(function).autorange()[0] if minimum_s > 0 else 1
+
+
+def steady_seconds(function: Callable[[], int], rounds: int = 3) -> float:
+    """Best per-call time of a few ``timeit`` rounds of at least :data:`MIN_ROUND_S`."""
+    number = calls_per_round(function)
+    return min(timeit.repeat(function, number=number, repeat=rounds)) / number
+
+
+def keep_freed_memory() -> bool:
+    """Stop glibc handing freed heap back to the kernel (``mallopt``), for every codec alike.
+
+    Each batch call writes 29 MB (the block and the decoded columns). With glibc's default
+    thresholds, whether a loop of such calls reuses that memory or gives it back and
+    faults it in afresh (0.5 to 0.9 ms per MB on this virtual machine, more than the codec
+    itself) flips with the heap's history: measured 13 ms and 23 ms a call for the same
+    code. Fixed thresholds make the figure the codec's; the default run is reported too.
+    """
+    path = ctypes.util.find_library("c")
+    if path is None:
+        return False
+    try:
+        mallopt = ctypes.CDLL(path).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_TRIM_THRESHOLD, KEEP_BYTES) and mallopt(M_MMAP_THRESHOLD, MMAP_BYTES))
+
+
+def timed_rounds(
+    phases: dict[str, Callable[[], int]], repeats: int, minimum_s: float = MIN_ROUND_S
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """Seconds per call of each phase, the phases interleaved round by round, and the
+    seconds of each round's first call alone (made right after the other phases ran).
+
+    As in ``timeit``, a phase shorter than ``minimum_s`` is called several times a round
+    and its time per call is the round's mean. The batch codec's 100,000 PDUs take a few
+    milliseconds; a single call after the other codecs churned the heap spends most of
+    it on first-touch page faults of the 29 MB it must write (about 0.5 ms per MB on this
+    virtual machine), which a server encoding every tick never pays. Both are reported.
+    """
+    numbers = {name: calls_per_round(function, minimum_s) for name, function in phases.items()}
     times: dict[str, list[float]] = {name: [] for name in phases}
+    first: dict[str, list[float]] = {name: [] for name in phases}
     for r in range(repeats):
         for name, function in phases.items():
             gc.collect()
@@ -234,11 +289,18 @@ def timed_rounds(phases: dict[str, Callable[[], int]], repeats: int) -> dict[str
             try:
                 start = time.perf_counter()
                 count = function()
-                times[name].append(time.perf_counter() - start)
+                first[name].append(time.perf_counter() - start)
+                start = time.perf_counter()
+                for _ in range(numbers[name] - 1):
+                    function()
+                rest = time.perf_counter() - start
             finally:
                 gc.enable()
-            progress(f"  round {r + 1}/{repeats} {name}: {times[name][-1]:.3f} s ({count} PDUs)")
-    return times
+            calls = numbers[name]
+            times[name].append(first[name][-1] if calls == 1 else rest / (calls - 1))
+            progress(f"  round {r + 1}/{repeats} {name}: {times[name][-1]:.4f} s a call "
+                     f"({count} PDUs, {calls} calls; first {first[name][-1]:.4f} s)")
+    return times, first
 
 
 def run_batch(batch: EntityStateBatch) -> int:
@@ -262,7 +324,9 @@ def run_opendis(theirs: Sequence[Any]) -> int:
 # --- report -------------------------------------------------------------------------------
 
 
-def report(metrics: dict[str, float], times: dict[str, list[float]]) -> dict[str, Any]:
+def report(
+    metrics: dict[str, float], times: dict[str, list[float]], first: dict[str, list[float]]
+) -> dict[str, Any]:
     result: dict[str, Any] = {
         "benchmark": "codec",
         "metrics": metrics,
@@ -272,33 +336,35 @@ def report(metrics: dict[str, float], times: dict[str, list[float]]) -> dict[str
         },
     }
     rows = [
-        ("batch (numpy)", "batch_pdus_per_s", "batch_vs_opendis"),
-        ("scalar (dve)", "scalar_pdus_per_s", "scalar_vs_opendis"),
-        ("opendis 1.0", "opendis_pdus_per_s", None),
+        ("batch (numpy)", "batch_pdus_per_s", "batch_vs_opendis", times["batch"]),
+        ("batch, cold call", "batch_cold_pdus_per_s", "batch_cold_vs_opendis", first["batch"]),
+        ("batch, default glibc", "batch_default_malloc_pdus_per_s",
+         "batch_default_malloc_vs_opendis", []),
+        ("scalar (dve)", "scalar_pdus_per_s", "scalar_vs_opendis", times["scalar"]),
+        ("opendis 1.0", "opendis_pdus_per_s", None, times["opendis"]),
     ]
     try:
         from rich.console import Console
         from rich.table import Table
     except ImportError:  # pragma: no cover - rich is a dependency
         print(f"codec benchmark, n = {metrics['n']}")
-        for label, key, ratio in rows:
+        for label, key, ratio, _ in rows:
             extra = f"  {metrics[ratio]:.1f}x opendis" if ratio else ""
             print(f"  {label:14s} {metrics[key]:>14,.0f} PDUs/s{extra}")
         return result
     table = Table(title=f"Entity State encode + decode, n = {metrics['n']:,}")
     table.add_column("codec")
     table.add_column("PDUs/s (best round)", justify="right")
-    table.add_column("repeats (s)", justify="right")
+    table.add_column("s a call, each round", justify="right")
     table.add_column("vs opendis", justify="right")
     table.add_column("target", justify="right")
-    for label, key, ratio in rows:
-        phase = key.split("_")[0]
+    for label, key, ratio, seconds in rows:
         table.add_row(
             label,
             f"{metrics[key]:,.0f}",
-            " ".join(f"{t:.3f}" for t in times[phase]),
+            " ".join(f"{t:.4f}" for t in seconds),
             f"{metrics[ratio]:.1f}x" if ratio else "1.0x",
-            f">= {TARGETS[ratio]:.0f}x" if ratio else "",
+            f">= {TARGETS[ratio]:.0f}x" if ratio in TARGETS else "",
         )
     Console().print(table)
     return result
@@ -330,7 +396,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"SANITY FAILURE: {problem}", file=sys.stderr)
         return 1
 
-    times = timed_rounds(
+    default_malloc = steady_seconds(lambda: run_batch(batch))
+    progress(f"batch codec with glibc's default trimming: {default_malloc:.4f} s a call")
+    tuned = keep_freed_memory()
+    progress("glibc keeps freed memory for the timed rounds" if tuned
+             else "allocator not tunable here (not glibc): rounds run with its defaults")
+    times, first = timed_rounds(
         {
             "batch": lambda: run_batch(batch),
             "scalar": lambda: run_scalar(pdus),
@@ -349,9 +420,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "opendis_pdus_per_s": rates["opendis"],
         "batch_vs_opendis": rates["batch"] / rates["opendis"],
         "scalar_vs_opendis": rates["scalar"] / rates["opendis"],
+        "batch_default_malloc_pdus_per_s": n / default_malloc,
+        "batch_default_malloc_vs_opendis": (n / default_malloc) / rates["opendis"],
+        "allocator_keeps_freed_memory": float(tuned),
+        "batch_cold_pdus_per_s": n / min(first["batch"]),
+        "batch_cold_vs_opendis": (n / min(first["batch"])) / rates["opendis"],
         "n": n,
     }
-    result = report(metrics, times)
+    result = report(metrics, times, first)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

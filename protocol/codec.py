@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from .bundle import unbundle
 from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu, UnknownPduType
 from .extension import EXTENSION_FAMILY, EXTENSION_PDUS, ExtensionPdu
-from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS
-from .pdu import Pdu
+from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduType
+from .pdu import Pdu, make_fast_decoder
 from .pdus import STANDARD_PDUS
 
 AnyPdu = Pdu | ExtensionPdu
@@ -24,12 +26,8 @@ def pdu_class(pdu_type: int, protocol_family: int) -> type[AnyPdu]:
     raise UnknownPduType(f"PDU type {pdu_type} in protocol family {protocol_family}")
 
 
-#: Decoders by PDU type for the hot path (standard types need no family check).
-_DECODERS = {pdu_type: cls.decode_body for pdu_type, cls in STANDARD_PDUS.items()}
-
-
-def decode(data: bytes | memoryview) -> AnyPdu:
-    """Decode exactly one PDU; any malformation raises a :class:`ProtocolError` subclass."""
+def _decode_checked(data: bytes | memoryview) -> AnyPdu:
+    """Decode one PDU through every check in order, naming the first thing wrong."""
     n = len(data)
     if (
         n < HEADER_SIZE
@@ -38,10 +36,27 @@ def decode(data: bytes | memoryview) -> AnyPdu:
         or ((data[8] << 8) | data[9]) != n
     ):
         _raise_header_error(data)
-    decoder = _DECODERS.get(data[2])
-    if decoder is None:
-        decoder = pdu_class(data[2], data[3]).decode_body
+    return pdu_class(data[2], data[3]).decode_body(data)
+
+
+#: One-call decoders by PDU type for the hot path (standard types need no family check).
+_DECODERS = {pdu_type: make_fast_decoder(cls, _decode_checked)
+             for pdu_type, cls in STANDARD_PDUS.items()}
+
+
+def _decode_dispatched(data: bytes | memoryview) -> AnyPdu:
+    try:
+        decoder = _DECODERS[data[2]]
+    except (IndexError, KeyError):
+        return _decode_checked(data)
     return decoder(data)
+
+
+#: Decode exactly one PDU; any malformation raises a :class:`ProtocolError` subclass.
+#: A plain Entity State (nearly all of the traffic) is decoded in this one call; any
+#: other PDU is dispatched by type.
+decode: Callable[[bytes | memoryview], AnyPdu] = make_fast_decoder(
+    STANDARD_PDUS[PduType.ENTITY_STATE], _decode_dispatched)
 
 
 def _raise_header_error(data: bytes | memoryview) -> None:

@@ -189,21 +189,15 @@ def width(spec: Any) -> int:
     return 1
 
 
-def float_slots(
-    fields: Sequence[tuple[str, Any]], base: int = 0, *, single_only: bool = False
-) -> list[int]:
-    """Flat indices of every float value (or only the float32 ones), for the finite check."""
+def float_slots(fields: Sequence[tuple[str, Any]], base: int = 0) -> list[int]:
+    """Flat indices of every float value, for the finite check."""
     slots: list[int] = []
     index = base
     for _, spec in fields:
         if isinstance(spec, type):
             if not layout_of(spec).packed:
-                slots.extend(float_slots(layout_of(spec).fields, index, single_only=single_only))
-        elif (
-            isinstance(spec, Scalar)
-            and spec.kind is float
-            and (not single_only or spec.code == "f")
-        ):
+                slots.extend(float_slots(layout_of(spec).fields, index))
+        elif isinstance(spec, Scalar) and spec.kind is float:
             slots.append(index)
         index += width(spec)
     return slots
@@ -238,6 +232,7 @@ def codegen_namespace(fields: Sequence[tuple[str, Any]]) -> dict[str, Any]:
         "_text": text_from_wire,
         "_untext": text_to_wire,
         "_sum": sum,
+        "_all_finite": all_finite,
     }
     for _, spec in fields:
         if isinstance(spec, type):
@@ -301,36 +296,34 @@ def compile_lambda(source: str, namespace: dict[str, Any]) -> Any:
     return eval(f"lambda {source}", namespace)
 
 
-def finite_check_source(slots: Sequence[int], single: Sequence[int] = ()) -> str:
+def finite_check_source(slots: Sequence[int]) -> str:
     """A boolean expression that is true when every float slot of ``v`` is finite.
 
-    ``x - x`` is 0 for every finite x and NaN for NaN or ±inf, so one sum tests all slots
-    in a single expression, several times faster than calling ``math.isfinite``. Runs of
-    float32 slots (``single``) are summed by the builtin ``sum`` over a slice instead:
-    values below 3.4e38 cannot overflow a double when a PDU's few dozen are added, so
-    ``0.0 * sum`` is 0 exactly when every value is finite.
+    ``0.0 * x`` is 0 for every finite x and NaN for NaN or ±inf, so ``0.0 * sum(...)`` of
+    each run of adjacent float slots tests them all in one C-level call per run (several
+    times faster than ``math.isfinite`` per value). A sum can overflow to infinity only
+    when doubles near 1.8e308 meet; then the exact per-value test decides, so no finite
+    value is ever refused.
     """
     if not slots:
         return "True"
-    single_set = set(single)
-    terms: list[str] = []
-    runs: list[str] = []
-    i = 0
     ordered = sorted(slots)
-    while i < len(ordered):
-        start = ordered[i]
-        if start in single_set:
-            end = start
-            while i + 1 < len(ordered) and ordered[i + 1] == end + 1 and end + 1 in single_set:
-                i += 1
-                end += 1
-            runs.append(f"_sum(v[{start}:{end + 1}])" if end > start else f"v[{start}]")
-        else:
-            terms.append(f"(v[{start}] - v[{start}])")
-        i += 1
-    if runs:
-        terms.insert(0, f"0.0 * ({' + '.join(runs)})")
-    return "(" + " + ".join(terms) + ") == 0.0"
+    runs: list[str] = []
+    start = end = ordered[0]
+    for slot in [*ordered[1:], None]:
+        if slot == end + 1:
+            end = slot
+            continue
+        runs.append(f"_sum(v[{start}:{end + 1}])" if end > start else f"v[{start}]")
+        if slot is not None:
+            start = end = slot
+    exact = ", ".join(str(slot) for slot in ordered)
+    return f"(0.0 * ({' + '.join(runs)}) == 0.0 or _all_finite(v, ({exact},)))"
+
+
+def all_finite(values: Sequence[Any], slots: Sequence[int]) -> bool:
+    """The exact test behind :func:`finite_check_source`'s fast one."""
+    return all(math.isfinite(values[i]) for i in slots)
 
 
 def first_non_finite(values: Sequence[Any], slots: Sequence[int]) -> int:

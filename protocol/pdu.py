@@ -10,15 +10,17 @@ encoded; ``replace`` makes a changed copy.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from operator import itemgetter
 from typing import Any, ClassVar
 
 from .errors import EncodeError, LengthMismatch, NonFiniteValue, TruncatedPdu
-from .header import HEADER_SIZE, MAX_PDU_SIZE, PduHeader
+from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduHeader
 from .layout import (
     Count,
     Pad,
     Scalar,
+    all_finite,
     check_raw_lengths,
     codegen_namespace,
     compile_lambda,
@@ -58,7 +60,6 @@ class Pdu(tuple):
     _flatten: ClassVar[Any]
     _finite: ClassVar[Any]
     _float_slots: ClassVar[list[int]]
-    _single_slots: ClassVar[list[int]]
     _count_slots: ClassVar[dict[str, int]]
     decode_body: ClassVar[Any]
 
@@ -68,11 +69,10 @@ class Pdu(tuple):
         cls.fixed_struct = struct.Struct(">" + "".join(wire_code(spec) for _, spec in fields))
         cls._n_fixed = sum(width(spec) for _, spec in fields)
         cls._float_slots = float_slots(fields)
-        cls._single_slots = float_slots(fields, single_only=True)
         cls._raw_slots = raw_slots(fields)
         namespace = codegen_namespace(fields)
         cls._finite = compile_lambda(
-            f"v: {finite_check_source(cls._float_slots, cls._single_slots)}", namespace
+            f"v: {finite_check_source(cls._float_slots)}", namespace
         )
         cls.field_specs = {}
         cls._count_slots = {}
@@ -231,6 +231,34 @@ def _make_encoder(cls: type[Pdu]) -> Any:
     )
 
 
+def make_fast_decoder(cls: type[Pdu], checked: Callable[[Any], Any]) -> Any:
+    """Generate ``decode(view)`` for the common case, one call from bytes to record: a PDU
+    of exactly the fixed size, a readable version, a length field that agrees, finite
+    floats and (where the class has tails) all counts zero. Anything else (another PDU
+    type too) goes to ``checked``: the full path that names the exact error, so error
+    classes never change.
+    """
+    size = cls.fixed_struct.size
+    n_tails = len(cls.TAILS)
+    unpack = struct.Struct(cls.fixed_struct.format + "0s" * n_tails).unpack_from
+    counts = "".join(f" and not v[{cls._count_slots[name]}]" for name, _ in cls.TAILS)
+    namespace = {"_unpack": unpack, "_tn": tuple.__new__, "_cls": cls, "_checked": checked,
+                 "_sum": sum, "_all_finite": all_finite}
+    versions = " or ".join(f"v[0] == {version}" for version in sorted(READABLE_VERSIONS))
+    finite = finite_check_source(cls._float_slots)
+    lines = [
+        "def decode(view):",
+        f"    if len(view) == {size}:",
+        "        v = _unpack(view)",
+        f"        if v[5] == {size} and v[2] == {int(cls.PDU_TYPE)} and ({versions}){counts}"
+        f" and {finite}:",
+        "            return _tn(_cls, v)",
+        "    return _checked(view)",
+    ]
+    exec("\n".join(lines), namespace)  # generated from the class's own layout
+    return namespace["decode"]
+
+
 def _make_decoder(cls: type[Pdu]) -> Any:
     """Generate ``decode_body(view)`` for a PDU whose header was already checked."""
     size = cls.fixed_struct.size
@@ -240,6 +268,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         "_cls": cls,
         "_slots": cls._float_slots,
         "_sum": sum,
+        "_all_finite": all_finite,
         "_first": first_non_finite,
         "NonFiniteValue": NonFiniteValue,
         "LengthMismatch": LengthMismatch,
@@ -251,7 +280,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         f"    if n < {size}:",
         f"        raise TruncatedPdu(f'{cls.__name__} needs {size} bytes, PDU has {{n}}')",
         "    v = _unpack(view)",
-        f"    if not ({finite_check_source(cls._float_slots, cls._single_slots)}):",
+        f"    if not {finite_check_source(cls._float_slots)}:",
         f"        raise NonFiniteValue(f'{cls.__name__}: NaN or infinity in wire slot '"
         "f'{_first(v, _slots)}')",
     ]

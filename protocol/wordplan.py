@@ -13,7 +13,10 @@ dtype stays the one statement of where every field lies.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import ctypes
+import platform
+import threading
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +64,7 @@ class WordPlan:
         self.byte_runs: list[_ByteRun] = []
         self.shapes: dict[str, tuple[int, ...]] = {}
         self.native: dict[str, np.dtype] = {}
+        self._scratch = threading.local()
         for name in dtype.names:
             field_dtype, offset = dtype.fields[name][:2]
             self._add(name, field_dtype, offset)
@@ -69,7 +73,7 @@ class WordPlan:
         if field_dtype.names:  # a nested record: its parts become the column's items
             parts = [field_dtype.fields[p][:2] for p in field_dtype.names]
             self.shapes[name] = (len(parts),)
-            self.native[name] = np.dtype(np.int32)
+            self.native[name] = _common_integer(field_dtype[p] for p in field_dtype.names)
             for i, (part, part_offset) in enumerate(parts):
                 self._number(name, i, part, offset + part_offset)
         elif field_dtype.subdtype is not None:  # before "V": a subarray dtype is kind V
@@ -98,59 +102,124 @@ class WordPlan:
         element = _Element(column, index, offset // _WORD, shift, dtype.itemsize, dtype.kind)
         self.elements.append(element)
 
+    def _scratch_planes(self, rows: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        """This thread's word planes for up to ``rows`` rows and each element's typed slot
+        in them, kept between calls: a fresh 2.4 MiB array a call costs page faults, and
+        encode sets every slot it later reads."""
+        scratch = getattr(self._scratch, "planes", None)
+        if scratch is None or scratch[0].shape[1] < rows:
+            planes = np.empty((self.n_words, rows), np.uint64)
+            scratch = self._scratch.planes = (
+                planes, [_element_view(planes, el) for el in self.elements])
+        return scratch
+
     def encode(self, columns: Mapping[str, np.ndarray | int], n: int) -> bytearray:
         """Records from columns: arrays of ``n`` rows, or one integer for a constant field."""
-        planes = np.zeros((self.n_words, min(n, _CHUNK_ROWS)), np.uint64)
-        arrays: list[tuple[np.ndarray, np.ndarray]] = []
-        for el in self.elements:
+        constants: list[tuple[int, int]] = []
+        arrays: list[tuple[int, np.ndarray]] = []
+        for index, el in enumerate(self.elements):
             value = columns[el.column]
-            view = _element_view(planes, el)
             if isinstance(value, int | np.integer):
-                view[:] = int(value) & ((1 << (8 * el.size)) - 1)
+                constants.append((index, int(value) & ((1 << (8 * el.size)) - 1)))
             else:
-                arrays.append((view, value if el.index is None else value[:, el.index]))
-        out = bytearray(n * self.dtype.itemsize)  # written in place: no copy at the end
+                arrays.append((index, value if el.index is None else value[:, el.index]))
+        out = uninitialized_bytearray(n * self.dtype.itemsize)  # every byte is written
         records = np.frombuffer(out, ">u8").reshape(n, self.n_words)
         runs = [
             (_run_view(out, run, self.dtype.itemsize),
              np.ascontiguousarray(columns[run.column]).view(f"V{run.size}").reshape(n))
             for run in self.byte_runs
         ]
-        for start in range(0, n, _CHUNK_ROWS):
-            stop = min(start + _CHUNK_ROWS, n)
+
+        def encode_chunk(start: int, stop: int) -> None:
             rows = stop - start
-            for view, column in arrays:
-                np.copyto(view[:rows], column[start:stop], casting="unsafe")
+            planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
+            for index, value in constants:
+                views[index][:rows] = value
+            for index, column in arrays:
+                np.copyto(views[index][:rows], column[start:stop], casting="unsafe")
             _planes_to_records(records[start:stop], planes[:, :rows])
             for target, raw in runs:
                 target[start:stop] = raw[start:stop]
+
+        _in_chunks(encode_chunk, n)
         return out
 
     def decode(self, block: bytes | memoryview) -> dict[str, np.ndarray]:
         """Native-endian columns of every field; multi-item columns come column-major."""
         records = np.frombuffer(block, ">u8").reshape(-1, self.n_words)
         n = len(records)
-        out = {
-            name: np.empty((n, *shape), self.native[name], order="F")
-            for name, shape in self.shapes.items()
-            if self.native[name].kind not in "SV"
-        }
-        planes = np.empty((self.n_words, min(n, _CHUNK_ROWS)), np.uint64)
-        targets = [
-            (_element_view(planes, el), out[el.column] if el.index is None
-             else out[el.column][:, el.index])
-            for el in self.elements
-        ]
-        for start in range(0, n, _CHUNK_ROWS):
-            stop = min(start + _CHUNK_ROWS, n)
+        out = self._columns(n)
+        targets = [(index, out[el.column] if el.index is None else out[el.column][:, el.index])
+                   for index, el in enumerate(self.elements)]
+        runs = [(out[run.column].view(f"V{run.size}"), _run_view(block, run, self.dtype.itemsize))
+                for run in self.byte_runs]
+
+        def decode_chunk(start: int, stop: int) -> None:
             rows = stop - start
+            planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
             _records_to_planes(planes[:, :rows], records[start:stop])
-            for view, column in targets:
-                np.copyto(column[start:stop], view[:rows], casting="unsafe")
-        for run in self.byte_runs:
-            data = _run_view(block, run, self.dtype.itemsize).copy()
-            out[run.column] = data.view(self.native[run.column])
+            for index, column in targets:
+                np.copyto(column[start:stop], views[index][:rows], casting="unsafe")
+            for target, raw in runs:
+                target[start:stop] = raw[start:stop]
+
+        _in_chunks(decode_chunk, n)
         return out
+
+    def _columns(self, n: int) -> dict[str, np.ndarray]:
+        """Empty column-major columns of ``n`` rows, all carved from one allocation.
+
+        Eighteen separate arrays of up to 2.4 MiB cost eighteen allocations, and in a loop
+        of large blocks glibc hands them back to the kernel and faults them in afresh each
+        time (measured: half the page faults of a 100,000-PDU decode go with one block).
+        """
+        layout: list[tuple[str, tuple[int, ...], np.dtype, int]] = []
+        size = 0
+        for name, shape in self.shapes.items():
+            dtype = self.native[name]
+            layout.append((name, shape, dtype, size))
+            size += -(-n * int(np.prod(shape)) * dtype.itemsize // _WORD) * _WORD
+        block = np.empty(size, np.uint8)
+        return {
+            name: np.ndarray((n, *shape), dtype, block, offset,
+                             (dtype.itemsize, *(n * dtype.itemsize for _ in shape)))
+            for name, shape, dtype, offset in layout
+        }
+
+
+def _common_integer(parts: Iterable[np.dtype]) -> np.dtype:
+    """One native integer type for every part of a nested record: the parts of an Entity
+    Type record are all unsigned and fit 16 bits, half the bytes of an int32 column."""
+    parts = list(parts)
+    if all(part.kind == "u" for part in parts):
+        return np.dtype(f"u{max(part.itemsize for part in parts)}")
+    return np.dtype(np.int64)  # signed parts: wide enough for any mix
+
+
+def _bytearray_allocator() -> Callable[[int], bytearray]:
+    """``PyByteArray_FromStringAndSize(NULL, n)``: a bytearray the C API leaves unfilled.
+
+    ``bytearray(n)`` zero-fills, 0.5 ms for 100,000 ESPDUs that the transposition then
+    overwrites whole (every word of every record). Falls back to ``bytearray`` where
+    the C API is not reachable (not CPython).
+    """
+    api = getattr(ctypes, "pythonapi", None)
+    if api is None or platform.python_implementation() != "CPython":
+        return bytearray
+    make = api.PyByteArray_FromStringAndSize
+    make.restype = ctypes.py_object
+    make.argtypes = (ctypes.c_char_p, ctypes.c_ssize_t)
+    return lambda n: make(None, n)
+
+
+uninitialized_bytearray = _bytearray_allocator()
+
+
+def _in_chunks(work: Callable[[int, int], None], n: int) -> None:
+    """``work(start, stop)`` over the chunks of ``n`` rows."""
+    for start in range(0, n, _CHUNK_ROWS):
+        work(start, min(start + _CHUNK_ROWS, n))
 
 
 def _run_view(buffer: bytes | bytearray | memoryview, run: _ByteRun, itemsize: int) -> np.ndarray:

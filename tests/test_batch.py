@@ -74,7 +74,7 @@ def batches(draw: Any, min_rows: int = 0, max_rows: int = 12) -> EntityStateBatc
                 max_size=n,
             )
         )
-        return np.array(rows, np.int32).reshape(n, 7)
+        return np.array(rows, np.uint16).reshape(n, 7)
 
     texts = draw(st.lists(marking_texts, min_size=n, max_size=n))
     return EntityStateBatch(
@@ -144,8 +144,8 @@ COLUMN_DTYPES = {
     "dr_algorithm": np.uint8,
     "dr_linear_acceleration": np.float32,
     "dr_angular_velocity": np.float32,
-    "entity_type": np.int32,
-    "alternative_entity_type": np.int32,
+    "entity_type": np.uint16,
+    "alternative_entity_type": np.uint16,
     "force_id": np.uint8,
     "appearance": np.uint32,
     "capabilities": np.uint32,

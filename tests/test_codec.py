@@ -735,6 +735,14 @@ def test_finite_float_too_large_for_f32_raises_encode_error(kwargs: dict[str, An
         EntityStatePdu(**kwargs)
 
 
+def test_finite_doubles_whose_sum_overflows_are_accepted() -> None:
+    """The fast finite test sums a run of floats; near 1.8e308 that sum overflows, and the
+    exact per-value test must still accept the PDU (both when made and when decoded)."""
+    huge = 1.7e308
+    pdu = EntityStatePdu(location=Vector3Double(huge, huge, -huge))
+    assert decode(encode(pdu)).location == Vector3Double(huge, huge, -huge)
+
+
 def test_collision_mass_too_large_for_f32_raises_encode_error() -> None:
     with pytest.raises(errors.EncodeError):
         CollisionPdu(mass=1e40)
