@@ -203,11 +203,15 @@ def extrapolate(
     out_q = np.array(orientation, dtype=float, copy=True)
     second = _SECOND_ORDER[codes]
 
-    world = _rows(_MOVES[codes] & ~_BODY_AXES[codes])
-    if world is not None:
-        t = dt[world, None]
-        accel = np.where(second[world, None], acceleration[world], 0.0)
-        out_p[world] += velocity[world] * t + 0.5 * accel * t * t
+    world = _MOVES[codes] & ~_BODY_AXES[codes]
+    if _dense(world):  # masked times (0 for other rows) instead of gathers and scatters
+        t = np.where(world, dt, 0.0)[:, None]
+        accel = np.where((second & world)[:, None], acceleration, 0.0)
+        out_p += velocity * t + 0.5 * accel * t * t
+    elif (rows := _rows(world)) is not None:
+        t = dt[rows, None]
+        accel = np.where(second[rows, None], acceleration[rows], 0.0)
+        out_p[rows] += velocity[rows] * t + 0.5 * accel * t * t
 
     body = _rows(_BODY_AXES[codes])
     if body is not None:
@@ -218,16 +222,25 @@ def extrapolate(
         local += _apply(c.r2_outer, c.r2_identity, c.r2_omega, w, accel)
         out_p[body] += quat.rotate(orientation[body], local)
 
-    spin = _rows(_ROTATES[codes])
-    if spin is not None:
-        turn = from_rotation_vector(angular_velocity[spin] * dt[spin, None])
-        out_q[spin] = quat.normalize(quat.multiply(orientation[spin], turn))
+    spin = _ROTATES[codes]
+    if _dense(spin):  # a zero rotation vector turns the other rows by the identity
+        turn = from_rotation_vector(angular_velocity * np.where(spin, dt, 0.0)[:, None])
+        turned = quat.normalize(quat.multiply(out_q, turn))
+        out_q = turned if spin.all() else np.where(spin[:, None], turned, out_q)
+    elif (rows := _rows(spin)) is not None:
+        turn = from_rotation_vector(angular_velocity[rows] * dt[rows, None])
+        out_q[rows] = quat.normalize(quat.multiply(orientation[rows], turn))
     return out_p, out_q
 
 
+def _dense(mask: np.ndarray) -> bool:
+    """Whether to compute a model over every row and mask the rest out: cheaper than
+    gathering and scattering once it holds a quarter of them (mixed-algorithm worlds)."""
+    return 4 * np.count_nonzero(mask) >= mask.size > 0
+
+
 def _rows(mask: np.ndarray) -> np.ndarray | slice | None:
-    """The rows of ``mask``: None when none, a whole slice when all (most worlds use one
-    model for everything: no gathers and scatters then), else their indices."""
+    """The rows of ``mask``: None when none, a whole slice when all, else their indices."""
     if mask.all():
         return slice(None) if mask.size else None
     rows = np.flatnonzero(mask)

@@ -361,25 +361,26 @@ class DeadReckoningPublisher:
         stride = max(self.shadow_stride, -(-adaptive.shape[0] // self.shadow_budget))
         rows = adaptive[self._ticks % stride::stride]
         s = self._shadow
+        c, k = len(self.candidates), rows.shape[0]
         pub = self.published.take(rows)
-        truth_p, truth_q = position[rows], orientation[rows]
-        for i, code in enumerate(self.candidates):
-            p, q = DRState(
-                np.full(rows.shape[0], code, np.int8),
-                pub.time,
-                pub.position,
-                pub.orientation,
-                s.velocity[i, rows],
-                s.acceleration[i, rows],
-                pub.angular_velocity,
-            ).at(now)
-            err = np.maximum(
-                norm(p - truth_p) / self.position_threshold[rows],
-                angle_between(q, truth_q) / self.orientation_threshold[rows],
-            )
-            crossed = (err > 1.0) & np.isinf(s.cross_time[i, rows])
-            s.cross_time[i, rows[crossed]] = age[rows[crossed]]
-            s.peak[i, rows] = np.maximum(s.peak[i, rows], err)
+
+        def each(values: np.ndarray) -> np.ndarray:  # the k rows once per candidate
+            return np.tile(values, (c,) + (1,) * (values.ndim - 1))
+
+        # every candidate in one extrapolation (candidate-major rows): one call's fixed
+        # cost instead of one per candidate, most of the cost at a few hundred rows
+        p, q = DRState(np.repeat(self.candidates, k), each(pub.time), each(pub.position),
+                       each(pub.orientation), s.velocity[:, rows].reshape(c * k, 3),
+                       s.acceleration[:, rows].reshape(c * k, 3),
+                       each(pub.angular_velocity)).at(now)
+        err = np.maximum(
+            norm(p - each(position[rows])) / each(self.position_threshold[rows]),
+            angle_between(q, each(orientation[rows])) / each(self.orientation_threshold[rows]),
+        ).reshape(c, k)
+        cross = s.cross_time[:, rows]
+        crossed = (err > 1.0) & np.isinf(cross)
+        s.cross_time[:, rows] = np.where(crossed, age[rows], cross)
+        s.peak[:, rows] = np.maximum(s.peak[:, rows], err)
 
     def _best_candidate(self, rows: np.ndarray, age: np.ndarray) -> np.ndarray:
         """The candidate that lasted longest; the current algorithm wins ties (hysteresis:

@@ -75,11 +75,15 @@ def matrix_to_euler(world_to_body: np.ndarray) -> np.ndarray:
 
 def from_rotation_vector(r: np.ndarray) -> np.ndarray:
     """Quaternions rotating by ``|r|`` radians about ``r``; the zero vector gives the identity."""
+    r = np.asarray(r, dtype=float)
     angle = norm(r)
     half = 0.5 * angle
-    # sin(half)/angle without dividing by zero: 0.5 * sinc(half / pi).
-    scale = 0.5 * np.sinc(half / np.pi)
-    return np.concatenate((r * scale[..., None], np.cos(half)[..., None]), axis=-1)
+    # sin(half)/angle, whose limit at 0 is 1/2 (np.sinc does the same at twice the cost)
+    scale = np.divide(np.sin(half), angle, out=np.full_like(angle, 0.5), where=angle > 0.0)
+    out = np.empty((*r.shape[:-1], 4))
+    np.multiply(r, scale[..., None], out=out[..., :3])
+    np.cos(half, out=out[..., 3])
+    return out
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
