@@ -235,6 +235,11 @@ class InterestManager:
     def _match(self, positions: np.ndarray, orientations: np.ndarray, profile: AwarenessProfile,
                rooms: np.ndarray, radii: tuple[np.ndarray, ...]) -> tuple[Csr, np.ndarray]:
         subs = self.subscribers
+        if not len(subs):  # nobody perceives: no cell table of the whole world to build
+            none = np.zeros(0, np.int64)
+            level, aura = awareness_levels(np.zeros(0, np.float32), np.zeros(0), profile,
+                                           none, none)
+            return csr_from_sorted_rows(none, none, 0, level), aura
         cell = self.config.match_cell or max(float(profile.focus.max()), 1e-3) / 16
         grid = fit_grid(positions[:, :2], rooms < 0, cell, cell * self.config.match_row_aspect,
                         self._span_cache.grid)

@@ -160,13 +160,15 @@ class StaticGrid:
 def shape_aabbs(shape_type: np.ndarray, dims: np.ndarray, pos: np.ndarray,
                 rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World boxes of spheres, capsules and boxes (planes and meshes get +-inf)."""
-    ext = np.full(pos.shape, np.inf)
-    s = shape_type == ShapeType.SPHERE
-    ext[s] = dims[s, 0:1]
+    # one pass for the spheres; the other kinds only where a world has them
+    radius = np.where(shape_type == ShapeType.SPHERE, dims[:, 0], np.inf)
+    ext = np.repeat(radius[:, None], pos.shape[1], axis=1)
     c = shape_type == ShapeType.CAPSULE
-    ext[c] = np.abs(rot[c, :, 2]) * dims[c, 1:2] + dims[c, 0:1]
+    if c.any():
+        ext[c] = np.abs(rot[c, :, 2]) * dims[c, 1:2] + dims[c, 0:1]
     b = shape_type == ShapeType.BOX
-    ext[b] = np.einsum("mij,mj->mi", np.abs(rot[b]), dims[b])
+    if b.any():
+        ext[b] = np.einsum("mij,mj->mi", np.abs(rot[b]), dims[b])
     return pos - ext, pos + ext
 
 

@@ -38,7 +38,7 @@ from .dead_reckoning import (
     validate_algorithms,
 )
 from .geometry import norm
-from .orientation import angle_between
+from .orientation import half_angle_cos
 from .world import BodyKind
 
 DEFAULT_POSITION_THRESHOLD = 1.0  # m
@@ -285,11 +285,13 @@ class DeadReckoningPublisher:
 
         believed_p, believed_q = self.published.at(now)
         pos_err = norm(believed_p - position)
-        ori_err = angle_between(believed_q, orientation)
+        thr = self.orientation_threshold  # angle > thr  <=>  cos(angle / 2) < cos(thr / 2)
+        turned = half_angle_cos(believed_q, orientation) < np.where(
+            thr < np.pi, np.cos(0.5 * np.minimum(thr, np.pi)), -1.0)
         age = now - self.published.time
         reasons = np.zeros(self.count, np.uint8)
         reasons[pos_err > self.position_threshold] |= np.uint8(PublishReason.POSITION)
-        reasons[ori_err > self.orientation_threshold] |= np.uint8(PublishReason.ORIENTATION)
+        reasons[turned] |= np.uint8(PublishReason.ORIENTATION)
         beat = self._heartbeat_limit()
         due = age >= beat
         if wall is not None:
@@ -375,7 +377,8 @@ class DeadReckoningPublisher:
                        each(pub.angular_velocity)).at(now)
         err = np.maximum(
             norm(p - each(position[rows])) / each(self.position_threshold[rows]),
-            angle_between(q, each(orientation[rows])) / each(self.orientation_threshold[rows]),
+            2.0 * np.arccos(np.minimum(half_angle_cos(q, each(orientation[rows])), 1.0))
+            / each(self.orientation_threshold[rows]),
         ).reshape(c, k)
         cross = s.cross_time[:, rows]
         crossed = (err > 1.0) & np.isinf(cross)

@@ -86,6 +86,13 @@ def from_rotation_vector(r: np.ndarray) -> np.ndarray:
     return out
 
 
+def half_angle_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``cos`` of half the rotation angle between unit quaternions ``a`` and ``b`` (``|a·b|``,
+    the scalar part of ``conj(a) b``): one dot product, for comparing angles against limits
+    without :func:`angle_between`'s product and arctangent."""
+    return np.abs(np.einsum("...i,...i->...", a, b))
+
+
 def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Smallest rotation angle (radians, in [0, pi]) taking orientation ``a`` to ``b``."""
     d = quat.multiply(quat.conjugate(a), b)

@@ -79,8 +79,9 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
     result, cache.solver = solve(world, contacts, dt, config.solver, cache.solver,
                                  cache.backend)
     moving = (world.kind == BodyKind.DYNAMIC) & world.awake
-    world.linear_velocity[moving] = result.linear_velocity[moving]
-    world.angular_velocity[moving] = result.angular_velocity[moving]
+    rows = slice(None) if moving.all() else moving  # no gathers when everything moves
+    world.linear_velocity[rows] = result.linear_velocity[rows]
+    world.angular_velocity[rows] = result.angular_velocity[rows]
     integrate_positions(world, dt, result.displacement, result.rotation, targets,
                         cache.backend)
     touching = result.normal_impulse > 0.0

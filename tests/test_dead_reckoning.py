@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -29,6 +29,8 @@ from dve.sim.dead_reckoning import (
 from dve.sim.orientation import (
     angle_between,
     euler_to_quat,
+    from_rotation_vector,
+    half_angle_cos,
     matrix_to_euler,
     quat_to_euler,
     slerp,
@@ -272,3 +274,18 @@ def test_slerp_moves_at_constant_rate_along_the_short_arc(e0, e1, s):
     mid = slerp(a, b, s)
     np.testing.assert_allclose(angle_between(a, mid), s * total, atol=1e-6)
     np.testing.assert_allclose(angle_between(mid, b), (1 - s) * total, atol=1e-6)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-4.0, 4.0), min_size=6, max_size=6), st.floats(0.001, 3.1))
+def test_half_angle_cosine_orders_angles_like_angle_between(r: list[float], limit: float) -> None:
+    """The publisher's cheap test ``cos(angle / 2) < cos(limit / 2)`` is ``angle > limit``,
+    and ``from_rotation_vector`` turns by the vector's length."""
+    a = from_rotation_vector(np.array(r[:3]))
+    b = from_rotation_vector(np.array(r[3:]))
+    angle = float(angle_between(a, b))
+    assume(abs(angle - limit) > 1e-9)
+    assert (float(half_angle_cos(a, b)) < np.cos(0.5 * limit)) == (angle > limit)
+    assert float(angle_between(from_rotation_vector(np.zeros(3)), a)) == pytest.approx(
+        min(np.linalg.norm(r[:3]) % (2 * np.pi), 2 * np.pi - np.linalg.norm(r[:3]) % (2 * np.pi)),
+        abs=1e-9)
