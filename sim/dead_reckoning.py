@@ -85,12 +85,32 @@ _R2_OMEGA = _series(lambda k: (-1) ** k / (factorial(2 * k + 1) * (2 * k + 3)))
 _R2_OUTER = _series(lambda k: (-1) ** k / (factorial(2 * k + 2) * (2 * k + 4)))
 
 
-def _coefficient(x: np.ndarray, closed, series: np.ndarray) -> np.ndarray:
-    small = np.abs(x) < 1.0
-    out = np.polyval(series, x * x)
-    big = ~small
-    if big.any():
-        out[big] = closed(x[big])
+#: The six series in one table (rows in the order of ``_CLOSED``), for one Horner loop.
+_SERIES = np.stack((_SIN_X, _ONE_MINUS_COS, _X_MINUS_SIN, _R2_I, _R2_OMEGA, _R2_OUTER))
+#: Their closed forms, exact where |x| >= 1 (the series lose nothing to cancellation below).
+_CLOSED = (
+    lambda x: np.sin(x) / x,
+    lambda x: (1.0 - np.cos(x)) / x**2,
+    lambda x: (x - np.sin(x)) / x**3,
+    lambda x: (np.cos(x) + x * np.sin(x) - 1.0) / x**2,
+    lambda x: (np.sin(x) - x * np.cos(x)) / x**3,
+    lambda x: (0.5 * x**2 - np.cos(x) - x * np.sin(x) + 1.0) / x**4,
+)
+
+
+def _coefficient_table(x: np.ndarray) -> np.ndarray:
+    """All six coefficient functions of ``x`` as a ``(6, N)`` array: one Horner loop over
+    the stacked series (a sixth of the array operations of six ``polyval`` calls)."""
+    x2 = x * x
+    out = np.repeat(_SERIES[:, :1], x.shape[0], axis=1)
+    for k in range(1, _SERIES.shape[1]):
+        out *= x2
+        out += _SERIES[:, k:k + 1]
+    big = np.flatnonzero(np.abs(x) >= 1.0)
+    if big.size:
+        xb = x[big]
+        for row, closed in enumerate(_CLOSED):
+            out[row, big] = closed(xb)
     return out
 
 
@@ -112,14 +132,7 @@ class _Coefficients:
 def _coefficients(angular_velocity: np.ndarray, dt: np.ndarray) -> _Coefficients:
     w = np.linalg.norm(angular_velocity, axis=-1)
     x = w * dt
-    sin_x = _coefficient(x, lambda x: np.sin(x) / x, _SIN_X)
-    one_minus_cos = _coefficient(x, lambda x: (1.0 - np.cos(x)) / x**2, _ONE_MINUS_COS)
-    x_minus_sin = _coefficient(x, lambda x: (x - np.sin(x)) / x**3, _X_MINUS_SIN)
-    r2_i = _coefficient(x, lambda x: (np.cos(x) + x * np.sin(x) - 1.0) / x**2, _R2_I)
-    r2_omega = _coefficient(x, lambda x: (np.sin(x) - x * np.cos(x)) / x**3, _R2_OMEGA)
-    r2_outer = _coefficient(
-        x, lambda x: (0.5 * x**2 - np.cos(x) - x * np.sin(x) + 1.0) / x**4, _R2_OUTER
-    )
+    sin_x, one_minus_cos, x_minus_sin, r2_i, r2_omega, r2_outer = _coefficient_table(x)
     t2, t3 = dt * dt, dt * dt * dt
     return _Coefficients(
         dr_outer=t2 * one_minus_cos,
