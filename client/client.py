@@ -85,7 +85,8 @@ class Client:
         self.listeners: list[Listener] = []
         self.failure: BaseException | None = None
         self._control: UdpEndpoint | None = None
-        self._groups = GroupSockets(self.config.interface, self._listen)
+        self._groups = GroupSockets(self.config.interface, self._listen,
+                                    kernel_stamps=self.config.kernel_stamps)
         self._tasks: set[asyncio.Task[None]] = set()
         self._welcomed: asyncio.Future[WelcomePdu] | None = None
         self._busy: asyncio.Task[None] | None = None  # a rejoin or a re-sync in progress
@@ -349,7 +350,7 @@ class Client:
     async def _pump(self, endpoint: UdpEndpoint | MulticastReceiver, unicast: bool) -> None:
         while True:
             try:
-                data, sender = await endpoint.recv()
+                data, sender, arrived = await endpoint.recv_stamped()
             except TransportError:
                 if endpoint.closed:
                     return
@@ -357,9 +358,10 @@ class Client:
             if unicast and sender != self.config.control_address:
                 self.reader.drops["foreign_sender"] += 1
                 continue
-            self._on_datagram(data, unicast)
+            self._on_datagram(data, unicast, arrived)
 
-    def _on_datagram(self, data: bytes, unicast: bool) -> None:
+    def _on_datagram(self, data: bytes, unicast: bool, arrived: float | None = None) -> None:
+        """One datagram; ``arrived`` is when it reached the socket (``time.monotonic()``)."""
         parsed = self.reader.read(data)
         if parsed is None:
             return

@@ -49,6 +49,9 @@ class ClientConfig:
     #: Seconds between upkeep passes (heartbeat due?, Nack polls, memberships); a process
     #: running hundreds of clients (``dve loadtest``) slows it down to stay light.
     maintenance_interval: float = 0.02
+    #: Time multicast arrivals by the kernel's receive stamps (one ioctl a datagram): what
+    #: the load test's latency needs when one process holds hundreds of clients.
+    kernel_stamps: bool = False
 
     def __post_init__(self) -> None:
         if self.multicast not in MULTICAST_MODES:

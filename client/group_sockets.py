@@ -29,8 +29,9 @@ class GroupSockets:
     """Joined (group, port) pairs and the receivers holding them."""
 
     def __init__(self, interface: str, on_open: Callable[[MulticastReceiver], None],
-                 limit: int | None = None) -> None:
+                 limit: int | None = None, kernel_stamps: bool = False) -> None:
         self.interface = interface
+        self.kernel_stamps = kernel_stamps
         self.on_open = on_open
         self.limit = limit or membership_limit()
         self.receivers: list[MulticastReceiver] = []
@@ -43,7 +44,8 @@ class GroupSockets:
                          if r.config.port == port and len(r.groups) < self.limit), None)
         if receiver is None:
             config = MulticastConfig(group=group, port=port, interface=self.interface)
-            receiver = await MulticastReceiver.open(config, groups=())
+            receiver = await MulticastReceiver.open(config, groups=(),
+                                                    kernel_stamps=self.kernel_stamps)
             self.receivers.append(receiver)
             self.on_open(receiver)
         receiver.join(group)

@@ -140,7 +140,8 @@ class LoadBot(Client):
 
     def __init__(self, config: ClientConfig, role: BotRole, *,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        light = replace(config, wants_avatar=True, maintenance_interval=UPKEEP_S)
+        light = replace(config, wants_avatar=True, maintenance_interval=UPKEEP_S,
+                        kernel_stamps=True)
         super().__init__(light, clock=clock, rng=random.Random(role.seed))
         self.role = role
         self.rng = random.Random(role.seed)
@@ -181,18 +182,18 @@ class LoadBot(Client):
             self.remote.reset()  # the snapshot's 10,000 rows are not kept by every bot
 
     # ---------------------------------------------------------------- receiving
-    def _on_datagram(self, data: bytes, unicast: bool) -> None:
+    def _on_datagram(self, data: bytes, unicast: bool, arrived: float | None = None) -> None:
         self.datagrams_received += 1
         count, rest = divmod(len(data), ESPDU_SIZE)
         if not unicast and self.session.joined and count and not rest and is_state_bundle(
                 data, count):
-            self._on_states(data, count)
+            self._on_states(data, count, arrived)
             return
         if not unicast:
             self._note_sequence(data)
-        super()._on_datagram(data, unicast)
+        super()._on_datagram(data, unicast, arrived)
 
-    def _on_states(self, data: bytes, count: int) -> None:
+    def _on_states(self, data: bytes, count: int, arrived: float | None = None) -> None:
         now = self.clock()
         self.stats.count_received(now, count, len(data))
         if self.role.probe:
@@ -208,7 +209,9 @@ class LoadBot(Client):
         position = row["location"][0].astype(np.float64)
         self.own = (now, position, velocity)
         self.focus = position
-        self.intents.observed(now, velocity)
+        # how long it sat in this process's queue (the monotonic clock the stamps use)
+        backlog = 0.0 if arrived is None else max(0.0, time.monotonic() - arrived)
+        self.intents.observed(now, velocity, backlog)
 
     def _note_sequence(self, data: bytes) -> None:
         """Sequence numbers heard on multicast (before any recovery), for the loss figure."""
@@ -249,7 +252,9 @@ class LoadBot(Client):
         me = self.position(now)
         velocity, yaw_rate = self.behaviour.steer(now, me, _EMPTY_FRAME)
         velocity = np.asarray(velocity, np.float64)
-        new = self.intents.sent(now, velocity)
+        # the clock starts at this bot's send, not at the frame's start: a frame of
+        # hundreds of bots (the loop serving their sockets meanwhile) takes tens of ms
+        new = self.intents.sent(self.clock(), velocity)
         if new or now - self._last_intent >= INTENT_REFRESH_S:
             self._last_intent = now
             await self.control_avatar(velocity, yaw_rate)
@@ -315,17 +320,26 @@ class LoadBot(Client):
         return sum(e.dropped for e in endpoints if e is not None)
 
 
+#: Each worker's bots take their frames in this many evenly spaced slices of the frame
+#: period: real clients' frames fall at random phases of the server's tick; one burst of
+#: every bot at once would give every intent the same wait for the tick.
+FRAME_SLICES = 8
+
+
 async def run_frames(bots: list[LoadBot], frame_hz: float, until: float,
                      clock: Callable[[], float] = time.monotonic) -> None:
-    """Drive every joined bot's frame at ``frame_hz`` until ``until`` (one task for all:
-    a thousand sleeping tasks cost more than one loop over a list)."""
-    period = 1.0 / frame_hz
+    """Drive every joined bot's frame at ``frame_hz`` until ``until``, in
+    :data:`FRAME_SLICES` staggered slices (one task for all: a thousand sleeping tasks
+    cost more than one loop over a list)."""
+    period = 1.0 / (frame_hz * FRAME_SLICES)
     next_at = clock()
+    part = 0
     while (now := clock()) < until:
-        for bot in bots:
+        for bot in bots[part::FRAME_SLICES]:
             try:
                 await bot.step_frame(now)
             except (ClientError, OSError) as exc:
                 bot.failure = bot.failure or exc
+        part = (part + 1) % FRAME_SLICES
         next_at += period
         await asyncio.sleep(max(0.0, next_at - clock()))

@@ -1,4 +1,6 @@
-"""End-to-end latency of an intent: AvatarControl sent -> the Entity State it caused is back.
+"""End-to-end latency of an intent: AvatarControl sent -> the Entity State it caused is back
+at the client's socket (the kernel's receive stamp; the time it then waited in the client's
+own queue is kept apart as the backlog).
 
 The protocol carries no echo of an intent, so the match is by content: an intent is
 answered by the first Entity State of the client's own avatar whose velocity is the one
@@ -45,6 +47,7 @@ class IntentMatcher:
         self.tolerance = tolerance
         self.pending: deque[tuple[float, np.ndarray]] = deque()
         self.latencies: list[float] = []
+        self.backlogs: list[float] = []  # of the answering states, in the client's queue
         self.unanswered = 0
         self.registered = 0
         self._last: np.ndarray | None = None
@@ -59,16 +62,19 @@ class IntentMatcher:
         self.registered += 1
         return True
 
-    def observed(self, now: float, velocity: np.ndarray) -> float | None:
-        """An Entity State of the own avatar with this world velocity arrived at ``now``;
-        returns the latency it settles, if any."""
+    def observed(self, now: float, velocity: np.ndarray, backlog: float = 0.0) -> float | None:
+        """An Entity State of the own avatar with this world velocity, read at ``now``,
+        ``backlog`` seconds after it reached the client's socket; returns the latency it
+        settles (intent sent -> state arrived), if any. The backlog (the client's own
+        queue: on one load-generator machine, the other bots' work) is kept apart."""
         velocity = np.asarray(velocity, np.float64).reshape(3)
         for index, (sent_at, wanted) in enumerate(self.pending):
             if np.abs(wanted - velocity).max() <= self.tolerance:
                 for _ in range(index + 1):
                     self.pending.popleft()
-                latency = now - sent_at
+                latency = max(0.0, now - backlog - sent_at)
                 self.latencies.append(latency)
+                self.backlogs.append(backlog)
                 return latency
         return None
 

@@ -15,7 +15,9 @@ arithmetic is tested without sockets. Where each figure comes from:
 - tick rate: simulation steps per wall second over the window (simulated time x H, catch-up
   steps included: what the fixed-rate tick promises); ``publish_rate`` counts the ticks
   that published; overruns: the server's counter over the window;
-- latency: intent -> own Entity State (see :mod:`.loadtest_latency`), measured window;
+- latency: intent -> own Entity State at the client's socket (see :mod:`.loadtest_latency`),
+  measured window; the client backlog is how long those states then waited in the bot
+  process's own queue (the load generator's share, not the server's);
 - loss: datagrams the bots' sockets dropped plus event sequence gaps, over all datagrams;
 - bytes/s: per bot over the time it was joined; join time: Join sent -> joined with the
   snapshot applied and the memberships made;
@@ -216,6 +218,9 @@ def client_figures(records: Sequence[Mapping[str, Any]], window_latencies: Seque
     out.update(latency_p50_ms=percentile(latencies, 50), latency_p99_ms=percentile(latencies, 99),
                latency_samples=float(len(latencies)),
                intents_unanswered=float(sum(r["unanswered"] for r in joined)))
+    backlogs = [x for r in joined for x in r.get("backlogs_ms", ())]
+    out.update(client_backlog_p50_ms=percentile(backlogs, 50),
+               client_backlog_p99_ms=percentile(backlogs, 99))
     lost = np.array([r["socket_drops"] + r["queue_drops"] + r["event_gaps"] for r in joined], float)
     seen = np.array([r["rx_datagrams"] for r in joined], float)
     per_client = 100.0 * lost / np.maximum(seen + lost, 1.0)

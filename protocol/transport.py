@@ -29,9 +29,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import fcntl
 import ipaddress
 import socket
+import struct
 import sys
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from types import TracebackType
@@ -51,6 +54,9 @@ DEFAULT_INTERFACE = "127.0.0.1"
 DEFAULT_RECV_BUFFER = 1 << 20
 #: Datagrams held for a slow reader before the oldest is dropped.
 DEFAULT_QUEUE_LIMIT = 4096
+#: Linux's ioctl for the receive time of the last datagram read (a struct timeval).
+_SIOCGSTAMP = 0x8906
+_STAMP = bytes(struct.calcsize("@ll"))
 
 _MULTICAST = ipaddress.IPv4Network("224.0.0.0/4")
 # Linux delivers a multicast datagram to every socket bound to the port whose host has
@@ -250,12 +256,16 @@ def open_unicast_socket(
 
 
 class _Inbox(asyncio.DatagramProtocol):
-    """Bounded queue between the loop's callbacks and ``await recv()``."""
+    """Bounded queue between the loop's callbacks and ``await recv()``; each datagram comes
+    with the monotonic time it arrived (see :meth:`_Endpoint.recv_stamped`)."""
 
-    def __init__(self, limit: int) -> None:
+    def __init__(self, limit: int, kernel_stamps: bool = False) -> None:
         if limit <= 0:
             raise ValueError(f"queue limit {limit} must be positive")
-        self.items: collections.deque[tuple[bytes, Address]] = collections.deque(maxlen=limit)
+        self.items: collections.deque[tuple[bytes, Address, float]] = collections.deque(
+            maxlen=limit)
+        self._kernel_stamps = kernel_stamps
+        self._fd = -1
         self.dropped = 0
         self.error: OSError | None = None
         self.lost: asyncio.Future[None] | None = None
@@ -270,12 +280,28 @@ class _Inbox(asyncio.DatagramProtocol):
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.lost = asyncio.get_running_loop().create_future()
+        sock = transport.get_extra_info("socket")
+        if self._kernel_stamps and sock is not None:
+            self._fd = sock.fileno()
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         if len(self.items) == self.items.maxlen:
             self.dropped += 1
-        self.items.append((data, (addr[0], addr[1])))
+        self.items.append((data, (addr[0], addr[1]), self._arrival()))
         self._wake()
+
+    def _arrival(self) -> float:
+        """When the datagram just read reached the socket: the kernel's receive stamp
+        (``SIOCGSTAMP``: the loop reads and hands over one datagram at a time) where
+        asked for, else now. The stamp is wall-clock time, so it is taken as an age."""
+        now = time.monotonic()
+        if self._fd < 0:
+            return now
+        try:
+            sec, usec = struct.unpack("@ll", fcntl.ioctl(self._fd, _SIOCGSTAMP, _STAMP))
+        except OSError:
+            return now  # no stamp yet (the first call turns stamping on)
+        return now - max(0.0, time.time() - (sec + usec * 1e-6))
 
     def error_received(self, exc: Exception) -> None:
         if isinstance(exc, OSError):
@@ -314,12 +340,12 @@ class _Inbox(asyncio.DatagramProtocol):
 
 
 async def _attach(
-    sock: socket.socket, queue_limit: int
+    sock: socket.socket, queue_limit: int, kernel_stamps: bool = False
 ) -> tuple[asyncio.DatagramTransport, _Inbox]:
     """Hand ``sock`` to the running loop; the socket is closed if that fails."""
     try:
         return await asyncio.get_running_loop().create_datagram_endpoint(
-            lambda: _Inbox(queue_limit), sock=sock
+            lambda: _Inbox(queue_limit, kernel_stamps), sock=sock
         )
     except BaseException:
         sock.close()
@@ -375,6 +401,13 @@ class _Endpoint:
 
     async def recv(self) -> tuple[bytes, Address]:
         """The next datagram and its sender's (address, port); bound it with wait_for."""
+        data, sender, _ = await self.recv_stamped()
+        return data, sender
+
+    async def recv_stamped(self) -> tuple[bytes, Address, float]:
+        """The next datagram, its sender and the ``time.monotonic()`` it arrived: when the
+        loop read it, or when the kernel received it on sockets opened with
+        ``kernel_stamps`` (a busy reader's backlog then does not count)."""
         inbox = self._inbox
         while True:
             self._raise_pending(f"receive on {self._name}", self.local_address)
@@ -444,11 +477,13 @@ class MulticastReceiver(_MulticastEndpoint):
         groups: Iterable[str] | None = None,
         *,
         queue_limit: int = DEFAULT_QUEUE_LIMIT,
+        kernel_stamps: bool = False,
     ) -> MulticastReceiver:
-        """Bind on the running loop and join ``groups`` (default: ``config.group``)."""
+        """Bind on the running loop and join ``groups`` (default: ``config.group``);
+        ``kernel_stamps`` times arrivals by the kernel (one ``ioctl`` a datagram)."""
         config = config or MulticastConfig()
         sock = open_receive_socket(config)
-        transport, inbox = await _attach(sock, queue_limit)
+        transport, inbox = await _attach(sock, queue_limit, kernel_stamps)
         receiver = cls(sock, transport, inbox, config)
         try:
             for group in (config.group,) if groups is None else groups:

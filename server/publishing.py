@@ -20,7 +20,7 @@ from dve.interest_mgmt.manager import InterestConfig, InterestManager, TickResul
 from dve.protocol.batch import ESPDU_SIZE, encode_entity_states
 from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle_fixed
 from dve.protocol.extension import GroupPlan
-from dve.sim.dr_publisher import PublishDecision
+from dve.sim.dr_publisher import PublishDecision, PublishReason
 
 from .entities import EntityTable
 
@@ -106,9 +106,13 @@ class Publisher:
         sorted_groups = groups[order]
         starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
         ends = np.r_[starts[1:], len(sorted_groups)]
+        # groups holding news (an intent applied, a teleport) are sent first: a client
+        # waits for the answer to its intent, nobody waits for a heartbeat
+        news = (decision.reasons[order] & PublishReason.DISCONTINUITY) != 0
+        first = np.argsort(~np.maximum.reduceat(news, starts), kind="stable")
         out = []
-        for group, start, end in zip(sorted_groups[starts].tolist(), starts.tolist(),
-                                     ends.tolist(), strict=True):
+        for group, start, end in zip(sorted_groups[starts[first]].tolist(),
+                                     starts[first].tolist(), ends[first].tolist(), strict=True):
             part = block[start * ESPDU_SIZE:end * ESPDU_SIZE]
             out.append(Outgoing(self._endpoint(group),
                                 bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start,

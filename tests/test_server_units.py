@@ -339,3 +339,25 @@ def test_chat_signal_is_announced_unchanged_only_from_the_own_avatar(world_sourc
     assert not server.chat(session, line.replace(entity_id=b.avatar))
     events = [decode_datagram(e)[1] for e in server.tick().events]
     assert [e for e in events if isinstance(e, SignalPdu)] == [line]
+
+
+def test_the_group_answering_an_intent_is_sent_first(world_source) -> None:
+    """An avatar's new velocity is news a client waits for: its group leads the tick's
+    multicast sends, ahead of groups that only carry dead-reckoning updates."""
+    server = _server(world_source)
+    welcome = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    for _ in range(3):
+        server.tick()
+    session = server.sessions.by_nonce(("127.0.0.1", 1), 1)
+    first = None
+    for _ in range(40):  # until some other group also publishes in the tick of the intent
+        assert server.avatar_control(session, welcome.avatar, (1.2, 0.0, 0.0), 0.0)
+        outbox = server.tick()
+        server.avatar_control(session, welcome.avatar, (0.0, 0.0, 0.0), 0.0)
+        server.tick()
+        if len(outbox.multicast) > 1:
+            first = outbox.multicast[0]
+            break
+    assert first is not None, "no tick published another group beside the avatar's"
+    ids = np.concatenate([decode_entity_states(d).entity_id[:, 2] for d in first[1]])
+    assert welcome.avatar.entity in ids.tolist()

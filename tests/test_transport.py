@@ -11,6 +11,7 @@ import errno
 import ipaddress
 import os
 import socket
+import time
 
 import pytest
 
@@ -113,6 +114,24 @@ async def test_bundled_pdus_round_trip(netns: NetNamespace) -> None:
             assert source == tx.local_address
             received += [bytes(part) for part in unbundle(data)]
     assert received == pdus
+
+
+async def test_kernel_stamps_time_the_arrival_not_the_read(netns: NetNamespace) -> None:
+    """A reader busy elsewhere reads a datagram late; with kernel stamps its arrival time
+    is when the socket got it (the load test's latency), without them when it was read."""
+    async with (
+        await MulticastReceiver.open(kernel_stamps=True) as stamped,
+        await MulticastReceiver.open() as plain,
+        await MulticastSender.open() as tx,
+    ):
+        for seq in range(3):  # the first stamp request turns stamping on
+            sent = time.monotonic()
+            await tx.send([make_pdu(PduType.ENTITY_STATE, 144, seq)])
+            time.sleep(0.05)  # busy: the loop cannot read meanwhile
+            _, _, arrived = await asyncio.wait_for(stamped.recv_stamped(), 2.0)
+            _, _, read = await asyncio.wait_for(plain.recv_stamped(), 2.0)
+        assert sent <= arrived < sent + 0.02
+        assert read >= sent + 0.05
 
 
 async def test_join_and_leave_change_what_arrives(netns: NetNamespace) -> None:
