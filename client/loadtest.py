@@ -357,16 +357,19 @@ def find_knee(options: LoadTestOptions, step: int | None = None, factor: float =
               join_rate: float | None = None,
               show: Callable[[dict[str, Any]], None] | None = None,
               on_step: Callable[[int, bool, dict[str, Any]], None] | None = None,
-              holds: Callable[[dict[str, Any]], bool] | None = None) -> dict[str, Any]:
+              holds: Callable[[dict[str, Any]], bool] | None = None,
+              refine: int = 0) -> dict[str, Any]:
     """Run with ``options.clients``, then more (``next_step``), until a step does not hold
     (tick p99 over the budget, loss over 0.1 %, a failed join, or latency over its limit;
-    or ``holds(summary)`` false, when given); the report in ``options.out`` is the last
-    step that held, with the knee added. With ``join_rate`` (joins per second) a step's
-    ramp grows with its clients."""
+    or ``holds(summary)`` false, when given), then ``refine`` bisection steps between the
+    last count that held and the first that did not; the report in ``options.out`` is the
+    knee's step, with the knee added. With ``join_rate`` (joins per second) a step's ramp
+    grows with its clients."""
     budget = 1000.0 / options.tick_hz
     holds = holds or (lambda s: held(s, budget, LOSS_TARGET_PCT, latency_limit_ms))
     step = step or options.clients
     clients, steps, reports = options.clients, [], {}
+    refining = 0
     while True:
         ramp = max(options.ramp, clients / join_rate) if join_rate else options.ramp
         run = replace(options, clients=clients, ramp=ramp, out=options.out / f"step-{clients}")
@@ -379,8 +382,16 @@ def find_knee(options: LoadTestOptions, step: int | None = None, factor: float =
         reports[clients] = report
         if on_step is not None:
             on_step(clients, ok, report)
-        if not ok or clients >= max_clients:
-            break
+        results = [(s["clients"], s["held"]) for s in steps]
+        if refining or not ok or clients >= max_clients:
+            low = knee(results)
+            high = min((c for c, held_ in results if not held_), default=None)
+            if (high is None or low is None or refining >= refine
+                    or high - low <= max(1, step // 2)):
+                break
+            refining += 1
+            clients = (low + high) // 2
+            continue
         clients = min(next_step(clients, step, factor), max_clients)
     best = knee([(s["clients"], s["held"]) for s in steps])
     chosen = reports[best] if best is not None else reports[steps[0]["clients"]]

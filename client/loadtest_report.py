@@ -294,13 +294,10 @@ def held(summary: Mapping[str, Any], budget_ms: float, loss_limit_pct: float = L
 
 
 def knee(steps: Sequence[tuple[int, bool]]) -> int | None:
-    """The largest client count that held before the first that did not (None: none held)."""
-    best = None
-    for clients, ok in steps:
-        if not ok:
-            break
-        best = clients
-    return best
+    """The largest client count that held below every count that did not (None: none
+    held): the steps may come in any order (a search refined by bisection)."""
+    failed = min((clients for clients, ok in steps if not ok), default=math.inf)
+    return max((clients for clients, ok in steps if ok and clients < failed), default=None)
 
 
 def next_step(clients: int, step: int, factor: float) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import resource
 import sys
 import time
@@ -189,10 +190,17 @@ class Worker:
         self.emit(json.dumps({"type": "final", "worker": p.worker, "clients": records}))
 
 
+#: The load generator yields the CPU to the server it measures (same machine): a tick
+#: then waits for its core only behind other work, not behind the bots; the bots' own
+#: delays are measured apart (the client backlog) and stay out of the latency.
+WORKER_NICENESS = 10
+
+
 def main(argv: list[str]) -> int:
     from dve.protocol.transport import new_event_loop
 
     plan = WorkerPlan.read(argv[1])
+    os.nice(WORKER_NICENESS)
     _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # three sockets per bot
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
     print(json.dumps({"type": "ready", "worker": plan.worker}), flush=True)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import fcntl
+import functools
 import ipaddress
 import socket
 import struct
@@ -84,8 +85,12 @@ def _wrap(exc: OSError, what: str, address: object) -> TransportError:
     return TransportError(f"{what}: {reason}", address=address, errno=exc.errno)
 
 
+@functools.lru_cache(maxsize=4096)
 def check_group(group: str) -> str:
-    """Return ``group`` in canonical form; raise ValueError unless it is IPv4 multicast."""
+    """Return ``group`` in canonical form; raise ValueError unless it is IPv4 multicast.
+
+    Memoized: the server checks the group of every send, a few hundred a tick, and a
+    parse of the address costs more than the send's own Python work."""
     try:
         address = ipaddress.IPv4Address(group)
     except ValueError as exc:

@@ -352,3 +352,26 @@ def test_state_bundle_fast_path_finds_the_own_avatar() -> None:
     short = bytearray(block)
     short[2 * ESPDU_SIZE + 9] = 100  # a length field that is not 144
     assert not is_state_bundle(bytes(short), 3)
+
+
+def test_knee_search_bisects_between_the_last_hold_and_the_first_failure(
+        monkeypatch, tmp_path) -> None:
+    """With ``refine`` the doubling search goes back between the last count that held and
+    the first that did not; the knee is the largest count held below every failure."""
+    import dve.client.loadtest as loadtest
+
+    tried: list[int] = []
+
+    def fake_run(options, show=None):
+        tried.append(options.clients)
+        summary = {"tick_p99_ms": 20.0 if options.clients <= 230 else 40.0, "loss_pct": 0.0,
+                   "join_failures": 0.0, "latency_p99_ms": 30.0}
+        return {"summary": summary, "series": [], "config": {}, "clients": []}
+
+    monkeypatch.setattr(loadtest, "run_loadtest", fake_run)
+    monkeypatch.setattr(loadtest, "_finish", lambda options, report: report)
+    report = loadtest.find_knee(LoadTestOptions(clients=100, out=tmp_path), step=100,
+                                factor=2.0, refine=2)
+    assert tried == [100, 200, 400, 300, 250]
+    assert report["knee"]["clients"] == 200
+    assert knee([(c, c <= 230) for c in tried]) == 200
