@@ -55,8 +55,8 @@ TARGET_LATENCY_P99_MS = 50.0
 TARGET_LOSS_PCT = 0.1
 TARGET_CLIENTS = 1000
 OPENSIM_AVATARS = 100  # per region on one server (README anchor)
-JOINS_PER_S = 10.0
-REFINE_STEPS = 2  # bisections after the doubling search's first failure  # ramp pace: every join costs the server a 10,000-entity snapshot
+JOINS_PER_S = 10.0  # ramp pace: every join costs the server a 10,000-entity snapshot
+REFINE_STEPS = 2  # bisections after the doubling search's first failure
 AT_KNEE = ("tick_p99_ms", "latency_p99_ms", "loss_pct", "join_p99_s", "server_cpu_pct",
            "server_cpu_ms_per_tick", "workers_cpu_pct", "down_bytes_per_s_per_client",
            "up_bytes_per_s_per_client", "tick_rate", "dr_error_p95_m")
