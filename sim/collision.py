@@ -43,8 +43,18 @@ class Snapshot:
 
     @staticmethod
     def of(world: World) -> Snapshot:
-        return Snapshot(world.position.copy(), quat.to_matrix(world.orientation),
-                        world.shape_dims.copy(), world.shape_type.astype(np.int64))
+        """Spheres get the identity for ``rot``: no kernel reads a sphere's rotation (its
+        core segment has no length), and 10,000 rotation matrices cost half a millisecond
+        a step in a world of balls."""
+        shape = world.shape_type.astype(np.int64)
+        turned = shape != ShapeType.SPHERE
+        if turned.all():
+            rot = quat.to_matrix(world.orientation)
+        else:
+            rot = np.tile(np.eye(3), (len(shape), 1, 1))
+            if turned.any():
+                rot[turned] = quat.to_matrix(world.orientation[turned])
+        return Snapshot(world.position.copy(), rot, world.shape_dims.copy(), shape)
 
 
 #: Candidate pairs per moving body below which the world counts as sparse, and above
@@ -87,11 +97,14 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
     hi_m = hi + np.maximum(motion, 0.0) + config.margin
     movers = np.nonzero(finite & (kind != BodyKind.STATIC))[0]
     statics = np.nonzero(finite & (kind == BodyKind.STATIC))[0]
-    cell = config.cell_size or auto_cell_size(lo_m[movers], hi_m[movers],
-                                              2.0 if cache.coarse else 1.0)
+    if movers.shape[0] == kind.shape[0]:  # everything moves: no gathers
+        lo_mv, hi_mv = lo_m, hi_m
+    else:
+        lo_mv, hi_mv = lo_m[movers], hi_m[movers]
+    cell = config.cell_size or auto_cell_size(lo_mv, hi_mv, 2.0 if cache.coarse else 1.0)
 
     grid_pairs = backend.self_pairs if _on_device(backend) else self_pairs
-    i, j = grid_pairs(lo_m[movers], hi_m[movers], cell)
+    i, j = grid_pairs(lo_mv, hi_mv, cell)
     cache.observe(i.shape[0], movers.shape[0])
     pa, pb = [movers[i]], [movers[j]]
     grid = cache.static_grid
@@ -101,13 +114,13 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
         cache.static_grid = grid
     if statics.shape[0] and movers.shape[0]:
         query = partial(backend.static_pairs, grid) if _on_device(backend) else grid.query
-        i, j = query(lo_m[movers], hi_m[movers])
+        i, j = query(lo_mv, hi_mv)
         pa.append(movers[i])
         pb.append(statics[j])
     planes = np.nonzero(snap.shape == P)[0]
     if planes.shape[0] and movers.shape[0]:
-        centre = 0.5 * (lo_m[movers] + hi_m[movers])
-        half = 0.5 * (hi_m[movers] - lo_m[movers])
+        centre = 0.5 * (lo_mv + hi_mv)
+        half = 0.5 * (hi_mv - lo_mv)
         normal = snap.rot[planes, :, 2]
         reach = np.abs(normal) @ half.T  # (planes, movers)
         height = normal @ centre.T - np.einsum("pi,pi->p", normal, snap.pos[planes])[:, None]
@@ -120,7 +133,7 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
         if inst is None or movers.shape[0] == 0:
             continue
         mlo, mhi = inst.tree.bounds
-        near = movers[np.all((lo_m[movers] <= mhi) & (hi_m[movers] >= mlo), axis=1)]
+        near = movers[np.all((lo_mv <= mhi) & (hi_mv >= mlo), axis=1)]
         if near.shape[0]:
             qi, tri = inst.tree.query(lo_m[near], hi_m[near])
             mesh_pairs.append((near[qi], np.full(qi.shape[0], row), tri, inst))
