@@ -323,6 +323,8 @@ class DeadReckoningPublisher:
         tick and every receiver; staggered once, they stay spread, since each heartbeat
         counts from that entity's previous update.
         """
+        if not self._first_beat.any():
+            return self.heartbeat  # the usual case once every entity has beaten once
         spread = 1.0 - (np.arange(self.count) * _GOLDEN) % 1.0
         return np.where(self._first_beat, self.heartbeat * spread, self.heartbeat)
 
