@@ -189,16 +189,26 @@ class InterestManager:
             publish = publish.copy()
         else:
             moved, publish = np.arange(len(rooms)), np.zeros(len(rooms), np.int64)
-        room = rooms[moved]
-        if self.splits is not None:
-            outside = self.splits.leaf_groups(units[moved], self.config.grid_pool,
-                                              self._split_offset)
-        else:
-            outside = self.config.grid_pool.group_of_cells(cells[moved])
-        publish[moved] = np.where(room >= 0, self.config.grid_pool.size
-                                  + room % self.config.room_pool.size, outside)
+        publish[moved] = self._group_of(units[moved], cells[moved], rooms[moved])
         self._publish = (where, publish)
         return publish
+
+    def _group_of(self, units: np.ndarray, cells: np.ndarray, rooms: np.ndarray) -> np.ndarray:
+        """The group of a cell (or its current sub-cell) outdoors, of the room indoors."""
+        if self.splits is not None:
+            outside = self.splits.leaf_groups(units, self.config.grid_pool, self._split_offset)
+        else:
+            outside = self.config.grid_pool.group_of_cells(cells)
+        return np.where(rooms >= 0, self.config.grid_pool.size
+                        + rooms % self.config.room_pool.size, outside)
+
+    def groups_at(self, positions: np.ndarray) -> np.ndarray:
+        """The group entities at ``positions`` publish to now, from the cells split at the
+        last :meth:`update`, touching no state: for a few entities published ahead of the
+        tick's full pass (a client's avatar answering its intent)."""
+        positions = np.asarray(positions, np.float64).reshape(-1, 3)
+        units = self.config.grid.to_cell_units(positions)
+        return self._group_of(units, np.floor(units).astype(np.int64), self.locate(positions))
 
     def _ranges(self, positions: np.ndarray, rooms: np.ndarray, table: CellTable,
                 sphere: np.ndarray, visual: np.ndarray, forward: np.ndarray,

@@ -48,6 +48,8 @@ from dve.sim import (
     sphere,
     step,
 )
+from dve.sim.dead_reckoning import DRState
+from dve.sim.dr_publisher import PublishDecision
 from dve.sim.events import CollisionEvents
 from dve.sim.orientation import euler_to_quat
 
@@ -105,6 +107,26 @@ class Outbox:
             self.unicast.append((address, datagrams))
             self.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // ESPDU_SIZE
 
+    def extend(self, other: Outbox) -> None:
+        """Append another outbox's datagrams (sent after this one's)."""
+        self.multicast.extend(other.multicast)
+        self.unicast.extend(other.unicast)
+        self.events.extend(other.events)
+        self.kinds.update(other.kinds)
+
+
+NO_DECISION = PublishDecision(np.zeros(0, np.int64), np.zeros(0, np.uint8), DRState.empty(0))
+
+
+def joined_decisions(a: PublishDecision, b: PublishDecision) -> PublishDecision:
+    """Two decisions of one tick about different rows, as one."""
+    if not len(a.rows):
+        return b
+    state = DRState(**{name: np.concatenate((column, getattr(b.state, name)))
+                       for name, column in a.state.fields().items()})
+    return PublishDecision(np.concatenate((a.rows, b.rows)),
+                           np.concatenate((a.reasons, b.reasons)), state)
+
 
 class OutOfWorld(ValueError):
     """A client's value lies outside the world's bounds (``WORLD_LIMIT``)."""
@@ -147,6 +169,8 @@ class Server:
         self.publisher = Publisher(self.interest, building)
         self.relay_bodies = np.zeros(0, np.int64)
         self.relay_sessions: list[Session] = []  # relayed by their avatar's interest
+        #: The rows :meth:`advance` published early and their datagrams, for :meth:`publish`
+        self._early: tuple[PublishDecision, list[Outgoing]] = (NO_DECISION, [])
         self.group_relays: list[Session] = []  # relayed by the groups they name (no avatar)
         self.pending = Outbox()
         #: Where the late-join snapshot is served (the daemon sets the bound port).
@@ -265,9 +289,10 @@ class Server:
         if body is None or body != session.avatar:
             return False
         if self.avatars.control(body, velocity, yaw_rate):
-            # publish this tick: dead reckoning alone would wait until the old motion is a
-            # threshold off (up to ~0.7 s at walking speed), and the intent is news
-            self.table.discontinuous[self.world.row(body)] = True
+            # publish right after the next step: dead reckoning alone would wait until the
+            # old motion is a threshold off (up to ~0.7 s at walking speed), and the
+            # intent is news its client waits for
+            self.table.urgent[self.world.row(body)] = True
         return True
 
     def tracker_state(self, session: Session, pdu: TrackerStatePdu) -> bool:
@@ -378,11 +403,18 @@ class Server:
 
     # ------------------------------------------------------------------ the tick
     def tick(self, physics_steps: int = 1, wall: float | None = None) -> Outbox:
-        """Intents, ``physics_steps`` fixed steps, collisions, publishing; returns the outbox.
+        """:meth:`advance` then :meth:`publish`, in one outbox (the daemon sends the two
+        parts as they come, so that answers to intents do not wait for the rest)."""
+        outbox = self.advance(physics_steps, wall)
+        outbox.extend(self.publish(wall))
+        return outbox
 
-        Catch-up steps (``physics_steps > 1``) advance physics but publish once: rendering
-        work is what an overloaded server skips, never simulated time. ``wall`` (the loop's
-        clock) keeps the dead-reckoning heartbeat on time when simulated time lags.
+    def advance(self, physics_steps: int = 1, wall: float | None = None) -> Outbox:
+        """Intents, ``physics_steps`` fixed steps, collisions, and the Entity State of the
+        avatars whose intents the steps applied (multicast; relayed clients get them with
+        :meth:`publish`). Catch-up steps (``physics_steps > 1``) advance physics but
+        publish once: rendering work is what an overloaded server skips, never simulated
+        time. ``wall`` (the loop's clock) keeps heartbeats on time when simulated time lags.
         """
         dt = self.settings.tick_period
         events = []
@@ -402,17 +434,32 @@ class Server:
             self._collisions(found)
         self._cull()
         outbox = self.take_pending()
+        urgent = self.table.publish_urgent(wall)
+        early = self.publisher.multicast(
+            self.table, urgent, self.publisher.groups_now(self.table, urgent.rows))
+        for o in early:
+            outbox.multicast.append((o.address, o.datagrams, o.pdus))
+        self._early = (urgent, early)
+        return outbox
+
+    def publish(self, wall: float | None = None) -> Outbox:
+        """Dead reckoning over the whole world, interest management, the multicast groups'
+        Entity State and the relays (with the early rows of :meth:`advance`)."""
+        outbox = Outbox()
+        urgent, early = self._early
+        self._early = (NO_DECISION, [])
         decision = self.table.decide(wall)
         self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
         groups = self.publisher.groups(self.table, decision.rows)
         outgoing = self.publisher.multicast(self.table, decision, groups)
         for o in outgoing:
             outbox.multicast.append((o.address, o.datagrams, o.pdus))
-        self.metrics.groups.set(len(outbox.multicast))
-        self._relay_groups(outbox, outgoing)
+        self.metrics.groups.set(len(outbox.multicast) + len(early))
+        self._relay_groups(outbox, early + outgoing)
         if len(self.relay_sessions):
+            both = joined_decisions(urgent, decision)
             for session, datagrams in zip(self.relay_sessions,
-                                          self.publisher.relay(self.table, decision),
+                                          self.publisher.relay(self.table, both),
                                           strict=True):
                 outbox.relay(session.address, datagrams)
         return outbox

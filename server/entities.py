@@ -83,6 +83,8 @@ class EntityTable:
         for body_id, name in names.items():
             self.marking[world.row(body_id)] = name.encode("ascii", "replace")[:11]
         self.discontinuous = np.zeros(world.count, bool)
+        #: Rows to publish ahead of the tick's full pass (see :meth:`publish_urgent`).
+        self.urgent = np.zeros(world.count, bool)
 
     def _threshold_args(self) -> dict[str, float]:
         t = self.thresholds
@@ -122,6 +124,7 @@ class EntityTable:
         self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
                                                         "S11"))
         self.discontinuous = np.append(self.discontinuous, True)
+        self.urgent = np.append(self.urgent, False)
         return body
 
     def remove(self, bodies: list[int]) -> None:
@@ -136,7 +139,7 @@ class EntityTable:
         new_count = count - len(np.unique(rows))
         holes = np.sort(rows[rows < new_count])
         movers = np.flatnonzero(keep[new_count:]) + new_count
-        for name in ("entity_kind", "marking", "discontinuous"):
+        for name in ("entity_kind", "marking", "discontinuous", "urgent"):
             column = getattr(self, name)
             column[holes] = column[movers]
             setattr(self, name, column[:new_count])
@@ -153,6 +156,18 @@ class EntityTable:
         )
         self.discontinuous[:] = False
         return decision
+
+    def publish_urgent(self, wall: float | None = None) -> PublishDecision:
+        """Publish the urgent rows now, right after physics: a client's avatar whose intent
+        the step just applied. Its client measures intent-to-state latency, and the rest
+        of the tick (dead reckoning of the whole world, interest management) need not
+        stand in between; the tick's :meth:`decide` then finds them up to date."""
+        rows = np.flatnonzero(self.urgent)
+        self.urgent[:] = False
+        self.discontinuous[rows] = False
+        w = self.world
+        return self.publisher.publish_now(w.time, rows, w.position, w.orientation,
+                                          w.linear_velocity, w.angular_velocity, wall)
 
     def batch(self, rows: np.ndarray, state: DRState) -> EntityStateBatch:
         """Entity State of ``rows`` carrying the given dead-reckoning states."""

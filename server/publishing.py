@@ -95,6 +95,11 @@ class Publisher:
         self.last = self.manager.update(w.position, w.orientation, self._profile_for(w.count))
         return self.last.publish_group[rows]
 
+    def groups_now(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
+        """The group each of ``rows`` publishes to, without a whole-world pass: for the
+        few rows published ahead of :meth:`groups` (see ``Server.advance``)."""
+        return self.manager.groups_at(table.world.position[rows])
+
     def multicast(self, table: EntityTable, decision: PublishDecision,
                   groups: np.ndarray) -> list[Outgoing]:
         """Datagrams per group for the rows that publish this tick (``groups`` per row)."""

@@ -120,8 +120,8 @@ class TickLoop:
             schedule = plan(now, deadline, period)
             started = time.perf_counter()
             self.drain(now)
-            outbox = server.tick(schedule.steps, wall=now)
-            await self.send(outbox)
+            await self.send(server.advance(schedule.steps, wall=now))  # intents answered
+            await self.send(server.publish(wall=now))
             spent = time.perf_counter() - started
             metrics.tick(spent)
             if schedule.steps > 1:

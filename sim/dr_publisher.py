@@ -314,6 +314,34 @@ class DeadReckoningPublisher:
             self._published_wall[rows] = wall
         return PublishDecision(rows, reasons[rows], self.published.take(rows))
 
+    def publish_now(
+        self,
+        now: float,
+        rows: np.ndarray,
+        position: np.ndarray,
+        orientation: np.ndarray,
+        velocity: np.ndarray,
+        angular_velocity: np.ndarray,
+        wall: float | None = None,
+    ) -> PublishDecision:
+        """Publish ``rows`` at once, ahead of this tick's :meth:`decide`: news somebody waits
+        for (a client's avatar answering its intent). As at a discontinuity their algorithm
+        stays and their acceleration history restarts (their velocity just jumped); the
+        tick's :meth:`decide` then finds them freshly published. Arrays are whole-world."""
+        rows = np.unique(np.asarray(rows, np.int64))
+        if rows.size:
+            self._record(now, rows, position, orientation, velocity, np.zeros((len(rows), 3)),
+                         angular_velocity)
+            self._accel_history[:, rows] = 0.0
+            self._prev_velocity[rows] = velocity[rows]
+            self._prev_time[rows] = now
+            self._first_beat[rows[~self._fresh[rows]]] = False
+            self._fresh[rows] = False
+            if wall is not None:
+                self._published_wall[rows] = wall
+        reasons = np.full(len(rows), PublishReason.DISCONTINUITY, np.uint8)
+        return PublishDecision(rows, reasons, self.published.take(rows))
+
     def _heartbeat_limit(self) -> np.ndarray:
         """Each entity's heartbeat interval; the first one after creation is shortened to a
         staggered fraction of it, spread evenly over (0, 1].

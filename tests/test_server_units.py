@@ -361,3 +361,29 @@ def test_the_group_answering_an_intent_is_sent_first(world_source) -> None:
     assert first is not None, "no tick published another group beside the avatar's"
     ids = np.concatenate([decode_entity_states(d).entity_id[:, 2] for d in first[1]])
     assert welcome.avatar.entity in ids.tolist()
+
+
+def test_advance_answers_an_intent_before_the_worlds_publication(world_source) -> None:
+    """The daemon sends ``advance``'s outbox before ``publish`` runs: an avatar whose intent
+    the step applied is in it with its new velocity, and the full pass does not repeat it;
+    a relayed client still gets it, with the full pass's unicast."""
+    server = _server(world_source)
+    welcome = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    relayed = server.join(2, "r", ("127.0.0.1", 2), True, False, 0.0)
+    for _ in range(3):
+        server.tick()
+    session = server.sessions.by_nonce(("127.0.0.1", 1), 1)
+    assert server.avatar_control(session, welcome.avatar, (1.25, 0.0, 0.0), 0.0)
+    early = server.advance()
+    states = [decode_entity_states(d) for _, ds, _ in early.multicast for d in ds]
+    ids = np.concatenate([s.entity_id[:, 2] for s in states]).tolist()
+    assert ids.count(welcome.avatar.entity) == 1
+    mine = next(s for s in states if welcome.avatar.entity in s.entity_id[:, 2].tolist())
+    row = mine.entity_id[:, 2].tolist().index(welcome.avatar.entity)
+    assert mine.linear_velocity[row].tolist() == pytest.approx([1.25, 0.0, 0.0])
+    rest = server.publish()
+    assert welcome.avatar.entity not in _published(rest).tolist()
+    relay = [decode_entity_states(d).entity_id[:, 2] for a, ds in rest.unicast
+             if a == ("127.0.0.1", 2) for d in ds]
+    assert relayed.avatar is not None
+    assert welcome.avatar.entity in np.concatenate(relay).tolist()
