@@ -13,6 +13,7 @@ pending event PDUs, write the final snapshot, close every socket.
 from __future__ import annotations
 
 import asyncio
+import gc
 import os
 import signal
 import sys
@@ -165,6 +166,10 @@ class Daemon:
               flush=True)
         self.log.info("started", world=server.loaded.name, entities=server.world.count,
                       tick_hz=s.tick_hz, **where)
+        # the loaded world and everything made so far live as long as the server: out of
+        # the collector's sight, its full collections no longer stall a tick by walking them
+        gc.collect()
+        gc.freeze()
         try:
             await tick.run()
         finally:
