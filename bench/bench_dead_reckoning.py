@@ -42,7 +42,8 @@ from dve.sim import quat, shapes
 from dve.sim.dead_reckoning import DRAlgorithm
 from dve.sim.dr_publisher import DeadReckoningPublisher
 from dve.sim.dr_receiver import RemoteEntityTable
-from dve.sim.orientation import angle_between, from_rotation_vector
+from dve.sim.orientation import angle_between
+from dve.sim.quat import from_rotation_vector
 from dve.sim.step import step
 from dve.sim.world import BodyKind, World
 

@@ -373,8 +373,12 @@ def find_knee(options: LoadTestOptions, step: int | None = None, factor: float =
     while True:
         ramp = max(options.ramp, clients / join_rate) if join_rate else options.ramp
         run = replace(options, clients=clients, ramp=ramp, out=options.out / f"step-{clients}")
-        report = run_loadtest(run, show)
-        ok = holds(report["summary"])
+        try:
+            report = run_loadtest(run, show)
+        except LoadTestError as exc:  # e.g. the load generator itself gave out: not held
+            report = {"summary": {"error": str(exc), "clients_joined": 0.0,
+                                  "join_failures": float(clients)}}
+        ok = "error" not in report["summary"] and holds(report["summary"])
         steps.append({"clients": clients, "held": ok,
                       **{k: report["summary"].get(k) for k in (
                           "tick_p99_ms", "latency_p99_ms", "loss_pct", "join_failures",

@@ -38,7 +38,8 @@ import numpy as np
 from . import quat
 from .errors import SimError
 from .geometry import cross
-from .orientation import euler_to_quat, from_rotation_vector, quat_to_euler
+from .orientation import euler_to_quat, quat_to_euler
+from .quat import from_rotation_vector
 
 
 class DeadReckoningError(SimError, ValueError):

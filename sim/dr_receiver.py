@@ -21,7 +21,8 @@ import numpy as np
 
 from . import quat
 from .dead_reckoning import DeadReckoningError, DRState
-from .orientation import from_rotation_vector, slerp
+from .orientation import slerp
+from .quat import from_rotation_vector
 
 DEFAULT_TIMEOUT = 12.0  # s: 2.4 x the 5 s heartbeat
 DEFAULT_BLEND_TIME = 0.25  # s

@@ -73,19 +73,6 @@ def matrix_to_euler(world_to_body: np.ndarray) -> np.ndarray:
     )
 
 
-def from_rotation_vector(r: np.ndarray) -> np.ndarray:
-    """Quaternions rotating by ``|r|`` radians about ``r``; the zero vector gives the identity."""
-    r = np.asarray(r, dtype=float)
-    angle = norm(r)
-    half = 0.5 * angle
-    # sin(half)/angle, whose limit at 0 is 1/2 (np.sinc does the same at twice the cost)
-    scale = np.divide(np.sin(half), angle, out=np.full_like(angle, 0.5), where=angle > 0.0)
-    out = np.empty((*r.shape[:-1], 4))
-    np.multiply(r, scale[..., None], out=out[..., :3])
-    np.cos(half, out=out[..., 3])
-    return out
-
-
 def half_angle_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``cos`` of half the rotation angle between unit quaternions ``a`` and ``b`` (``|a·b|``,
     the scalar part of ``conj(a) b``): one dot product, for comparing angles against limits

@@ -79,10 +79,17 @@ def integrate(q: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
     Uses the exact rotation of the constant angular velocity (exponential map), which stays
     accurate for fast spins where the first-order ``q + dt/2 * w*q`` update drifts.
     """
-    speed = norm(omega)
-    angle = speed * dt
+    return normalize(multiply(from_rotation_vector(np.asarray(omega, dtype=float) * dt), q))
+
+
+def from_rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Quaternions rotating by ``|r|`` radians about ``r``; the zero vector gives the identity."""
+    r = np.asarray(r, dtype=float)
+    angle = norm(r)
     half = 0.5 * angle
-    # sin(half)/speed, with the limit dt/2 for tiny speeds.
-    scale = np.where(speed > 1e-12, np.sin(half) / np.where(speed > 1e-12, speed, 1.0), 0.5 * dt)
-    dq = np.concatenate((omega * scale[..., None], np.cos(half)[..., None]), axis=-1)
-    return normalize(multiply(dq, q))
+    # sin(half)/angle, whose limit at 0 is 1/2 (np.sinc does the same at twice the cost)
+    scale = np.divide(np.sin(half), angle, out=np.full_like(angle, 0.5), where=angle > 0.0)
+    out = np.empty((*r.shape[:-1], 4))
+    np.multiply(r, scale[..., None], out=out[..., :3])
+    np.cos(half, out=out[..., 3])
+    return out

@@ -29,13 +29,13 @@ from dve.sim.dead_reckoning import (
 from dve.sim.orientation import (
     angle_between,
     euler_to_quat,
-    from_rotation_vector,
     half_angle_cos,
     matrix_to_euler,
     quat_to_euler,
     slerp,
     world_to_body_matrix,
 )
+from dve.sim.quat import from_rotation_vector
 
 ROTATING = {DRAlgorithm.RPW, DRAlgorithm.RVW, DRAlgorithm.RPB, DRAlgorithm.RVB}
 SECOND_ORDER = {DRAlgorithm.RVW, DRAlgorithm.FVW, DRAlgorithm.RVB, DRAlgorithm.FVB}

@@ -15,7 +15,8 @@ from dve.sim.dr_publisher import (
     PublishReason,
     algorithm_for_body_kind,
 )
-from dve.sim.orientation import angle_between, from_rotation_vector
+from dve.sim.orientation import angle_between
+from dve.sim.quat import from_rotation_vector
 from dve.sim.world import BodyKind
 
 TICK = 1.0 / 30.0

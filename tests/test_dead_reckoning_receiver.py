@@ -8,7 +8,8 @@ import pytest
 from dve.sim import quat
 from dve.sim.dead_reckoning import DeadReckoningError, DRAlgorithm, DRState
 from dve.sim.dr_receiver import RemoteEntityTable
-from dve.sim.orientation import angle_between, from_rotation_vector
+from dve.sim.orientation import angle_between
+from dve.sim.quat import from_rotation_vector
 
 
 def moving(n: int, time: float, x: float, speed: float, spin: float = 0.0) -> DRState:

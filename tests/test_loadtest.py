@@ -375,3 +375,20 @@ def test_knee_search_bisects_between_the_last_hold_and_the_first_failure(
     assert tried == [100, 200, 400, 300, 250]
     assert report["knee"]["clients"] == 200
     assert knee([(c, c <= 230) for c in tried]) == 200
+
+
+def test_a_step_the_load_generator_cannot_run_counts_as_not_held(monkeypatch, tmp_path) -> None:
+    import dve.client.loadtest as loadtest
+
+    def fake_run(options, show=None):
+        if options.clients > 200:
+            raise loadtest.LoadTestError("200 of 400 clients never reported")
+        return {"summary": {"tick_p99_ms": 20.0, "loss_pct": 0.0, "join_failures": 0.0},
+                "series": [], "config": {}, "clients": []}
+
+    monkeypatch.setattr(loadtest, "run_loadtest", fake_run)
+    monkeypatch.setattr(loadtest, "_finish", lambda options, report: report)
+    report = loadtest.find_knee(LoadTestOptions(clients=100, out=tmp_path), step=100,
+                                factor=2.0)
+    assert report["knee"]["clients"] == 200
+    assert [s["held"] for s in report["knee"]["steps"]] == [True, True, False]
