@@ -152,7 +152,7 @@ def main() -> int:
     parser.add_argument("--json", dest="json_path", help="write the results here")
     args = parser.parse_args()
     sizes = (200, 1000) if args.quick else (1000, 10000)
-    ticks = 30 if args.quick else 200
+    ticks = 30 if args.quick else 600  # p99 of 600 ticks: the 6th-worst, not the 2nd
     results = []
     for n in sizes:
         for subs in (0, 100):
