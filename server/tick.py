@@ -1,4 +1,5 @@
-"""The fixed-rate tick on asyncio: drain the control inbox (bounded), tick, send.
+"""The fixed-rate tick on asyncio: drain the control inbox (bounded), advance (physics and
+the avatars answering intents), send that, publish the rest of the world, send that.
 
 Overruns cannot spiral: a late tick runs the missed physics steps (up to ``MAX_CATCHUP``)
 inside one tick that publishes once, so the expensive part per wall-clock tick stays one
