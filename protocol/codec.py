@@ -40,8 +40,10 @@ def _decode_checked(data: bytes | memoryview) -> AnyPdu:
 
 
 #: One-call decoders by PDU type for the hot path (standard types need no family check).
+#: Entity State is not among them: ``decode`` itself is its fast path, and what that
+#: refuses (variable parameters, a malformed PDU) goes straight to the checked path.
 _DECODERS = {pdu_type: make_fast_decoder(cls, _decode_checked)
-             for pdu_type, cls in STANDARD_PDUS.items()}
+             for pdu_type, cls in STANDARD_PDUS.items() if pdu_type != PduType.ENTITY_STATE}
 
 
 def _decode_dispatched(data: bytes | memoryview) -> AnyPdu:

@@ -231,8 +231,7 @@ def codegen_namespace(fields: Sequence[tuple[str, Any]]) -> dict[str, Any]:
         "_tn": _tuple_new,
         "_text": text_from_wire,
         "_untext": text_to_wire,
-        "_sum": sum,
-        "_all_finite": all_finite,
+        **FINITE_CHECK_NAMES,
     }
     for _, spec in fields:
         if isinstance(spec, type):
@@ -324,6 +323,10 @@ def finite_check_source(slots: Sequence[int]) -> str:
 def all_finite(values: Sequence[Any], slots: Sequence[int]) -> bool:
     """The exact test behind :func:`finite_check_source`'s fast one."""
     return all(math.isfinite(values[i]) for i in slots)
+
+
+#: The globals that :func:`finite_check_source`'s expression uses.
+FINITE_CHECK_NAMES = {"_sum": sum, "_all_finite": all_finite}
 
 
 def first_non_finite(values: Sequence[Any], slots: Sequence[int]) -> int:

@@ -17,10 +17,10 @@ from typing import Any, ClassVar
 from .errors import EncodeError, LengthMismatch, NonFiniteValue, TruncatedPdu
 from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduHeader
 from .layout import (
+    FINITE_CHECK_NAMES,
     Count,
     Pad,
     Scalar,
-    all_finite,
     check_raw_lengths,
     codegen_namespace,
     compile_lambda,
@@ -243,7 +243,7 @@ def make_fast_decoder(cls: type[Pdu], checked: Callable[[Any], Any]) -> Any:
     unpack = struct.Struct(cls.fixed_struct.format + "0s" * n_tails).unpack_from
     counts = "".join(f" and not v[{cls._count_slots[name]}]" for name, _ in cls.TAILS)
     namespace = {"_unpack": unpack, "_tn": tuple.__new__, "_cls": cls, "_checked": checked,
-                 "_sum": sum, "_all_finite": all_finite}
+                 **FINITE_CHECK_NAMES}
     versions = " or ".join(f"v[0] == {version}" for version in sorted(READABLE_VERSIONS))
     finite = finite_check_source(cls._float_slots)
     lines = [
@@ -267,8 +267,7 @@ def _make_decoder(cls: type[Pdu]) -> Any:
         "_tn": tuple.__new__,
         "_cls": cls,
         "_slots": cls._float_slots,
-        "_sum": sum,
-        "_all_finite": all_finite,
+        **FINITE_CHECK_NAMES,
         "_first": first_non_finite,
         "NonFiniteValue": NonFiniteValue,
         "LengthMismatch": LengthMismatch,

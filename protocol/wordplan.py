@@ -131,9 +131,10 @@ class WordPlan:
             for run in self.byte_runs
         ]
 
-        def encode_chunk(start: int, stop: int) -> None:
+        planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
+        for start in range(0, n, _CHUNK_ROWS):
+            stop = min(start + _CHUNK_ROWS, n)
             rows = stop - start
-            planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
             for index, value in constants:
                 views[index][:rows] = value
             for index, column in arrays:
@@ -141,8 +142,6 @@ class WordPlan:
             _planes_to_records(records[start:stop], planes[:, :rows])
             for target, raw in runs:
                 target[start:stop] = raw[start:stop]
-
-        _in_chunks(encode_chunk, n)
         return out
 
     def decode(self, block: bytes | memoryview) -> dict[str, np.ndarray]:
@@ -155,16 +154,15 @@ class WordPlan:
         runs = [(out[run.column].view(f"V{run.size}"), _run_view(block, run, self.dtype.itemsize))
                 for run in self.byte_runs]
 
-        def decode_chunk(start: int, stop: int) -> None:
+        planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
+        for start in range(0, n, _CHUNK_ROWS):
+            stop = min(start + _CHUNK_ROWS, n)
             rows = stop - start
-            planes, views = self._scratch_planes(min(n, _CHUNK_ROWS))
             _records_to_planes(planes[:, :rows], records[start:stop])
             for index, column in targets:
                 np.copyto(column[start:stop], views[index][:rows], casting="unsafe")
             for target, raw in runs:
                 target[start:stop] = raw[start:stop]
-
-        _in_chunks(decode_chunk, n)
         return out
 
     def _columns(self, n: int) -> dict[str, np.ndarray]:
@@ -214,12 +212,6 @@ def _bytearray_allocator() -> Callable[[int], bytearray]:
 
 
 uninitialized_bytearray = _bytearray_allocator()
-
-
-def _in_chunks(work: Callable[[int, int], None], n: int) -> None:
-    """``work(start, stop)`` over the chunks of ``n`` rows."""
-    for start in range(0, n, _CHUNK_ROWS):
-        work(start, min(start + _CHUNK_ROWS, n))
 
 
 def _run_view(buffer: bytes | bytearray | memoryview, run: _ByteRun, itemsize: int) -> np.ndarray:

@@ -454,7 +454,7 @@ class Server:
         outgoing = self.publisher.multicast(self.table, decision, groups)
         for o in outgoing:
             outbox.multicast.append((o.address, o.datagrams, o.pdus))
-        self.metrics.groups.set(len(outbox.multicast) + len(early))
+        self.metrics.groups.set(len({o.group for o in early + outgoing}))
         self._relay_groups(outbox, early + outgoing)
         if len(self.relay_sessions):
             both = joined_decisions(urgent, decision)

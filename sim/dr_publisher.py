@@ -286,7 +286,7 @@ class DeadReckoningPublisher:
         believed_p, believed_q = self.published.at(now)
         pos_err = norm(believed_p - position)
         thr = self.orientation_threshold  # angle > thr  <=>  cos(angle / 2) < cos(thr / 2)
-        turned = half_angle_cos(believed_q, orientation) < np.where(
+        turned = half_angle_cos(believed_q, orientation) < np.where(  # (no cos of inf)
             thr < np.pi, np.cos(0.5 * np.minimum(thr, np.pi)), -1.0)
         age = now - self.published.time
         reasons = np.zeros(self.count, np.uint8)
@@ -308,10 +308,7 @@ class DeadReckoningPublisher:
             accel = _median_of_three(history[:, rows]) if acceleration is None \
                 else acceleration[rows]
             self._record(now, rows, position, orientation, velocity, accel, angular_velocity)
-        self._first_beat[rows[~self._fresh[rows]]] = False
-        self._fresh[rows] = False
-        if wall is not None:
-            self._published_wall[rows] = wall
+        self._mark_published(rows, wall)
         return PublishDecision(rows, reasons[rows], self.published.take(rows))
 
     def publish_now(
@@ -335,12 +332,17 @@ class DeadReckoningPublisher:
             self._accel_history[:, rows] = 0.0
             self._prev_velocity[rows] = velocity[rows]
             self._prev_time[rows] = now
-            self._first_beat[rows[~self._fresh[rows]]] = False
-            self._fresh[rows] = False
-            if wall is not None:
-                self._published_wall[rows] = wall
+            self._mark_published(rows, wall)
         reasons = np.full(len(rows), PublishReason.DISCONTINUITY, np.uint8)
         return PublishDecision(rows, reasons, self.published.take(rows))
+
+    def _mark_published(self, rows: np.ndarray, wall: float | None) -> None:
+        """Creation and wall-clock bookkeeping of rows just published: a row's first
+        publication keeps its staggered first heartbeat, any later one ends it."""
+        self._first_beat[rows[~self._fresh[rows]]] = False
+        self._fresh[rows] = False
+        if wall is not None:
+            self._published_wall[rows] = wall
 
     def _heartbeat_limit(self) -> np.ndarray:
         """Each entity's heartbeat interval; the first one after creation is shortened to a

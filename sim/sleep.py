@@ -44,8 +44,7 @@ def islands(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def wake_touched(world: World, a: np.ndarray, b: np.ndarray, config: SleepConfig) -> None:
     """Wake sleeping bodies touched by an awake dynamic body or a moving kinematic one."""
     kind, awake = world.kind, world.awake
-    speed = norm(world.linear_velocity) + norm(
-        world.angular_velocity)
+    speed = norm(world.linear_velocity) + norm(world.angular_velocity)
     pusher = ((kind == BodyKind.DYNAMIC) & awake) | (
         (kind == BodyKind.KINEMATIC) & (speed > config.linear_threshold))
     sleeper = (kind == BodyKind.DYNAMIC) & ~awake
