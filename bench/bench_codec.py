@@ -64,7 +64,8 @@ try:
     from opendis.DataOutputStream import DataOutputStream
     from opendis.PduFactory import createPdu
 except ImportError:  # pragma: no cover - the bench extra installs it
-    sys.exit("bench_codec needs opendis 1.0: pip install 'dve[bench]'")
+    sys.exit("bench_codec needs opendis 1.0: pip install --no-deps opendis==1.0 (its metadata "
+             "pins numpy < 2; see the README)")
 
 DEFAULT_N = 100_000
 QUICK_N = 2_000
