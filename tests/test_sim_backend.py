@@ -14,7 +14,10 @@ Tolerances (OpenCL double precision against numpy, both IEEE binary64):
   20 steps (round-off in the solver's sums grows a little per step).
 
 The PoCL CPU device ships with the package (pocl-binary-distribution), so these tests run
-everywhere; ``auto`` must still pick numpy there because PoCL is not a GPU.
+wherever its LLVM knows the host CPU; ``auto`` must still pick numpy there because PoCL is
+not a GPU. Where PoCL cannot build kernels for the host (PoCL 3.0's LLVM 14 takes a
+newer CPU, AMD family 1Ah say, for ``generic`` and then refuses that name) the kernel
+tests skip with the device's own error, and the product falls back to numpy.
 """
 
 from __future__ import annotations
@@ -41,11 +44,21 @@ ATOL_CONTACT = 1e-10
 ATOL_STEP = 1e-9
 
 
-@pytest.fixture(scope="module")
-def device() -> OpenCLBackend:
-    backend = select_backend("opencl")
+def opencl_or_skip() -> OpenCLBackend:
+    """The OpenCL backend, or a skip naming why this host's OpenCL device cannot run it."""
+    try:
+        backend = select_backend("opencl")
+    except BackendError as exc:
+        lines = str(exc).splitlines()
+        why = next((line for line in lines if line.startswith("error:")), lines[0])
+        pytest.skip(f"no usable OpenCL device here: {why[:300]}")
     assert isinstance(backend, OpenCLBackend)
     return backend
+
+
+@pytest.fixture(scope="module")
+def device() -> OpenCLBackend:
+    return opencl_or_skip()
 
 
 def test_backend_selection() -> None:
@@ -289,6 +302,7 @@ def _pile() -> World:
 
 
 def test_opencl_steps_match_numpy() -> None:
+    opencl_or_skip()
     states = {}
     for name in ("numpy", "opencl"):
         w = _pile()
