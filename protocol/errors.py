@@ -55,6 +55,13 @@ class SchemaMismatch(ProtocolError):
     reason = "schema_mismatch"
 
 
+class NestingTooDeep(SchemaMismatch):
+    """An extension PDU body nested deeper than any schema needs (a crafted datagram: deep
+    nesting made formatting or walking the value raise RecursionError)."""
+
+    reason = "too_deep"
+
+
 class BadBundle(ProtocolError):
     """A datagram whose PDU lengths do not add up to the datagram size."""
 
@@ -65,6 +72,42 @@ class EncodeError(ProtocolError):
     """A PDU record that cannot be written: a value out of range for its field."""
 
     reason = "encode_error"
+
+
+class GroupAuthError(ProtocolError):
+    """A multicast datagram that fails the group-key check (:mod:`.group_auth`)."""
+
+    reason = "group_auth"
+
+
+class MissingGroupTrailer(GroupAuthError):
+    """No group trailer where a shared secret requires one."""
+
+    reason = "missing_trailer"
+
+
+class UnknownGroupKey(GroupAuthError):
+    """Sealed under a group key id the receiver does not hold."""
+
+    reason = "unknown_key"
+
+
+class GroupReplay(GroupAuthError):
+    """A counter already accepted, or older than the anti-replay window."""
+
+    reason = "replay"
+
+
+class GroupMacMismatch(GroupAuthError):
+    """The mac does not match the bytes under the named key: forged or altered."""
+
+    reason = "bad_mac"
+
+
+class BadGroupKeyWrap(GroupAuthError):
+    """A wrapped group key that does not unwrap for this session and secret."""
+
+    reason = "bad_key_wrap"
 
 
 class CaptureError(Exception):

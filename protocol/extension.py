@@ -25,9 +25,9 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
-from .errors import EncodeError, OversizeMessage, SchemaMismatch
+from .errors import EncodeError, NestingTooDeep, OversizeMessage, SchemaMismatch
 from .header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader, ProtocolFamily
-from .plain import PlainDataError, check_fields, to_plain
+from .plain import PlainDataError, check_fields, describe, to_plain
 from .records import EntityId
 
 #: (x, y, z) in metres or metres per second, world frame.
@@ -102,28 +102,20 @@ class ExtensionPdu:
 
     @classmethod
     def decode_body(cls, view: bytes | memoryview) -> ExtensionPdu:
-        """Decode one PDU whose header the caller already checked."""
+        """Decode one PDU whose header the caller already checked.
+
+        The body is untrusted: it is unpacked with sizes bounded by the PDU's, its nesting
+        is checked before anything walks it, and no message shows its values (a repr of
+        a value nested a thousand deep raised RecursionError, issue #24).
+        """
         header = PduHeader._make(HEADER.unpack_from(view))
-        try:
-            body = msgpack.unpackb(
-                bytes(view[HEADER_SIZE:]),
-                raw=False,
-                strict_map_key=True,
-            )
-        except (
-            ValueError,
-            TypeError,
-            msgpack.ExtraData,
-            msgpack.FormatError,
-            msgpack.StackError,
-        ) as exc:
-            raise SchemaMismatch(f"{cls.__name__} body is not valid msgpack: {exc}") from exc
+        body = _unpack_body(cls.__name__, bytes(view[HEADER_SIZE:]))
         if not isinstance(body, dict):
             raise SchemaMismatch(f"{cls.__name__} body is a {type(body).__name__}, not a map")
         version = body.pop("v", None)
         if type(version) is not int or version != cls.SCHEMA_VERSION:
             raise SchemaMismatch(
-                f"{cls.__name__} body schema version {version!r}, "
+                f"{cls.__name__} body schema version {describe(version)}, "
                 f"this build reads {cls.SCHEMA_VERSION}"
             )
         try:
@@ -131,6 +123,57 @@ class ExtensionPdu:
         except PlainDataError as exc:
             raise SchemaMismatch(str(exc)) from exc
         return _assemble(cls, header, kwargs)
+
+
+#: No string, byte string, list or map in a body can be longer than the body itself;
+#: saying so stops a short header claiming 2**32 items from allocating for them.
+_MAX_BODY_ITEMS = MAX_PDU_SIZE - HEADER_SIZE
+#: The deepest nesting a body may have, its top-level map being level 1. The schemas
+#: need at most 4 (Welcome > group_plan, Tracker > sensors > sensor > position).
+MAX_BODY_DEPTH = 16
+
+
+def _unpack_body(name: str, data: bytes) -> Any:
+    """The msgpack value of an untrusted body, or :class:`SchemaMismatch`."""
+    try:
+        value = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=_MAX_BODY_ITEMS,
+            max_bin_len=_MAX_BODY_ITEMS,
+            max_array_len=_MAX_BODY_ITEMS,
+            max_map_len=_MAX_BODY_ITEMS,
+            max_ext_len=_MAX_BODY_ITEMS,
+        )
+    except (
+        ValueError,
+        TypeError,
+        msgpack.ExtraData,
+        msgpack.FormatError,
+        msgpack.StackError,
+    ) as exc:
+        raise SchemaMismatch(f"{name} body is not valid msgpack: {exc}") from exc
+    _check_depth(name, value)
+    return value
+
+
+def _check_depth(name: str, value: Any) -> None:
+    """Refuse a value nested deeper than :data:`MAX_BODY_DEPTH`, level by level without
+    recursion (msgpack itself builds up to 1024 levels)."""
+    level = [value] if type(value) is list or type(value) is dict else []
+    for _ in range(MAX_BODY_DEPTH):
+        inner: list[Any] = []
+        add = inner.append
+        for item in level:  # msgpack makes exactly these two container types
+            for child in item.values() if type(item) is dict else item:
+                kind = type(child)
+                if kind is list or kind is dict:
+                    add(child)
+        if not inner:
+            return
+        level = inner
+    raise NestingTooDeep(f"{name} body nested deeper than {MAX_BODY_DEPTH} levels")
 
 
 def _assemble(cls: type[ExtensionPdu], header: PduHeader, kwargs: dict[str, Any]) -> ExtensionPdu:
@@ -192,20 +235,33 @@ class GroupPlan:
     port: int
 
 
-@extension_pdu(pdu_type=150)
+@extension_pdu(pdu_type=150, version=2)
 class JoinPdu(ExtensionPdu):
-    """A client asks to join: who it is and what it can do."""
+    """A client asks to join: who it is and what it can do.
+
+    ``cookie`` echoes the server's :class:`JoinChallengePdu` (empty on the first try);
+    ``previous_token`` names the session this client held before a rejoin, which the
+    server ends at once instead of waiting for its time-out.
+    """
 
     client_name: str
     nonce: int
     wants_avatar: bool = True
     multicast: bool = True
     capabilities: tuple[str, ...] = ()
+    cookie: bytes = b""
+    previous_token: bytes = b""
 
 
-@extension_pdu(pdu_type=151)
+@extension_pdu(pdu_type=151, version=2)
 class WelcomePdu(ExtensionPdu):
-    """The server's answer to Join: ids, token, group plan, world, current time."""
+    """The server's answer to Join: ids, token, group plan, world, current time.
+
+    ``event_source`` is the ``HOST:PORT`` the server multicasts from (clients take
+    Stop/Freeze and sequenced events from there only). With a shared secret,
+    ``group_key`` is the multicast group key ``group_key_id`` wrapped for this session
+    (:mod:`dve.protocol.group_auth`); both are empty/0 without one.
+    """
 
     nonce: int
     session_token: bytes
@@ -218,6 +274,9 @@ class WelcomePdu(ExtensionPdu):
     simulation_time: float
     heartbeat_interval: float
     timeout: float
+    event_source: str = ""
+    group_key_id: int = 0
+    group_key: bytes = b""
 
 
 @extension_pdu(pdu_type=152)
@@ -228,13 +287,18 @@ class LeavePdu(ExtensionPdu):
     reason: str = ""
 
 
-@extension_pdu(pdu_type=153)
+@extension_pdu(pdu_type=153, version=2)
 class HeartbeatPdu(ExtensionPdu):
-    """Keeps a session alive; ``sent_time`` lets the peer measure round trips."""
+    """Keeps a session alive; ``sent_time`` lets the peer measure round trips.
+
+    A client's heartbeat names the newest multicast ``group_key_id`` it holds; the server
+    answers a stale one with a :class:`GroupKeyPdu` beside the echo.
+    """
 
     session_token: bytes
     sequence: int
     sent_time: float
+    group_key_id: int = 0
 
 
 # --- interest -------------------------------------------------------------------------
@@ -374,3 +438,24 @@ class StatusReportPdu(ExtensionPdu):
 
     nonce: int
     stats: dict[str, float] = field(default_factory=dict, metadata={"max_len": 256})
+
+
+# --- admission and multicast keys -------------------------------------------------------
+
+
+@extension_pdu(pdu_type=165)
+class JoinChallengePdu(ExtensionPdu):
+    """The server's stateless return-routability check (QUIC's Retry, DTLS's
+    HelloVerifyRequest): a Join without a valid ``cookie`` gets this instead of a
+    Welcome, and the client repeats its Join with ``cookie`` copied in."""
+
+    nonce: int
+    cookie: bytes
+
+
+@extension_pdu(pdu_type=166)
+class GroupKeyPdu(ExtensionPdu):
+    """The next multicast group key, wrapped for one session (with a shared secret)."""
+
+    group_key_id: int
+    group_key: bytes

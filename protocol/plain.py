@@ -30,6 +30,38 @@ class PlainDataError(ValueError):
         self.path = path
 
 
+#: How many characters of an untrusted name (a map key) an error message shows.
+_NAME_CHARS = 40
+#: How many unknown field names an error message lists.
+_NAMES_SHOWN = 5
+
+
+def describe(value: Any) -> str:
+    """A short description of an untrusted value for an error message: a number as it is,
+    anything else by type and size. Never a repr, which recurses into nested values and
+    is as long as they are."""
+    if value is None or isinstance(value, bool | float):
+        return str(value)
+    if isinstance(value, int):
+        return str(value) if -(2**64) <= value < 2**64 else "a very large integer"
+    if isinstance(value, str | bytes | list | tuple | dict):
+        return f"a {type(value).__name__} of length {len(value)}"
+    return f"a {type(value).__name__}"
+
+
+def _name(key: Any) -> str:
+    """A map key as an error message shows it: a string cut short, any other type named."""
+    if not isinstance(key, str):
+        return f"<{type(key).__name__}>"
+    return key if len(key) <= _NAME_CHARS else key[:_NAME_CHARS] + "..."
+
+
+def _unknown(names: set[Any]) -> str:
+    shown = sorted(_name(name) for name in names)
+    more = f" and {len(shown) - _NAMES_SHOWN} more" if len(shown) > _NAMES_SHOWN else ""
+    return f"unknown field(s) {', '.join(shown[:_NAMES_SHOWN])}{more}"
+
+
 def _is_namedtuple(hint: Any) -> bool:
     return isinstance(hint, type) and issubclass(hint, tuple) and hasattr(hint, "_fields")
 
@@ -188,9 +220,7 @@ def _namedtuple(hint: Any, json: bool) -> Converter:
         if isinstance(value, dict):
             unknown = set(value) - set(names)
             if unknown:
-                raise PlainDataError(
-                    path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}"
-                )
+                raise PlainDataError(path, _unknown(unknown))
             by_name = dict(items)
             typed = {k: by_name[k](v, f"{path}.{k}") for k, v in value.items()}
             try:
@@ -239,7 +269,7 @@ def _mapping(key: Converter, item: Converter) -> Converter:
     def convert(value: Any, path: str) -> dict[Any, Any]:
         if not isinstance(value, dict):
             raise _fail(path, "a map", value)
-        return {key(k, f"{path}.<key>"): item(v, f"{path}.{k}") for k, v in value.items()}
+        return {key(k, f"{path}.<key>"): item(v, f"{path}.{_name(k)}") for k, v in value.items()}
 
     return convert
 
@@ -263,8 +293,7 @@ def _fields_converter(cls: Any, json: bool, skip: tuple[str, ...]) -> Converter:
         if not isinstance(value, dict):
             raise _fail(path, "a map", value)
         if not known.issuperset(value):
-            unknown = set(value) - known
-            raise PlainDataError(path, f"unknown field(s) {', '.join(sorted(map(str, unknown)))}")
+            raise PlainDataError(path, _unknown(set(value) - known))
         kwargs: dict[str, Any] = {}
         for name, conv, optional, max_len in table:
             if name not in value:

@@ -184,16 +184,20 @@ def _membership(sock: socket.socket, option: int, verb: str, group: str, interfa
         raise _wrap(exc, f"cannot {verb} {group} on interface {interface}", group) from exc
 
 
-def open_receive_socket(config: MulticastConfig) -> socket.socket:
-    """A non-blocking UDP socket bound to ``("0.0.0.0", config.port)``, no groups joined.
+def open_receive_socket(config: MulticastConfig, bind_group: bool = False) -> socket.socket:
+    """A non-blocking UDP socket bound to ``("0.0.0.0", config.port)``, no groups joined;
+    with ``bind_group`` bound to ``(config.group, config.port)`` instead.
 
-    It binds the wildcard address because a multicast datagram's destination is the
-    group, not an interface address; IP_MULTICAST_ALL=0 then limits it to the groups
-    *this* socket joins. SO_REUSEADDR (and SO_REUSEPORT if configured) let several
-    receivers share the DIS port; each of them gets every multicast datagram.
+    The wildcard address can hold many groups, since a multicast datagram's destination is
+    the group, not an interface address; IP_MULTICAST_ALL=0 then limits it to the groups
+    *this* socket joins. But unicast to the port from anywhere reaches it too. A socket
+    bound to its group hears that group only, never unicast: what a client that trusts
+    its groups needs (one socket per group). SO_REUSEADDR (and SO_REUSEPORT if
+    configured) let several receivers share the DIS port; each of them gets every
+    multicast datagram of its group.
     """
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
-    where = ("0.0.0.0", config.port)
+    where = (config.group if bind_group else "0.0.0.0", config.port)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         if config.reuse_port and hasattr(socket, "SO_REUSEPORT"):
@@ -463,6 +467,8 @@ class MulticastReceiver(_MulticastEndpoint):
 
     Memberships are tracked per (group, interface): joining twice and leaving a group
     never joined are no-ops, so callers can apply interest changes without bookkeeping.
+    Opened with ``bind_group``, it is bound to ``config.group`` and holds that group only
+    (unicast to the port never reaches it).
     """
 
     def __init__(
@@ -474,6 +480,7 @@ class MulticastReceiver(_MulticastEndpoint):
     ) -> None:
         super().__init__(sock, transport, inbox, config)
         self._memberships: set[tuple[str, str]] = set()
+        self.bound_group = sock.getsockname()[0] == config.group
 
     @classmethod
     async def open(
@@ -483,11 +490,13 @@ class MulticastReceiver(_MulticastEndpoint):
         *,
         queue_limit: int = DEFAULT_QUEUE_LIMIT,
         kernel_stamps: bool = False,
+        bind_group: bool = False,
     ) -> MulticastReceiver:
         """Bind on the running loop and join ``groups`` (default: ``config.group``);
-        ``kernel_stamps`` times arrivals by the kernel (one ``ioctl`` a datagram)."""
+        ``kernel_stamps`` times arrivals by the kernel (one ``ioctl`` a datagram);
+        ``bind_group`` binds the socket to ``config.group`` (see the class)."""
         config = config or MulticastConfig()
-        sock = open_receive_socket(config)
+        sock = open_receive_socket(config, bind_group)
         transport, inbox = await _attach(sock, queue_limit, kernel_stamps)
         receiver = cls(sock, transport, inbox, config)
         try:
@@ -518,6 +527,8 @@ class MulticastReceiver(_MulticastEndpoint):
         key = (check_group(group), check_interface(interface or self.config.interface))
         if key in self._memberships:
             return False
+        if self.bound_group and key[0] != self.config.group:
+            raise ValueError(f"receiver bound to {self.config.group} cannot hear {key[0]}")
         if self.closed:
             raise TransportError(f"cannot join {key[0]}: receiver is closed", address=key[0])
         join_group(self._sock, *key)

@@ -26,10 +26,12 @@ from dve.protocol.extension import (
     ExtensionPdu,
     ForceFeedbackPdu,
     GonePdu,
+    GroupKeyPdu,
     GroupPlan,
     HapticStatePdu,
     HeartbeatPdu,
     InterestPdu,
+    JoinChallengePdu,
     JoinPdu,
     LeavePdu,
     MediumInterest,
@@ -89,6 +91,8 @@ EXTENSION_STRATEGIES: dict[type, Any] = {
         wants_avatar=st.booleans(),
         multicast=st.booleans(),
         capabilities=tuples_of(texts, 5),
+        cookie=tokens,
+        previous_token=tokens,
     ),
     WelcomePdu: st.builds(
         WelcomePdu,
@@ -104,10 +108,14 @@ EXTENSION_STRATEGIES: dict[type, Any] = {
         simulation_time=floats,
         heartbeat_interval=floats,
         timeout=floats,
+        event_source=texts,
+        group_key_id=ints,
+        group_key=tokens,
     ),
     LeavePdu: st.builds(LeavePdu, header=headers, session_token=tokens, reason=texts),
     HeartbeatPdu: st.builds(
-        HeartbeatPdu, header=headers, session_token=tokens, sequence=ints, sent_time=floats
+        HeartbeatPdu, header=headers, session_token=tokens, sequence=ints, sent_time=floats,
+        group_key_id=ints,
     ),
     InterestPdu: st.builds(
         InterestPdu,
@@ -168,6 +176,8 @@ EXTENSION_STRATEGIES: dict[type, Any] = {
         nonce=ints,
         stats=st.dictionaries(texts, floats, max_size=10),
     ),
+    JoinChallengePdu: st.builds(JoinChallengePdu, header=headers, nonce=ints, cookie=tokens),
+    GroupKeyPdu: st.builds(GroupKeyPdu, header=headers, group_key_id=ints, group_key=tokens),
 }
 
 DVE_TYPES = (
@@ -186,6 +196,8 @@ DVE_TYPES = (
     AvatarControlPdu,
     StatusRequestPdu,
     StatusReportPdu,
+    JoinChallengePdu,
+    GroupKeyPdu,
 )
 extension_pdus = st.one_of(*EXTENSION_STRATEGIES.values())
 
@@ -341,10 +353,10 @@ def test_257_buttons_refused() -> None:
 
 # --- schema checks on receipt ------------------------------------------------------------------
 
-JOIN = {"v": 1, "client_name": "bob", "nonce": 42}
-HEARTBEAT = {"v": 1, "session_token": b"tok", "sequence": 1, "sent_time": 2.5}
+JOIN = {"v": 2, "client_name": "bob", "nonce": 42}
+HEARTBEAT = {"v": 2, "session_token": b"tok", "sequence": 1, "sent_time": 2.5}
 WELCOME = {
-    "v": 1,
+    "v": 2,
     "nonce": 1,
     "session_token": b"t",
     "site": 1,
@@ -384,7 +396,7 @@ def test_valid_hand_written_bodies_decode() -> None:
     assert welcome.group_plan == GroupPlan(100.0, "239.1.0.0", 16, 3000)
     assert decode(frame(151, packed({**WELCOME, "avatar": None}))).avatar is None
     # field order on the wire does not matter, records may come as maps
-    reordered = {"nonce": 42, "client_name": "bob", "v": 1}
+    reordered = {"nonce": 42, "client_name": "bob", "v": 2}
     assert decode(frame(150, packed(reordered))) == JoinPdu(client_name="bob", nonce=42)
     as_map = {**WELCOME, "avatar": {"site": 1, "application": 2, "entity": 3}}
     assert decode(frame(151, packed(as_map))).avatar == EntityId(1, 2, 3)
@@ -418,22 +430,23 @@ SCHEMA_CASES: list[tuple[str, int, bytes]] = [
     ("bin", 150, packed(b"\x81\xa1v\x01")),
     # version
     ("no v", 150, packed({"client_name": "bob", "nonce": 42})),
-    ("v 2", 150, packed({**JOIN, "v": 2})),
+    ("v 3", 150, packed({**JOIN, "v": 3})),
+    ("v 1 (before the cookie)", 150, packed({**JOIN, "v": 1})),
     ("v 0", 150, packed({**JOIN, "v": 0})),
     ("v str", 150, packed({**JOIN, "v": "1"})),
     ("v nil", 150, packed({**JOIN, "v": None})),
     # unknown fields
     ("unknown field", 150, packed({**JOIN, "evil": 1})),
-    ("bytes key", 150, packed({"v": 1, "client_name": "bob", b"nonce": 42})),
+    ("bytes key", 150, packed({"v": 2, "client_name": "bob", b"nonce": 42})),
     ("header in body", 150, packed({**JOIN, "header": [7, 1, 1, 1, 0, 0, 0, 0]})),
     ("unknown nested field", 151, packed({**WELCOME, "group_plan": {**PLAN, "x": 1}})),
     ("unknown record field", 151, packed({**WELCOME, "avatar": {"site": 1, "planet": 3}})),
     ("unknown sensor field", 155, packed({**TRACKER, "sensors": [{**SENSOR, "x": 1}]})),
     # missing fields
-    ("missing nonce", 150, packed({"v": 1, "client_name": "bob"})),
-    ("missing client_name", 150, packed({"v": 1, "nonce": 42})),
+    ("missing nonce", 150, packed({"v": 2, "client_name": "bob"})),
+    ("missing client_name", 150, packed({"v": 2, "nonce": 42})),
     ("missing nested", 151, packed({**WELCOME, "group_plan": {"cell_size": 1.0}})),
-    ("missing token", 153, packed({"v": 1, "sequence": 1, "sent_time": 0.0})),
+    ("missing token", 153, packed({"v": 2, "sequence": 1, "sent_time": 0.0})),
     ("missing sensor position", 155, packed({**TRACKER, "sensors": [{"sensor": 0}]})),
     # wrong types
     ("nonce str", 150, packed({**JOIN, "nonce": "42"})),
