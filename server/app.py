@@ -22,7 +22,9 @@ from dve.protocol.extension import (
     GonePdu,
     HapticStatePdu,
     HeartbeatPdu,
+    NackPdu,
     StatusReportPdu,
+    TrackerSensor,
     TrackerStatePdu,
     WelcomePdu,
 )
@@ -38,6 +40,7 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId, EventId, Vector3Float
+from dve.protocol.snapshot_request import SnapshotRequestError, parse_snapshot_request
 from dve.protocol.transport import Address
 from dve.sim import (
     BodyKind,
@@ -53,17 +56,18 @@ from dve.sim.dr_publisher import PublishDecision
 from dve.sim.events import CollisionEvents
 from dve.sim.orientation import euler_to_quat
 
-from .auth import RateLimit
+from .auth import RateLimit, TokenBucket
 from .avatars import AvatarTable
 from .config import ServerSettings
-from .entities import KIND_LIFEFORM, EntityTable, Identity, Thresholds
+from .entities import KIND_LIFEFORM, EntityLimitError, EntityTable, Identity, Thresholds
+from .group_keys import GroupKeySchedule
 from .haptics import HapticTools
 from .metrics import ServerMetrics
 from .ownership import Ownership
 from .publishing import Outgoing, Publisher, group_plan, interest_config
 from .reliability import SESSION_CHANNEL, EventChannel
 from .sessions import Session, SessionLimitError, SessionTable
-from .snapshot import disk_snapshot, late_join_frames
+from .snapshot import late_join_frames
 
 #: DIS Acknowledge flag for Transfer Ownership, and response flags.
 ACK_TRANSFER = 5
@@ -78,6 +82,10 @@ SPAWN_SPACING = 1.5
 SPAWN_SLOTS = 16
 SPAWN_ROWS = 64
 HAND_RADIUS = 0.08
+#: Tracker sensors that drive hand bodies, and every sensor id a TrackerState may name
+#: (a PDU holds at most 64 sensors; ``dve tracker`` numbers them from 0).
+HAND_SENSORS = (1, 2)
+TRACKER_SENSOR_IDS = range(64)
 #: Metres (or m/s) from the origin beyond which a body has left the world: client input
 #: past it is refused, and bodies that fly past it (or turn non-finite) are removed.
 WORLD_LIMIT = 1.0e5
@@ -137,6 +145,19 @@ def _check_within(vector: tuple[float, ...], what: str) -> None:
         raise OutOfWorld(f"{what} {tuple(vector)} beyond {WORLD_LIMIT} m")
 
 
+class InvalidSensor(ValueError):
+    """A TrackerState names a sensor id outside ``TRACKER_SENSOR_IDS``."""
+
+
+def _tracked_sensor(sensor: TrackerSensor) -> bool:
+    """Whether a report drives a body: sensor 0 the avatar, 1 and 2 its hands. Ids up to
+    63 (a tracker with more sensors) are ignored; any other id is refused, so a client can
+    never make more than two hand bodies."""
+    if sensor.sensor not in TRACKER_SENSOR_IDS:
+        raise InvalidSensor(f"sensor id {sensor.sensor} outside 0..{TRACKER_SENSOR_IDS[-1]}")
+    return not sensor.lost and sensor.sensor <= max(HAND_SENSORS)
+
+
 def load_server_world(path: str | None) -> tuple[LoadedWorld, str]:
     """The world and the SHA-256 of its file's bytes (the embedded world without a path)."""
     loaded = load_default_world() if path is None else load_world(path)
@@ -160,9 +181,11 @@ class Server:
         self.ownership = Ownership(self.world)
         self.avatars = AvatarTable()
         self.haptics = HapticTools()
-        self.sessions = SessionTable()
+        self.sessions = SessionTable(self.table.thresholds.entity_timeout)
         self.events = EventChannel(SESSION_CHANNEL, settings.recovery_window, settings.exercise,
                                    first_sequence)
+        #: Nack answers of all sessions together (each session has its own bucket too).
+        self.recovery_budget = TokenBucket(settings.recovery_total_bytes_per_s, 0.0)
         building: Building | None = building_from_world(loaded) if loaded.rooms else None
         self.interest = interest_config(settings.cell_size, settings.grid_pool,
                                         settings.room_pool, settings.port)
@@ -175,6 +198,11 @@ class Server:
         self.pending = Outbox()
         #: Where the late-join snapshot is served (the daemon sets the bound port).
         self.world_url = f"tcp://{settings.iface}:{settings.snapshot_port}"
+        #: ``HOST:PORT`` the multicast leaves from (the daemon sets its sender's address).
+        self.event_source = ""
+        #: With a secret, the multicast group keys (the tick loop seals with them).
+        self.group_keys = (GroupKeySchedule(settings.secret.encode(), settings.group_key_rotation)
+                           if settings.secret else None)
         self._request_id = 0
         self._count_entities()
 
@@ -200,13 +228,23 @@ class Server:
 
     # ------------------------------------------------------------------ sessions
     def join(self, nonce: int, name: str, address: Address, wants_avatar: bool, multicast: bool,
-             now: float) -> WelcomePdu:
+             now: float, previous_token: bytes = b"") -> WelcomePdu:
+        """Welcome a client; a repeated Join (its Welcome was lost) gets the same Welcome.
+
+        ``previous_token`` names the session the client held before this rejoin: it ends
+        now (if it was used from the same IP) instead of lingering until its time-out.
+        Raises :class:`SessionLimitError` when the server is full of sessions that are not
+        pending, :class:`EntityLimitError` when no entity number is free for the avatar.
+        """
         existing = self.sessions.by_nonce(address, nonce)
         if existing is not None and existing.welcome is not None:
             return existing.welcome
+        if previous_token:
+            self._end_previous(previous_token, address, now)
+        if wants_avatar and not self.table.can_add():
+            raise EntityLimitError("no DIS entity number is free for an avatar")
+        self._make_room(now)
         s = self.settings
-        if len(self.sessions) >= s.max_clients:
-            raise SessionLimitError(f"{s.max_clients} clients already joined")
         session = self.sessions.create(nonce, name, address, multicast, now,
                                        RateLimit(s.rate_pdus, s.rate_bytes, now))
         avatar_entity = None
@@ -229,13 +267,37 @@ class Server:
             group_plan=group_plan(self.interest), world_hash=self.world_hash,
             world_url=self.world_url, simulation_time=self.world.time,
             heartbeat_interval=s.heartbeat_interval, timeout=s.timeout,
+            event_source=self.event_source, **self._group_key_fields(session.token),
         )
         self._count_entities()
         return session.welcome
 
-    def leave(self, session: Session, reason: str) -> None:
-        """Drop a session: give back its objects, remove and announce its avatar."""
-        self.sessions.drop(session)
+    def _make_room(self, now: float) -> None:
+        """Room for one more session: while the server is full or too many sessions are
+        pending, the oldest pending one ends (a Join never followed up holds no slot)."""
+        s = self.settings
+        while len(self.sessions) >= s.max_clients or self.sessions.pending_count >= s.max_pending:
+            oldest = self.sessions.oldest_pending()
+            if oldest is None:
+                raise SessionLimitError(f"{s.max_clients} clients already joined")
+            self.leave(oldest, "pending_evicted", now)
+
+    def _end_previous(self, token: bytes, address: Address, now: float) -> None:
+        """End the session a rejoining client names, if it was used from the same IP."""
+        old = self.sessions.get(token)
+        if old is None:
+            return
+        if old.address[0] != address[0]:
+            self.metrics.reject("previous_token_foreign")
+            return
+        self.leave(old, "rejoined", now)
+
+    def leave(self, session: Session, reason: str, now: float) -> None:
+        """Drop a session and everything it held: give back its objects, remove and announce
+        its hands, its haptic tool and its avatar. A session already gone is left alone."""
+        if self.sessions.get(session.token) is not session:
+            return
+        self.sessions.drop(session, now)
         for body in sorted(session.owned):
             if self.ownership.release(body, session.site):
                 self._announce_owner(body, self.server_id)
@@ -258,14 +320,27 @@ class Server:
         self.metrics.totals[f"left_{reason}"] += 1
 
     def expire(self, now: float) -> list[Session]:
-        expired = self.sessions.expired(now, self.settings.timeout)
+        """End silent sessions, and pending ones past ``pending_timeout``."""
+        s = self.settings
+        expired = self.sessions.expired(now, s.timeout, s.pending_timeout)
         for session in expired:
-            self.leave(session, "timeout")
+            self.leave(session, "pending_timeout" if session.pending else "timeout", now)
         return expired
 
-    def heartbeat(self, session: Session, pdu: HeartbeatPdu) -> HeartbeatPdu:
-        return HeartbeatPdu(session_token=session.token, sequence=pdu.sequence,
+    def heartbeat(self, session: Session, pdu: HeartbeatPdu) -> list[AnyPdu]:
+        """The echo, and the group keys the client's heartbeat shows it lacks."""
+        echo = HeartbeatPdu(session_token=session.token, sequence=pdu.sequence,
                             sent_time=pdu.sent_time)
+        if self.group_keys is None:
+            return [echo]
+        return [echo, *self.group_keys.updates(session.token, pdu.group_key_id)]
+
+    def _group_key_fields(self, token: bytes) -> dict[str, object]:
+        """The Welcome's group key, wrapped for the session ``token`` (none without a secret)."""
+        if self.group_keys is None:
+            return {}
+        key = self.group_keys.wrapped(token)
+        return {"group_key_id": key.group_key_id, "group_key": key.group_key}
 
     def _announce_created(self, body: int) -> None:
         self.emit(CreateEntityPdu(header=self._header(), originating_id=self.server_id,
@@ -300,10 +375,10 @@ class Server:
         body = self.table.body_of(pdu.entity_id)
         if body is None or body != session.avatar:
             return False
-        for sensor in pdu.sensors:
-            if sensor.lost or sensor.sensor > 2:
-                continue
+        used = [sensor for sensor in pdu.sensors if _tracked_sensor(sensor)]
+        for sensor in used:  # all checked before any is applied
             _check_within(sensor.position, "tracker position")
+        for sensor in used:
             if sensor.sensor == 0:
                 driven = body
             else:
@@ -352,7 +427,11 @@ class Server:
         """Grant, refuse or take back ownership (the Mu3D lock)."""
         body = self.table.body_of(pdu.transfer_entity_id)
         ok, why = False, "unknown_entity" if body is None else "bad_transfer_type"
-        if body is not None and pdu.transfer_type == TRANSFER_REQUEST:
+        if (body is not None and pdu.transfer_type == TRANSFER_REQUEST
+                and body not in session.owned
+                and len(session.owned) >= self.settings.max_owned_per_session):
+            why = "owned_limit"  # a bound on what one session can lock away from everyone
+        elif body is not None and pdu.transfer_type == TRANSFER_REQUEST:
             grant = self.ownership.request(body, session.site)
             ok, why = grant.granted, grant.reason
             if ok and body not in session.owned:
@@ -377,16 +456,35 @@ class Server:
             request_id=self._next_request(), required_reliability_service=0,
             transfer_type=TRANSFER_GRANTED, transfer_entity_id=self.table.entity_id(body)))
 
-    def nack(self, channel: int, ranges: tuple[tuple[int, int], ...]
-             ) -> tuple[list[bytes], GonePdu | None]:
-        self.metrics.recovery_requests.inc()
-        if channel != SESSION_CHANNEL:
-            return [], GonePdu(channel=channel, first_available=1)
-        answer = self.events.answer(ranges)
-        self.metrics.recovery_resent.inc(len(answer.datagrams))
+    def nack(self, session: Session, pdu: NackPdu, now: float) -> None:
+        """Answer a Nack by unicast to the session's own address (never one a PDU names),
+        within the session's recovery budget and the server's: what does not fit now
+        waits for the client's next Nack, a gap too large for one burst gets Gone (the
+        client re-syncs from the snapshot), so a Nack flood cannot amplify."""
+        m = self.metrics
+        m.recovery_requests.inc()
+        if pdu.channel != SESSION_CHANNEL:
+            self.pending.reply(session.address, GonePdu(channel=pdu.channel, first_available=1))
+            return
+        s = self.settings
+        if session.recovery is None:
+            session.recovery = TokenBucket(s.recovery_bytes_per_s, now)
+        budget = min(session.recovery.available(now), self.recovery_budget.available(now))
+        answer = self.events.answer(pdu.ranges, budget, s.recovery_bytes_per_s)
+        sent = sum(map(len, answer.datagrams))
+        session.recovery.take(sent, now)
+        self.recovery_budget.take(sent, now)
+        m.recovery_resent.inc(len(answer.datagrams))
+        m.recovery_bytes.inc(sent)
+        m.recovery_deferred.inc(answer.deferred)
+        if answer.datagrams:
+            self.pending.unicast.append((session.address, answer.datagrams))
+            self.pending.kinds["resent_event"] += len(answer.datagrams)
+        if answer.refused:
+            m.recovery_refused.inc()
         if answer.gone is not None:
-            self.metrics.recovery_gone.inc()
-        return answer.datagrams, answer.gone
+            m.recovery_gone.inc()
+            self.pending.reply(session.address, answer.gone)
 
     def status(self, nonce: int) -> StatusReportPdu:
         p50, p99 = self.metrics.tick_percentiles()
@@ -525,16 +623,23 @@ class Server:
                 location=Vector3Float(*location)))
 
     # ------------------------------------------------------------------ snapshots
-    def late_join(self, token: bytes) -> list[bytes] | None:
-        if self.sessions.get(token) is None:
+    def late_join(self, request: bytes) -> list[bytes] | None:
+        """The snapshot frames for a live session's request; None for an unknown token.
+        With a secret the request must be signed with a fresh counter, so neither the
+        Welcome's token alone nor a captured request fetches the world."""
+        secret = self.settings.secret.encode() if self.settings.secret else None
+        asked = parse_snapshot_request(request, secret)
+        session = self.sessions.get(asked.token)
+        if session is None:
             return None
+        if secret is not None:
+            if asked.counter <= session.snapshot_counter:
+                raise SnapshotRequestError("snapshot_replay")
+            session.snapshot_counter = asked.counter
+        self.sessions.promote(session)  # a follow-up to its Welcome, like a datagram
         self.metrics.snapshot_requests.inc()
         return late_join_frames(self.table, self.world_hash,
                                 {SESSION_CHANNEL: self.events.last_sequence})
-
-    def disk_snapshot(self) -> bytes:
-        return disk_snapshot(self.world, self.world_hash,
-                             {SESSION_CHANNEL: self.events.last_sequence})
 
     def take_pending(self) -> Outbox:
         """The queued datagrams, with the events copied by unicast to every client that

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import hmac
 
-from dve.protocol.auth import compute_mac, sign
+from dve.protocol.auth import MAC_SIZE, compute_mac, sign
 from dve.protocol.codec import decode
 from dve.protocol.extension import EXTENSION_FAMILY, AuthTrailerPdu
 
@@ -23,12 +23,34 @@ class AuthRejected(Exception):
         self.reason = reason
 
 
+#: An AuthTrailer is about 90 bytes (header, token, counter, mac); anything of its type
+#: above this is refused before a byte of it is decoded.
+MAX_TRAILER_SIZE = 128
+#: The longest session token and the mac sizes a trailer may carry.
+MAX_TOKEN_SIZE = 16
+_MAC_SIZES = (0, MAC_SIZE)
+
+
 def trailer_of(last_part: memoryview) -> AuthTrailerPdu | None:
-    """The AuthTrailer that ends a datagram, None when its last PDU is something else."""
+    """The AuthTrailer that ends a datagram, None when its last PDU is something else.
+
+    Read first and strictly, since it decides everything after it: bounded size, the exact
+    field set (the codec refuses unknown and missing fields), a token of at most 16 bytes,
+    a mac of 0 or 16 and a counter that fits its u64. Raises only :class:`AuthRejected` or
+    :class:`~dve.protocol.errors.ProtocolError`; the PDUs before it are decoded only once
+    its mac verified.
+    """
     if last_part[2] != AuthTrailerPdu.PDU_TYPE or last_part[3] != EXTENSION_FAMILY:
         return None
+    if len(last_part) > MAX_TRAILER_SIZE:
+        raise AuthRejected("oversize_trailer")
     pdu = decode(last_part)
-    return pdu if isinstance(pdu, AuthTrailerPdu) else None
+    if not isinstance(pdu, AuthTrailerPdu):
+        return None
+    if (len(pdu.session_token) > MAX_TOKEN_SIZE or len(pdu.mac) not in _MAC_SIZES
+            or not 0 <= pdu.counter < 2**64):
+        raise AuthRejected("bad_trailer")
+    return pdu
 
 
 def verify(trailer: AuthTrailerPdu, body: memoryview, last_counter: int,
@@ -50,11 +72,15 @@ class TokenBucket:
         self.level = rate
         self.updated = now
 
-    def take(self, amount: float, now: float) -> bool:
-        """Spend ``amount`` if available; False (nothing spent) when over the limit."""
+    def available(self, now: float) -> float:
+        """What could be spent at ``now`` (refilled since the last call)."""
         self.level = min(self.rate, self.level + (now - self.updated) * self.rate)
         self.updated = now
-        if amount > self.level:
+        return self.level
+
+    def take(self, amount: float, now: float) -> bool:
+        """Spend ``amount`` if available; False (nothing spent) when over the limit."""
+        if amount > self.available(now):
             return False
         self.level -= amount
         return True

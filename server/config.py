@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .group_keys import GROUP_KEY_LEAD_S
+
 ENV_PREFIX = "DVE_"
 
 
@@ -45,9 +47,19 @@ class ServerSettings:
     grid_pool: str = "239.255.1.0/24"
     room_pool: str = "239.255.2.0/24"
     max_clients: int = 256  # Joins beyond this are refused (server_full)
+    #: Sessions welcomed but silent since (no authenticated datagram) end after this many
+    #: seconds; at most max_pending exist, a new Join ends the oldest (docs/SECURITY.md).
+    pending_timeout: float = 3.0
+    max_pending: int = 256
     heartbeat_interval: float = 1.0
     timeout: float = 12.0
     recovery_window: int = 4096
+    #: Bytes/s of Nack answers per session (one second of burst) and for all sessions
+    #: together: a few hundred lost events (~100 B each) come back at once, a bigger gap
+    #: is answered with Gone (re-sync from the snapshot), a Nack flood cannot amplify.
+    recovery_bytes_per_s: float = 256_000.0
+    recovery_total_bytes_per_s: float = 4_000_000.0
+    max_owned_per_session: int = 16  # objects one client may own at once
     max_inbound_per_tick: int = 1024
     max_datagram: int = 8192
     max_collision_events: int = 64  # Collision PDUs per tick; the rest are counted
@@ -59,6 +71,8 @@ class ServerSettings:
     rate_pdus: float = 600.0  # per client, per second
     rate_bytes: float = 512_000.0
     secret: str | None = None
+    #: Seconds between multicast group-key rotations (with a secret; docs/SECURITY.md).
+    group_key_rotation: float = 600.0
     snapshot_dir: str | None = None
     snapshot_interval: float = 30.0
     snapshot_keep: int = 3
@@ -86,6 +100,8 @@ RELOADABLE = frozenset(
         "max_inbound_per_tick",
         "max_collision_events",
         "max_clients",
+        "pending_timeout",
+        "max_pending",
         "snapshot_interval",
     }
 )
@@ -128,12 +144,15 @@ def _validate(s: ServerSettings) -> None:
         _check(group not in net, name, f"{net} contains the session group {group}")
     for name in ("cell_size", "heartbeat_interval", "timeout", "max_avatar_speed",
                  "dr_position_threshold", "dr_orientation_threshold", "dr_heartbeat",
-                 "rate_pdus", "rate_bytes", "snapshot_interval"):
+                 "rate_pdus", "rate_bytes", "snapshot_interval", "recovery_bytes_per_s",
+                 "pending_timeout",
+                 "recovery_total_bytes_per_s"):
         value = getattr(s, name)
         _check(value > 0, name, f"must be positive, got {value}")
     _check(s.timeout > s.heartbeat_interval, "timeout",
            f"must exceed heartbeat_interval {s.heartbeat_interval}, got {s.timeout}")
-    for name in ("recovery_window", "max_inbound_per_tick", "snapshot_keep", "max_clients"):
+    for name in ("recovery_window", "max_inbound_per_tick", "snapshot_keep", "max_clients",
+                 "max_owned_per_session", "max_pending"):
         value = getattr(s, name)
         _check(value >= 1, name, f"must be at least 1, got {value}")
     _check(s.max_collision_events >= 0, "max_collision_events", "must not be negative")
@@ -143,6 +162,8 @@ def _validate(s: ServerSettings) -> None:
            f"must be one of {', '.join(_LOG_LEVELS)}, got {s.log_level!r}")
     _check(not s.restore or s.snapshot_dir is not None, "restore", "needs snapshot_dir")
     _check(s.secret is None or len(s.secret) >= 8, "secret", "must be at least 8 characters")
+    _check(s.group_key_rotation > GROUP_KEY_LEAD_S, "group_key_rotation",
+           f"must exceed the {GROUP_KEY_LEAD_S} s announcement lead, got {s.group_key_rotation}")
 
 
 _TYPES: dict[str, Any] = typing.get_type_hints(ServerSettings)

@@ -1,9 +1,16 @@
 """The control port's inbound path: size check, rate limit, authentication, decode, dispatch.
 
 Malformed or hostile input never raises out of here: every rejection is counted by reason
-and logged at most once per reason every few seconds. Before a session exists only Join and
-StatusRequest are accepted, under one shared rate limit, so a flood of strangers cannot
-crowd out joined clients (each has its own bucket).
+and logged at most once per reason every few seconds, and an exception nobody foresaw
+becomes the reject ``unexpected_<ExceptionType>`` instead of ending the daemon. Before a
+session exists only Join and StatusRequest are accepted, under one shared rate limit, so a
+flood of strangers cannot crowd out joined clients (each has its own bucket).
+
+Admission (:mod:`.admission`): a Join without a valid cookie gets a JoinChallenge and
+changes nothing; only the Join that echoes the cookie makes a session, so a spoofed source
+never gets one. With a secret the Join's trailer is verified over all of its bytes, cookie
+included, before the Join is decoded. A session's datagrams are dispatched in order until
+one of them ends it (Leave): nothing after that acts for a session that is gone.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from dve.protocol.extension import (
     HapticStatePdu,
     HeartbeatPdu,
     InterestPdu,
+    JoinChallengePdu,
     JoinPdu,
     LeavePdu,
     NackPdu,
@@ -27,8 +35,10 @@ from dve.protocol.pdus import EntityStatePdu, SignalPdu, TransferOwnershipPdu
 from dve.protocol.transport import Address
 from dve.sim.errors import SimError
 
+from .admission import Cookies, UsedCookies
 from .app import Server
 from .auth import AuthRejected, RateLimit, trailer_of, verify
+from .entities import EntityLimitError
 from .logs import RateLimitedLog
 from .sessions import Session, SessionLimitError
 
@@ -48,6 +58,8 @@ class ControlHandler:
         self.secret = server.settings.secret.encode() if server.settings.secret else None
         self.anonymous = RateLimit(ANONYMOUS_PDUS_PER_S, ANONYMOUS_BYTES_PER_S, now)
         self.status_limit = RateLimit(STATUS_PER_S, STATUS_PER_S * 64, now)
+        self.cookies = Cookies()
+        self.used_cookies = UsedCookies()
 
     def reject(self, reason: str, address: Address, now: float, detail: str = "") -> None:
         self.server.metrics.reject(reason)
@@ -55,6 +67,13 @@ class ControlHandler:
                          detail=detail[:200])
 
     def handle(self, data: bytes, address: Address, now: float) -> None:
+        """One datagram; whatever happens inside, never raises."""
+        try:
+            self._handle(data, address, now)
+        except Exception as exc:  # a bug met by hostile input: one counted reject, no crash
+            self.reject(f"unexpected_{type(exc).__name__}", address, now, _describe(exc))
+
+    def _handle(self, data: bytes, address: Address, now: float) -> None:
         self.server.metrics.received_bytes(len(data))
         if len(data) > self.server.settings.max_datagram:
             self.reject("oversize", address, now, f"{len(data)} bytes")
@@ -76,6 +95,8 @@ class ControlHandler:
             session.counter = trailer.counter
             session.last_seen = now
             session.address = address
+            if session.pending:
+                self.server.sessions.promote(session)
             pdus = [decode(part) for part in parts[:-1]]
         except AuthRejected as exc:
             self.reject(exc.reason, address, now)
@@ -85,8 +106,12 @@ class ControlHandler:
             return
         self.server.metrics.received("AuthTrailerPdu")
         for pdu in pdus:
+            if self.server.sessions.get(session.token) is not session:
+                break  # it left (or was ended) earlier in this datagram
             try:
                 self._dispatch(session, pdu, address, now)
+            except EntityLimitError as exc:  # the intent needed a new body: refused
+                self.reject("no_entity_numbers", address, now, f"{type(pdu).__name__}: {exc}")
             except (SimError, EncodeError, ValueError) as exc:
                 # input that decoded but cannot be applied (a pose the world refuses, ...)
                 self.reject("unusable_input", address, now, f"{type(pdu).__name__}: {exc}")
@@ -106,16 +131,37 @@ class ControlHandler:
         pdu = decode(body[0])
         self._count_in(pdu)
         if isinstance(pdu, JoinPdu):
-            try:
-                welcome = self.server.join(pdu.nonce, pdu.client_name, address,
-                                           pdu.wants_avatar, pdu.multicast, now)
-            except SessionLimitError:
-                raise AuthRejected("server_full") from None
-            self.server.pending.reply(address, welcome)
+            self._join(pdu, len(data), address, now)
         elif isinstance(pdu, StatusRequestPdu):
             self.server.pending.reply(address, self.server.status(pdu.nonce))
         else:
             raise AuthRejected("needs_session")
+
+    def _join(self, pdu: JoinPdu, size: int, address: Address, now: float) -> None:
+        """Challenge a Join without a valid cookie (no state kept); admit one with it."""
+        server = self.server
+        if not self.cookies.valid(pdu.cookie, address, pdu.nonce, now):
+            if pdu.cookie:
+                server.metrics.reject("bad_cookie")  # expired or forged: a fresh challenge
+            challenge = JoinChallengePdu(nonce=pdu.nonce,
+                                         cookie=self.cookies.issue(address, pdu.nonce, now))
+            if len(challenge.encode()) > size:  # never send more than a stranger sent
+                raise AuthRejected("short_join")
+            server.pending.reply(address, challenge)
+            return
+        repeated = server.sessions.by_nonce(address, pdu.nonce) is not None
+        if not repeated and not self.used_cookies.admissible(pdu.cookie, now):
+            raise AuthRejected("cookie_reused")
+        try:
+            welcome = server.join(pdu.nonce, pdu.client_name, address, pdu.wants_avatar,
+                                  pdu.multicast, now, pdu.previous_token)
+        except SessionLimitError:
+            raise AuthRejected("server_full") from None
+        except EntityLimitError:
+            raise AuthRejected("no_entity_numbers") from None
+        if not repeated:
+            self.used_cookies.add(pdu.cookie, now)
+        server.pending.reply(address, welcome)
 
     def _count_in(self, pdu: AnyPdu) -> None:
         self.server.metrics.received(type(pdu).__name__)
@@ -124,7 +170,7 @@ class ControlHandler:
         server = self.server
         self._count_in(pdu)
         if isinstance(pdu, HeartbeatPdu):
-            server.pending.reply(address, server.heartbeat(session, pdu))
+            server.pending.reply(address, *server.heartbeat(session, pdu))
         elif isinstance(pdu, AvatarControlPdu):
             if not server.avatar_control(session, pdu.entity_id, pdu.velocity, pdu.yaw_rate):
                 self.reject("not_owner", address, now, "AvatarControl for another entity")
@@ -139,17 +185,12 @@ class ControlHandler:
         elif isinstance(pdu, TransferOwnershipPdu):
             server.pending.reply(address, server.transfer(session, pdu))
         elif isinstance(pdu, NackPdu):
-            datagrams, gone = server.nack(pdu.channel, pdu.ranges)
-            if datagrams:
-                server.pending.unicast.append((address, datagrams))
-                server.pending.kinds["resent_event"] += len(datagrams)
-            if gone is not None:
-                server.pending.reply(address, gone)
+            server.nack(session, pdu, now)  # answered to session.address, within budget
         elif isinstance(pdu, SignalPdu):
             if not server.chat(session, pdu):
                 self.reject("not_owner", address, now, "Signal from another entity")
         elif isinstance(pdu, LeavePdu):
-            server.leave(session, "leave")
+            server.leave(session, "leave", now)
         elif isinstance(pdu, StatusRequestPdu):
             server.pending.reply(address, server.status(pdu.nonce))
         elif isinstance(pdu, InterestPdu):
@@ -158,6 +199,14 @@ class ControlHandler:
             session.interest_groups = frozenset(int(c) for c in pdu.cells)
         else:
             self.reject("unexpected_pdu", address, now, type(pdu).__name__)
+
+
+def _describe(exc: Exception) -> str:
+    """An exception's message for the log, even when formatting it fails too."""
+    try:
+        return str(exc)[:200]
+    except Exception:  # e.g. a RecursionError again, from a deeply nested value
+        return "(message unavailable)"
 
 
 def _is_status_request(parts: list[memoryview]) -> bool:

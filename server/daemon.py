@@ -1,10 +1,19 @@
 """``dve server``: the process around the tick loop — sockets, signals, pidfile, shutdown.
 
 Exit codes: 0 after a clean shutdown (SIGTERM/SIGINT), 1 on a runtime failure (a port in
-use, a socket error, a disk snapshot that cannot be written), 2 on bad configuration (a
-setting, the world file, a pidfile held by a live process, a snapshot that cannot be
-restored). SIGHUP re-reads the config file and environment and applies the reloadable
-settings (:data:`dve.server.config.RELOADABLE`).
+use, a socket error), 2 on bad configuration (a setting, the world file, a pidfile held by
+a live process, ``--restore`` with snapshots of which none can be restored). SIGHUP re-reads
+the config file and environment and applies the reloadable settings
+(:data:`dve.server.config.RELOADABLE`).
+
+Snapshots (:mod:`dve.server.disk_snapshot`): every ``snapshot_interval`` and at shutdown,
+the world file's moving bodies go to ``snapshot_dir``; a write that fails is logged and
+counted, and the server goes on. ``--restore`` applies the newest snapshot that passes every
+check, logging each file it skips and why. With no snapshot file in the folder (a first
+start) it starts from the world file with a warning. With files of which none is good it
+exits 2: starting over from the world file instead would silently throw the saved world
+away (and the rotation would then prune the files an operator could still rescue), so the
+operator decides, as with a database that will not open a damaged store.
 
 Shutdown (within 2 s): stop ticking, announce Stop/Freeze on the session group after the
 pending event PDUs, write the final snapshot, close every socket.
@@ -24,15 +33,26 @@ from pathlib import Path
 from typing import Any
 
 from dve.protocol.transport import MulticastConfig, MulticastSender, new_event_loop
+from dve.sim import World
 from dve.sim.errors import WorldFileError
 
-from .app import Server, load_server_world
+from .app import WORLD_LIMIT, Server, load_server_world
 from .config import ConfigError, ServerSettings, load_settings, reloaded
 from .control import ControlHandler
 from .control_port import ControlPort
+from .disk_snapshot import (
+    SnapshotError,
+    SnapshotScope,
+    SnapshotSeries,
+    disk_snapshot,
+    restore_latest,
+    write_atomic,
+)
+from .entities import EntityLimitError
 from .logs import EventLog, RateLimitedLog, configure
 from .metrics import ServerMetrics
-from .snapshot import LateJoinService, SnapshotError, restore_latest, snapshot_name, write_atomic
+from .reliability import SESSION_CHANNEL
+from .snapshot import LateJoinService
 from .tick import TickLoop
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
@@ -77,22 +97,43 @@ class Daemon:
         self.log = log
         self.reload_sources = reload_sources
         loaded, world_hash = load_server_world(settings.world)
+        self.scope = SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT)
+        folder = Path(settings.snapshot_dir) if settings.snapshot_dir else None
         first_sequence = 1
-        if settings.restore and settings.snapshot_dir:
-            restored = restore_latest(loaded.world, world_hash, Path(settings.snapshot_dir))
-            first_sequence = restored.sequences.get(0, 0) + 1
-            log.info("restored", path=str(restored.path), simulation_time=restored.time,
-                     bodies=restored.bodies)
+        if settings.restore and folder is not None:
+            first_sequence = self._restore(loaded.world, folder)
+        self.series = SnapshotSeries(folder) if folder is not None else None
         self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
         self.loop: TickLoop | None = None
         self._writing: asyncio.Future[Path] | None = None
 
+    def _restore(self, world: World, folder: Path) -> int:
+        """Apply the newest good snapshot to the world; the first event sequence number."""
+        def skipped(path: Path, reason: str) -> None:
+            self.log.warning("snapshot_skipped", path=str(path), reason=reason)
+
+        restored = restore_latest(world, self.scope, folder, skipped)
+        if restored is None:
+            self.log.warning("restore_found_nothing", folder=str(folder),
+                             detail="no snapshot file: starting from the world file")
+            return 1
+        self.log.info("restored", path=str(restored.path), simulation_time=restored.time,
+                      bodies=restored.bodies, removed=restored.removed)
+        return restored.sequences.get(SESSION_CHANNEL, 0) + 1
+
+    def _snapshot(self, series: SnapshotSeries) -> tuple[str, bytes]:
+        """The next snapshot's file name and bytes, taken between two ticks (consistent)."""
+        stamp = series.next()
+        server = self.server
+        data = disk_snapshot(server.world, self.scope,
+                             {SESSION_CHANNEL: server.events.last_sequence}, stamp)
+        return stamp.name, data
+
     def write_snapshot(self) -> Path | None:
-        folder = self.settings.snapshot_dir
-        if folder is None:
+        series = self.series
+        if series is None:
             return None
-        path = write_atomic(Path(folder), snapshot_name(self.server.world),
-                            self.server.disk_snapshot(), self.settings.snapshot_keep)
+        path = write_atomic(series.folder, *self._snapshot(series), self.settings.snapshot_keep)
         self.server.metrics.disk_snapshots.inc()
         return path
 
@@ -100,7 +141,7 @@ class Daemon:
         """Every ``snapshot_interval``: the bytes are taken between two ticks (consistent),
         the write and fsync run in a thread so a slow disk never stalls the tick."""
         last = [time.monotonic()]
-        folder = self.settings.snapshot_dir
+        series = self.series
 
         def written(future: asyncio.Future[Path]) -> None:
             exc = future.exception()
@@ -111,14 +152,14 @@ class Daemon:
             self.log.error("snapshot_write_failed", error=str(exc))
 
         def job(now: float) -> None:
-            if folder is None or now - last[0] < self.server.settings.snapshot_interval:
+            if series is None or now - last[0] < self.server.settings.snapshot_interval:
                 return
             if self._writing is not None and not self._writing.done():
                 return  # the previous write is still going: skip, never pile up
             last[0] = now
-            data, name = self.server.disk_snapshot(), snapshot_name(self.server.world)
+            name, data = self._snapshot(series)
             self._writing = asyncio.get_running_loop().run_in_executor(
-                None, write_atomic, Path(folder), name, data, self.settings.snapshot_keep)
+                None, write_atomic, series.folder, name, data, self.settings.snapshot_keep)
             self._writing.add_done_callback(written)
 
         return job
@@ -147,7 +188,8 @@ class Daemon:
             group=s.group_base, port=s.port, interface=s.iface, ttl=s.ttl, allow_ttl=s.ttl > 0))
         service = LateJoinService(server.late_join, server.metrics.reject)
         tcp = await asyncio.start_server(service.handle, s.iface, s.snapshot_port)
-        stop_metrics = server.metrics.serve(s.iface, s.metrics_port) if s.metrics_port else None
+        stop_metrics = (await server.metrics.serve(s.iface, s.metrics_port) if s.metrics_port
+                        else None)
         handler = ControlHandler(server, RateLimitedLog(self.log), time.monotonic())
         self.loop = tick = TickLoop(server, control, sender, self.log, handler)
         tick.on_housekeeping.append(self._periodic_snapshot())
@@ -157,6 +199,7 @@ class Daemon:
         running.add_signal_handler(signal.SIGHUP, self.reload)
         snapshot_port = tcp.sockets[0].getsockname()[1]
         server.world_url = f"tcp://{s.iface}:{snapshot_port}"
+        server.event_source = "{}:{}".format(*sender.local_address)  # Welcome says it
         where = {"control": f"udp://{s.iface}:{control.local_address[1]}",
                  "session_group": f"{s.group_base}:{s.port}",
                  "snapshots": f"tcp://{s.iface}:{snapshot_port}",
@@ -187,7 +230,7 @@ class Daemon:
             await control.aclose()
             await sender.aclose()
             if stop_metrics is not None:
-                stop_metrics()
+                await stop_metrics()
             self.log.info("stopped", snapshot=str(path) if path else "none",
                           event_sequence=server.events.last_sequence,
                           shutdown_ms=round((time.monotonic() - started) * 1e3, 1))
@@ -208,7 +251,7 @@ def run(config_file: str | None, flags: Mapping[str, Any],
         daemon = Daemon(settings, log, lambda: load_settings(config_file, os.environ, flags))
         if pidfile is not None:
             _write_pidfile(pidfile)
-    except (WorldFileError, SnapshotError, PidfileError, ConfigError) as exc:
+    except (WorldFileError, EntityLimitError, SnapshotError, PidfileError, ConfigError) as exc:
         log.error("cannot_start", error=str(exc))
         return EXIT_CONFIG
     try:

@@ -1,8 +1,13 @@
 """The server's entity table: the simulation world and the dead-reckoning publisher, row-aligned.
 
 Both keep one row per entity and both fill holes the same way on removal, so every add and
-remove goes through here. DIS entity numbers are world ids + 1 (0 is DIS's "no entity"),
-under the server's site and application: the server simulates every entity, avatars too.
+remove goes through here. Entities are under the server's site and application: the server
+simulates every entity, avatars too. DIS entity numbers are 16 bits (0 is "no entity"):
+the world file's bodies keep world id + 1 for good (clients map those numbers to the world
+file's shapes); bodies made later (avatars, hands, tools) take numbers above them from an
+:class:`~.id_pool.IdPool`, and a number removed rests for the DIS entity time-out before it
+is reused, so churn never runs out of numbers and no receiver mistakes a new entity for an
+old one. The rest is measured in simulated time, which never runs ahead of the wall clock.
 """
 
 from __future__ import annotations
@@ -25,15 +30,20 @@ from dve.sim.dr_publisher import (
 )
 from dve.sim.orientation import quat_to_euler
 
+from .id_pool import IdPool
+
 #: DIS entity kinds (SISO-REF-010): platform, lifeform, cultural feature.
 KIND_PLATFORM, KIND_LIFEFORM, KIND_CULTURAL = 1, 3, 9
 AVATAR_RADIUS = 0.3
 AVATAR_HALF_LENGTH = 0.6
 MAX_ENTITY_NUMBER = 65534
+#: A DIS receiver drops an entity unheard for this many heartbeats (IEEE 1278.1's
+#: HBT_TIMEOUT_MPLIER): 12 s at the 5 s heartbeat.
+DIS_TIMEOUT_HEARTBEATS = 2.4
 
 
 class EntityLimitError(RuntimeError):
-    """The world ran out of 16-bit DIS entity numbers."""
+    """No 16-bit DIS entity number is free now (the caller refuses what asked for one)."""
 
 
 def dis_timestamps(seconds: np.ndarray) -> np.ndarray:
@@ -60,6 +70,11 @@ class Thresholds:
     heartbeat: float = 5.0  # s
     adaptive: bool = True  # shadow models pick each entity's algorithm (DEFAULT_CANDIDATES)
 
+    @property
+    def entity_timeout(self) -> float:
+        """When receivers drop a silent entity: the DIS time-out, 2.4 heartbeats."""
+        return DIS_TIMEOUT_HEARTBEATS * self.heartbeat
+
 
 class EntityTable:
     """World rows plus publisher rows plus the DIS metadata the world does not keep."""
@@ -85,6 +100,14 @@ class EntityTable:
         self.discontinuous = np.zeros(world.count, bool)
         #: Rows to publish ahead of the tick's full pass (see :meth:`publish_urgent`).
         self.urgent = np.zeros(world.count, bool)
+        #: Each row's DIS entity number, and the body of each number (-1: none).
+        self.number = world.id + 1
+        first = int(self.number.max(initial=0)) + 1
+        if first > MAX_ENTITY_NUMBER + 1:
+            raise EntityLimitError(f"{world.count} bodies exceed the DIS entity numbers")
+        self._body_of_number = np.full(MAX_ENTITY_NUMBER + 1, -1, np.int64)
+        self._body_of_number[self.number] = world.id
+        self.numbers = IdPool(first, MAX_ENTITY_NUMBER, self.thresholds.entity_timeout)
 
     def _threshold_args(self) -> dict[str, float]:
         t = self.thresholds
@@ -96,14 +119,22 @@ class EntityTable:
         return self.world.count
 
     def entity_id(self, body_id: int) -> EntityId:
-        return EntityId(self.identity.site, self.identity.application, body_id + 1)
+        """The DIS id of a live body."""
+        return EntityId(self.identity.site, self.identity.application,
+                        int(self.number[self.world.row(body_id)]))
 
     def body_of(self, entity: EntityId) -> int | None:
         """World id of a DIS entity id, None when it is not one of ours or gone."""
-        body = entity.entity - 1
         if (entity.site, entity.application) != (self.identity.site, self.identity.application):
             return None
-        return body if body in self.world else None
+        if not 0 < entity.entity <= MAX_ENTITY_NUMBER:
+            return None
+        body = int(self._body_of_number[entity.entity])
+        return body if body >= 0 and body in self.world else None
+
+    def can_add(self) -> bool:
+        """Whether :meth:`add_body` would find an entity number now."""
+        return self.numbers.can_take(self.world.time)
 
     # ------------------------------------------------------------------ rows
     def add_avatar(self, position: np.ndarray, name: str) -> int:
@@ -113,11 +144,18 @@ class EntityTable:
 
     def add_body(self, shape: Shape, position: np.ndarray, kind: BodyKind, entity_kind: int,
                  name: str, mass: float | None = None) -> int:
-        """One body in the world and the publisher alike; returns its world id."""
-        body = self.world.add_body(shape, position, kind=kind, mass=mass)
-        if body + 1 > MAX_ENTITY_NUMBER:
-            self.world.remove(body)
-            raise EntityLimitError("no DIS entity numbers left")
+        """One body in the world and the publisher alike; returns its world id. Raises
+        :class:`EntityLimitError` (and adds nothing) when no entity number is free."""
+        number = self.numbers.take(self.world.time)
+        if number is None:
+            raise EntityLimitError("no DIS entity number is free")
+        try:
+            body = self.world.add_body(shape, position, kind=kind, mass=mass)
+        except Exception:
+            self.numbers.give_back(number, self.world.time)
+            raise
+        self.number = np.append(self.number, number)
+        self._body_of_number[number] = body
         self.publisher.add(1, algorithm_for_body_kind(np.array([kind])),
                            adaptive=self.thresholds.adaptive, **self._threshold_args())
         self.entity_kind = np.append(self.entity_kind, entity_kind)
@@ -133,13 +171,17 @@ class EntityTable:
             return
         rows = self.world.rows(bodies)
         count = self.world.count
+        numbers = np.unique(self.number[rows])
+        self._body_of_number[numbers] = -1
+        for number in numbers[numbers >= self.numbers.first].tolist():
+            self.numbers.give_back(number, self.world.time)
         self.publisher.remove(rows)
         keep = np.ones(count, bool)
         keep[rows] = False
         new_count = count - len(np.unique(rows))
         holes = np.sort(rows[rows < new_count])
         movers = np.flatnonzero(keep[new_count:]) + new_count
-        for name in ("entity_kind", "marking", "discontinuous", "urgent"):
+        for name in ("entity_kind", "marking", "discontinuous", "urgent", "number"):
             column = getattr(self, name)
             column[holes] = column[movers]
             setattr(self, name, column[:new_count])
@@ -175,7 +217,7 @@ class EntityTable:
         batch = EntityStateBatch.zeros(n)
         batch.entity_id[:, 0] = self.identity.site
         batch.entity_id[:, 1] = self.identity.application
-        batch.entity_id[:, 2] = self.world.id[rows] + 1
+        batch.entity_id[:, 2] = self.number[rows]
         batch.location[:] = state.position
         batch.linear_velocity[:] = state.velocity
         batch.orientation[:] = quat_to_euler(state.orientation)

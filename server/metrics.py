@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import collections
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from .metrics_http import MetricsEndpoint
 
 _TICK_BUCKETS = (0.001, 0.002, 0.004, 0.008, 0.012, 0.0167, 0.025, 0.033, 0.05, 0.1, 0.25)
 #: Tick durations kept for the live p50/p99.
@@ -49,6 +51,14 @@ class ServerMetrics:
         self.recovery_resent = Counter("dve_recovery_resent", "Event PDUs resent by unicast",
                                        registry=r)
         self.recovery_gone = Counter("dve_recovery_gone", "Gone answers", registry=r)
+        self.recovery_bytes = Counter("dve_recovery_bytes", "Bytes of resent event datagrams",
+                                      registry=r)
+        self.recovery_deferred = Counter(
+            "dve_recovery_deferred", "Events a Nack asked for, left for a later Nack because "
+            "the recovery budget was spent", registry=r)
+        self.recovery_refused = Counter(
+            "dve_recovery_refused", "Nacks whose gap exceeded one burst of the recovery budget "
+            "(answered with Gone: re-sync)", registry=r)
         self.inbound_dropped = Counter("dve_inbound_dropped",
                                        "Datagrams the socket queue dropped", registry=r)
         self.totals = collections.Counter[str]()
@@ -56,16 +66,11 @@ class ServerMetrics:
         self._rate_mark = (time.monotonic(), collections.Counter[str]())
         self.rates: dict[str, float] = {}
 
-    def serve(self, host: str, port: int) -> Callable[[], None]:
-        """Expose /metrics over HTTP (a thread of prometheus-client); returns its stop."""
-        httpd, thread = start_http_server(port, addr=host, registry=self.registry)
-
-        def stop() -> None:
-            httpd.shutdown()
-            httpd.server_close()
-            thread.join(timeout=1.0)
-
-        return stop
+    async def serve(self, host: str, port: int) -> Callable[[], Awaitable[None]]:
+        """Expose /metrics over HTTP on the running loop (no threads); returns its stop."""
+        endpoint = MetricsEndpoint(self.registry, lambda: self.reject("metrics_connection_evicted"))
+        await endpoint.start(host, port)
+        return endpoint.stop
 
     # ------------------------------------------------------------------ counting
     def received(self, kind: str) -> None:

@@ -20,6 +20,7 @@ from dve.interest_mgmt.manager import InterestConfig, InterestManager, TickResul
 from dve.protocol.batch import ESPDU_SIZE, encode_entity_states
 from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle_fixed
 from dve.protocol.extension import GroupPlan
+from dve.protocol.group_auth import TRAILER_SIZE
 from dve.sim.dr_publisher import PublishDecision, PublishReason
 
 from .entities import EntityTable
@@ -29,6 +30,9 @@ from .entities import EntityTable
 AURA = (2.0, 5.0, 5.0, 0.5)
 FOCUS = (48.0, 30.0, 20.0, 2.0)
 NIMBUS = (48.0, 30.0, 20.0, 2.0)
+#: Bundles leave room for the group trailer (with a secret, sealed at send time) within the
+#: 1400 bytes that cross networks unfragmented: still 9 Entity State PDUs (1296 bytes).
+BUNDLE_SIZE = DEFAULT_BUNDLE_SIZE - TRAILER_SIZE
 
 
 @dataclass(frozen=True)
@@ -59,7 +63,7 @@ class Publisher:
     """Turns a publish decision into per-group datagrams (and per-relay-client ones)."""
 
     def __init__(self, config: InterestConfig, building: Building | None,
-                 bundle_size: int = DEFAULT_BUNDLE_SIZE) -> None:
+                 bundle_size: int = BUNDLE_SIZE) -> None:
         self.config = config
         self.building = building
         self.bundle_size = bundle_size

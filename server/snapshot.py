@@ -1,30 +1,26 @@
-"""World snapshots: the late-join stream over TCP (the "world daemon") and on-disk snapshots.
+"""World snapshots: the late-join stream over TCP (the "world daemon").
 
-Late join (docs/SESSION_PROTOCOL.md): the client sends one frame holding its session token;
+Late join (docs/SESSION_PROTOCOL.md): the client sends one frame holding its session token
+(with a shared secret: the token, a counter and a mac, :mod:`dve.protocol.snapshot_request`);
 the server answers with a msgpack header frame, frames of back-to-back 144-byte Entity State
 PDUs and an empty frame. The frames are built in one synchronous call between two ticks, so
 the entity states and the event sequence numbers in the header belong to the same instant.
 
-On disk: ``snapshot-<sim time in ms>.dvesnap`` (msgpack, versioned) written to a temporary
-file, fsynced and renamed, so a crash leaves either the old or the new file, never half of
-one. ``--restore`` loads the newest readable one.
+The on-disk snapshots that ``--restore`` reads are in :mod:`dve.server.disk_snapshot`.
 """
 
 from __future__ import annotations
 
 import asyncio
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import msgpack
 import numpy as np
 
 from dve.protocol.batch import encode_entity_states
 from dve.protocol.frames import FRAME_LENGTH, frame
-from dve.sim import BodyKind, World
+from dve.protocol.snapshot_request import SnapshotRequestError
 
 from .entities import EntityTable
 
@@ -32,17 +28,6 @@ from .entities import EntityTable
 FRAME_ENTITIES = 512
 MAX_REQUEST_FRAME = 256
 REQUEST_TIMEOUT_S = 5.0
-SNAPSHOT_FORMAT = "dve-server-snapshot"
-SNAPSHOT_VERSION = 1
-SUFFIX = ".dvesnap"
-#: Per-body state a disk snapshot keeps (server-owned bodies of the world file).
-_SAVED = ("position", "orientation", "linear_velocity", "angular_velocity", "awake",
-          "sleep_time")
-
-
-class SnapshotError(RuntimeError):
-    """A disk snapshot cannot be read or does not fit the world."""
-
 
 
 def late_join_frames(table: EntityTable, world_hash: str, channels: dict[int, int]) -> list[bytes]:
@@ -50,7 +35,7 @@ def late_join_frames(table: EntityTable, world_hash: str, channels: dict[int, in
     w = table.world
     rows = np.arange(w.count)
     owned = np.flatnonzero(w.owner >= 0)
-    owners = [[table.identity.site, table.identity.application, int(w.id[r]) + 1,
+    owners = [[table.identity.site, table.identity.application, int(table.number[r]),
                int(w.owner[r]), 1] for r in owned.tolist()]
     header = msgpack.packb({"v": 1, "simulation_time": float(w.time), "world_hash": world_hash,
                             "channels": channels, "entities": int(w.count), "owners": owners})
@@ -62,9 +47,12 @@ def late_join_frames(table: EntityTable, world_hash: str, channels: dict[int, in
 
 @dataclass
 class LateJoinService:
-    """Serves late-join snapshots to clients holding a valid session token."""
+    """Serves late-join snapshots to clients that prove a live session: its token, and with
+    a shared secret a signed, fresh request (:mod:`dve.protocol.snapshot_request`)."""
 
-    build: Callable[[bytes], list[bytes] | None]  # token -> frames, None for an unknown token
+    #: request frame -> frames; None for an unknown token, SnapshotRequestError for a
+    #: request that does not authenticate
+    build: Callable[[bytes], list[bytes] | None]
     on_reject: Callable[[str], None]
 
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -74,8 +62,12 @@ class LateJoinService:
             if length > MAX_REQUEST_FRAME:
                 self.on_reject("snapshot_bad_request")
                 return
-            token = await asyncio.wait_for(reader.readexactly(length), REQUEST_TIMEOUT_S)
-            frames = self.build(token)
+            request = await asyncio.wait_for(reader.readexactly(length), REQUEST_TIMEOUT_S)
+            try:
+                frames = self.build(request)
+            except SnapshotRequestError as exc:
+                self.on_reject(exc.reason)
+                return
             if frames is None:
                 self.on_reject("snapshot_unknown_token")
                 return
@@ -85,99 +77,3 @@ class LateJoinService:
             self.on_reject("snapshot_connection")
         finally:
             writer.close()
-
-
-# --------------------------------------------------------------------------- disk
-
-
-def disk_snapshot(world: World, world_hash: str, sequences: dict[int, int]) -> bytes:
-    """The bytes of an on-disk snapshot of the server-owned (non-avatar) bodies."""
-    rows = np.flatnonzero((world.owner < 0) & (world.kind != BodyKind.STATIC))
-    body: dict[str, Any] = {
-        "format": SNAPSHOT_FORMAT,
-        "version": SNAPSHOT_VERSION,
-        "world_hash": world_hash,
-        "time": float(world.time),
-        "sequences": {int(k): int(v) for k, v in sequences.items()},
-        "id": world.id[rows].tolist(),
-    }
-    for name in _SAVED:
-        column = getattr(world, name)[rows]
-        body[name] = [column.dtype.str, list(column.shape), column.tobytes()]
-    return msgpack.packb(body, use_bin_type=True)
-
-
-def write_atomic(folder: Path, name: str, data: bytes, keep: int) -> Path:
-    """Write ``data`` as ``folder/name`` atomically; keep the newest ``keep`` snapshots."""
-    folder.mkdir(parents=True, exist_ok=True)
-    final = folder / name
-    temp = folder / f".{name}.tmp"
-    with open(temp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temp, final)
-    directory = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)
-    for old in snapshot_files(folder)[keep:]:
-        old.unlink(missing_ok=True)
-    return final
-
-
-def snapshot_name(world: World) -> str:
-    return f"snapshot-{round(world.time * 1000):015d}{SUFFIX}"
-
-
-def snapshot_files(folder: Path) -> list[Path]:
-    """Snapshots in ``folder``, newest first."""
-    return sorted(folder.glob(f"snapshot-*{SUFFIX}"), reverse=True)
-
-
-@dataclass(frozen=True)
-class Restored:
-    path: Path
-    time: float
-    sequences: dict[int, int]
-    bodies: int
-
-
-def read_snapshot(path: Path) -> dict[str, Any]:
-    try:
-        body = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
-    except (OSError, ValueError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError) as exc:
-        raise SnapshotError(f"{path}: unreadable: {exc}") from exc
-    if not isinstance(body, dict) or body.get("format") != SNAPSHOT_FORMAT:
-        raise SnapshotError(f"{path}: not a dve server snapshot")
-    if body.get("version") != SNAPSHOT_VERSION:
-        raise SnapshotError(f"{path}: snapshot version {body.get('version')!r}, "
-                            f"this build reads {SNAPSHOT_VERSION}")
-    return body
-
-
-def restore_latest(world: World, world_hash: str, folder: Path) -> Restored:
-    """Apply the newest readable snapshot of this world to ``world``."""
-    problems = []
-    for path in snapshot_files(folder):
-        try:
-            body = read_snapshot(path)
-        except SnapshotError as exc:
-            problems.append(str(exc))
-            continue
-        if body["world_hash"] != world_hash:
-            raise SnapshotError(f"{path}: taken of another world file (hash differs)")
-        ids = np.asarray(body["id"], np.int64)
-        if not world.alive(ids).all():
-            raise SnapshotError(f"{path}: bodies missing from the world file")
-        rows = world.rows(ids)
-        for name in _SAVED:
-            dtype, shape, raw = body[name]
-            getattr(world, name)[rows] = np.frombuffer(raw, np.dtype(dtype)).reshape(shape)
-        world.time = float(body["time"])
-        sequences = {int(k): int(v) for k, v in body["sequences"].items()}
-        return Restored(path, world.time, sequences, len(ids))
-    detail = "; ".join(problems) if problems else "none found"
-    raise SnapshotError(f"no usable snapshot in {folder}: {detail}")

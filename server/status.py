@@ -1,25 +1,34 @@
-"""``dve status``: ask a running server for its live summary over the control port."""
+"""``dve status``: ask a running server for its live summary over the control port.
+
+A server with a shared secret answers only a StatusRequest that carries an AuthTrailer with
+an empty session token and a valid mac, signed the way a Join is (counter 0).
+"""
 
 from __future__ import annotations
 
 import asyncio
 import secrets
 
+from dve.protocol.auth import sign
 from dve.protocol.codec import decode_datagram
 from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import StatusReportPdu, StatusRequestPdu
 from dve.protocol.transport import Address, UdpEndpoint, new_event_loop
 
 ATTEMPTS = 3
+#: Stats that are counts: printed by ``--json`` as integers.
+_COUNTS = frozenset(("entities", "clients", "overruns", "rejects", "ticks", "event_sequence"))
 
 
 class StatusUnavailable(RuntimeError):
     """No StatusReport came back."""
 
 
-async def _query(server: Address, timeout: float) -> dict[str, float]:
+async def _query(server: Address, timeout: float, secret: bytes | None) -> dict[str, float]:
     nonce = secrets.randbits(32)
     request = StatusRequestPdu(nonce=nonce).encode()
+    if secret is not None:
+        request = sign(request, b"", 0, secret)
     async with await UdpEndpoint.open(0, "127.0.0.1" if server[0].startswith("127.")
                                       else "0.0.0.0") as endpoint:
         for _ in range(ATTEMPTS):
@@ -40,10 +49,14 @@ async def _query(server: Address, timeout: float) -> dict[str, float]:
     raise StatusUnavailable(f"no answer from {server[0]}:{server[1]} within {timeout:.1f} s")
 
 
-def query_status(server: Address, timeout: float = 3.0) -> dict[str, float]:
-    """The server's stats map (StatusReport)."""
+def query_status(server: Address, timeout: float = 3.0,
+                 secret: bytes | None = None) -> dict[str, float]:
+    """The server's stats map (StatusReport); ``secret`` signs the request. Counts come
+    back as ints (the PDU carries every stat as a float)."""
     with asyncio.Runner(loop_factory=new_event_loop) as runner:
-        return runner.run(_query(server, timeout))
+        stats = runner.run(_query(server, timeout, secret))
+    return {name: int(value) if name in _COUNTS and float(value).is_integer() else value
+            for name, value in stats.items()}
 
 
 _ORDER = ("tick_hz", "tick_rate", "tick_p50_ms", "tick_p99_ms", "overruns", "entities",

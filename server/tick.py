@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,12 @@ MAX_CATCHUP = 4
 HOUSEKEEPING_S = 1.0
 #: Share of the tick period that inbound handling may use.
 INBOUND_SHARE = 0.25
+#: Datagrams read from the control socket's kernel buffer at the start of a drain (about
+#: 2.5 µs each, so at most ~10 ms; 60 ticks a second read up to 245,000 a second).
+PULL_PER_TICK = 4096
+#: Datagrams one source may have handled per drain, at least (more when ``rate_pdus``
+#: allows more per tick); the rest waits in its queue for the next drain.
+MIN_TURNS = 16
 
 
 @dataclass(frozen=True)
@@ -65,15 +72,23 @@ class TickLoop:
         self._last_housekeeping = time.monotonic()
         self._socket_dropped = self._socket_errors = 0
         self.on_housekeeping: list[Callable[[float], None]] = []
+        if server.group_keys is not None:  # rotation to the second is close enough
+            self.on_housekeeping.append(server.group_keys.advance)
 
     def drain(self, now: float) -> int:
         """Handle queued datagrams: at most ``max_inbound_per_tick`` and at most
-        ``INBOUND_SHARE`` of the tick period, so a flood delays input, never the tick."""
-        limit = self.server.settings.max_inbound_per_tick
-        stop_at = time.perf_counter() + INBOUND_SHARE * self.server.settings.tick_period
+        ``INBOUND_SHARE`` of the tick period, so a flood delays input, never the tick. The
+        inbox hands out one datagram per source in turn, and to each source at most what
+        its session's rate limit allows per tick (at least ``MIN_TURNS``), so a flood
+        delays only its sender's input and costs the tick little."""
+        settings = self.server.settings
+        limit = settings.max_inbound_per_tick
+        stop_at = time.perf_counter() + INBOUND_SHARE * settings.tick_period
         handled = 0
         inbox = self.control.items
-        while inbox and handled < limit:
+        self.control.pull(PULL_PER_TICK)  # out of the kernel's FIFO, into the fair queue
+        inbox.new_drain(max(MIN_TURNS, math.ceil(settings.rate_pdus / settings.tick_hz)))
+        while inbox.ready and handled < limit:
             data, address = inbox.popleft()
             self.handler.handle(data, address, now)
             handled += 1
@@ -82,13 +97,20 @@ class TickLoop:
         return handled
 
     async def send(self, outbox: Outbox) -> None:
+        """Send an outbox; with a secret every multicast datagram is sealed here, last, so
+        the counter rises in the order the datagrams leave (unicast copies stay unsealed:
+        they come from the control port, which clients check by address)."""
         metrics = self.server.metrics
+        keys = self.server.group_keys
         try:
             session_group = self.sender.config.group
             if outbox.events:
-                await self.sender.send(outbox.events, session_group)
-                metrics.sent_bytes(sum(map(len, outbox.events)))
+                events = outbox.events if keys is None else keys.seal(outbox.events)
+                await self.sender.send(events, session_group)
+                metrics.sent_bytes(sum(map(len, events)))
             for (address, _port), datagrams, n in outbox.multicast:
+                if keys is not None:
+                    datagrams = keys.seal(datagrams)
                 await self.sender.send(datagrams, address)
                 metrics.sent("EntityStatePdu", n)
                 metrics.sent_bytes(sum(map(len, datagrams)))
@@ -140,12 +162,19 @@ class TickLoop:
     def housekeeping(self, now: float) -> None:
         """Once a second: time-outs, rates, periodic jobs."""
         for session in self.server.expire(now):
-            self.log.info("client_timed_out", site=session.site, name=session.name)
+            if not session.pending:  # pending ones are counted only: a flood must not log
+                self.log.info("client_timed_out", site=session.site, name=session.name)
         self.server.metrics.update_rates(now)
         dropped, errors = self.control.dropped, self.control.errors
         self.server.metrics.inbound_dropped.inc(dropped - self._socket_dropped)
         if errors > self._socket_errors:
             self.server.metrics.reject("socket_error", errors - self._socket_errors)
         self._socket_dropped, self._socket_errors = dropped, errors
+        shed = self.control.items.take_drops_by_source()
+        if shed:
+            (host, port), most = shed.most_common(1)[0]
+            self.handler.log.warning("inbound_dropped", now, dropped=shed.total(),
+                                     sources=len(shed), heaviest=f"{host}:{port}",
+                                     heaviest_dropped=most)
         for job in self.on_housekeeping:
             job(now)

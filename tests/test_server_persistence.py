@@ -6,7 +6,8 @@ import pytest
 
 from dve.protocol.pdus import AcknowledgePdu, StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId, Vector3Double, Vector3Float
-from dve.server.snapshot import read_snapshot, snapshot_files
+from dve.server.app import WORLD_LIMIT, load_server_world
+from dve.server.disk_snapshot import SnapshotScope, read_snapshot, snapshot_files
 from dve.sim import load_default_world
 
 from test_server_support import TestClient, late_join_snapshot, run_server
@@ -53,8 +54,10 @@ async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
         assert max(mover.events.by_sequence.items())[1].__class__ is StopFreezePdu
     (newest, *_) = snapshot_files(folder)
     assert len(snapshot_files(folder)) <= 3 and not list(folder.glob(".*"))  # keeps 3
-    saved = read_snapshot(newest)
-    assert saved["sequences"][0] == last_sequence  # the final snapshot follows Stop/Freeze
+    loaded, world_hash = load_server_world(None)
+    saved = read_snapshot(newest, loaded.world,
+                          SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT))
+    assert saved.sequences[0] == last_sequence  # the final snapshot follows Stop/Freeze
     with run_server(netns, *args, "--restore") as second:
         async with TestClient.connect("after") as watch:
             welcome = await watch.join(wants_avatar=False)

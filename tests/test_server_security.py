@@ -121,10 +121,14 @@ async def test_fuzzing_flood_does_not_stop_the_tick(netns) -> None:
         await asyncio.sleep(2.0)
         before, t0 = await _status(), time.monotonic()
         idle_ticks_per_s = (before["ticks"] - idle["ticks"]) / (t0 - t_idle)
-        async with await UdpEndpoint.open(0) as flooder:
+        # from 16 ports: the control inbox is fair between sources and hands one source
+        # only its share per tick, so a single port's flood would mostly be shed unread
+        async with contextlib.AsyncExitStack() as stack:
+            flooders = [await stack.enter_async_context(await UdpEndpoint.open(0))
+                        for _ in range(16)]
             for start in range(0, FLOOD, 1000):
-                await flooder.send([variants[(start + i) % len(variants)]
-                                    for i in range(1000)], CONTROL)
+                await flooders[start // 1000 % 16].send(
+                    [variants[(start + i) % len(variants)] for i in range(1000)], CONTROL)
                 await asyncio.sleep(0.02)
         after, t1 = await _status(), time.monotonic()
         ticks_per_s = (after["ticks"] - before["ticks"]) / (t1 - t0)

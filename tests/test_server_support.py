@@ -26,6 +26,7 @@ from typing import Any
 
 import msgpack
 
+from dve.client.session import join_bytes
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
@@ -34,10 +35,12 @@ from dve.protocol.extension import (
     EventSequencePdu,
     GonePdu,
     HeartbeatPdu,
+    JoinChallengePdu,
     JoinPdu,
     NackPdu,
     WelcomePdu,
 )
+from dve.protocol.group_auth import strip_trailer
 from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
 from dve.server.auth import sign
@@ -212,9 +215,9 @@ class TestClient:
         while True:
             data, _ = await self.receiver.recv()
             self.multicast_datagrams += 1
-            self._take(data, unicast=False)
+            self._take(strip_trailer(data), unicast=False)  # a group trailer, unchecked
 
-    async def reply(self, cls: type, timeout: float = 3.0) -> Any:
+    async def reply(self, cls: type | tuple[type, ...], timeout: float = 3.0) -> Any:
         """The next control reply of type ``cls`` (others are dropped)."""
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
@@ -239,22 +242,26 @@ class TestClient:
                                  self.secret))
 
     async def join(self, wants_avatar: bool = True, multicast: bool = True,
-                   timeout: float = 5.0, nonce: int | None = None) -> WelcomePdu:
+                   timeout: float = 5.0, nonce: int | None = None,
+                   previous_token: bytes = b"") -> WelcomePdu:
+        """Join, answering the server's JoinChallenge with its cookie (same nonce)."""
         nonce = secrets.randbits(32) if nonce is None else nonce
         join = JoinPdu(client_name=self.name, nonce=nonce, wants_avatar=wants_avatar,
-                       multicast=multicast)
-        body = join.encode()
-        data = sign(body, b"", 1, self.secret) if self.secret else body
+                       multicast=multicast, previous_token=previous_token)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            await self.send_raw(data)
+            await self.send_raw(join_bytes(join, self.secret))
             try:
-                welcome = await self.reply(WelcomePdu, 1.0)
+                reply = await self.reply((WelcomePdu, JoinChallengePdu), 1.0)
             except TimeoutError:
                 continue
-            if welcome.nonce == nonce:
-                self.welcome = welcome
-                return welcome
+            if reply.nonce != nonce:
+                continue
+            if isinstance(reply, JoinChallengePdu):
+                join = join.replace(cookie=reply.cookie)
+                continue
+            self.welcome = reply
+            return reply
         raise TimeoutError("no Welcome")
 
     async def heartbeat(self, sequence: int = 1) -> HeartbeatPdu:
@@ -297,12 +304,13 @@ class TestClient:
             await asyncio.sleep(0.5)
 
 
-async def late_join_snapshot(token: bytes, timeout: float = 5.0
+async def late_join_snapshot(request: bytes, timeout: float = 5.0
                              ) -> tuple[dict, list[EntityStatePdu]]:
-    """Fetch the TCP snapshot: the header map and every entity's Entity State."""
+    """Fetch the TCP snapshot: the header map and every entity's Entity State. ``request``
+    is the session token (with a secret: ``dve.protocol.snapshot_request``'s frame)."""
     reader, writer = await asyncio.wait_for(asyncio.open_connection(*SNAPSHOT), timeout)
     try:
-        writer.write(struct.pack(">I", len(token)) + token)
+        writer.write(struct.pack(">I", len(request)) + request)
         await writer.drain()
         frames = []
         while True:

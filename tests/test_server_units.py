@@ -1,5 +1,5 @@
 """Unit tests of the server's pure parts: settings, overrun policy, event channel, auth,
-disk snapshots, and whole ticks of an in-process server."""
+and whole ticks of an in-process server (disk snapshots: test_snapshots_restore.py)."""
 
 from __future__ import annotations
 
@@ -27,13 +27,6 @@ from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
 from dve.server.reliability import EventChannel
 from dve.server.sessions import SessionLimitError
-from dve.server.snapshot import (
-    SnapshotError,
-    restore_latest,
-    snapshot_files,
-    snapshot_name,
-    write_atomic,
-)
 from dve.server.status import format_status
 from dve.server.tick import plan
 
@@ -110,8 +103,8 @@ def test_channel_sequences_resends_and_gone() -> None:
     assert head.header.exercise_id == 3 and event.request_id == 5
     answer = channel.answer(((4, 5),))
     assert answer.datagrams == sent[3:5] and answer.gone is None
-    old = channel.answer(((1, 6),))
-    assert old.datagrams == sent[2:6] and old.gone.first_available == 3
+    old = channel.answer(((1, 6),))  # the receiver re-syncs: nothing is resent with Gone
+    assert old.datagrams == [] and old.gone.first_available == 3
     assert channel.answer(((7, 9),)).datagrams == []  # nothing from the future
 
 
@@ -178,7 +171,7 @@ def test_join_leave_announce_and_keep_rows_aligned(world_source) -> None:
     assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.5) is a
     session_a = server.sessions.get(a.session_token)
     server.tick()
-    server.leave(session_a, "leave")
+    server.leave(session_a, "leave", 0.0)
     outbox = server.tick()
     kinds = [type(decode_datagram(e)[1]) for e in outbox.events]
     assert kinds[-1] is RemoveEntityPdu
@@ -214,34 +207,6 @@ def test_avatar_creation_is_an_event(world_source) -> None:
     assert isinstance(decode_datagram(event)[1], CreateEntityPdu)
 
 
-# --------------------------------------------------------------------------- disk snapshots
-
-
-def test_disk_snapshot_round_trip_and_atomic_files(world_source, tmp_path) -> None:
-    server = _server(world_source)
-    for _ in range(30):
-        server.tick()
-    moved = server.world.position.copy()
-    for _ in range(5):
-        server.world.time += 1.0
-        write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
-    assert len(snapshot_files(tmp_path)) == 3 and not list(tmp_path.glob(".*tmp"))
-    fresh, world_hash = load_server_world(None)
-    restored = restore_latest(fresh.world, world_hash, tmp_path)
-    assert restored.time == server.world.time
-    assert np.allclose(fresh.world.position, moved)
-    with pytest.raises(SnapshotError, match="another world"):
-        restore_latest(load_server_world(None)[0].world, "0" * 64, tmp_path)
-
-
-def test_unreadable_newest_snapshot_falls_back_to_an_older_one(world_source, tmp_path) -> None:
-    server = _server(world_source)
-    write_atomic(tmp_path, snapshot_name(server.world), server.disk_snapshot(), keep=3)
-    (tmp_path / "snapshot-999999999999999.dvesnap").write_bytes(b"\x00garbage")
-    fresh, world_hash = load_server_world(None)
-    assert restore_latest(fresh.world, world_hash, tmp_path).time == 0.0
-
-
 # --------------------------------------------------------------------------- devices
 
 
@@ -266,7 +231,7 @@ def test_haptic_tool_pushes_a_ball_and_gets_force_feedback(world_source) -> None
     assert first.contact_normal[0] > 0.5  # from the tool to the ball: +x
     assert all(np.linalg.norm(f.force) <= 40.0 + 1e-6 for f in feedback)
     assert server.world.position[server.world.row(ball)][0] > start[0] + 0.05  # pushed
-    server.leave(session, "leave")
+    server.leave(session, "leave", 0.0)
     assert server.table.publisher.count == server.world.count
 
 
@@ -289,7 +254,7 @@ def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
     for k, body in [(0, welcome.avatar.entity - 1), *session.hands.items()]:
         position = server.world.position[server.world.row(body)]
         assert np.allclose(position, sensors[k].position, atol=1e-6)
-    server.leave(session, "leave")
+    server.leave(session, "leave", 0.0)
     removes = [decode_datagram(e)[1] for e in server.tick().events]
     assert sum(isinstance(r, RemoveEntityPdu) for r in removes) == 3
 
@@ -322,8 +287,9 @@ def test_status_lines_put_the_known_stats_first() -> None:
 
 def test_joins_beyond_max_clients_are_refused(world_source) -> None:
     server = _server(world_source, max_clients=2)
-    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    for nonce in (1, 2):  # both answered their Welcome (a pending one would make room)
+        welcome = server.join(nonce, "ab"[nonce - 1], ("127.0.0.1", nonce), True, True, 0.0)
+        server.sessions.promote(server.sessions.get(welcome.session_token))
     with pytest.raises(SessionLimitError):
         server.join(3, "c", ("127.0.0.1", 3), True, True, 0.0)
     assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.1).nonce == 1  # a repeat is fine
