@@ -106,8 +106,10 @@ def server_alone(entities: int, clients: int, ticks: int, seed: int = 6,
     pyinstrument text."""
     rng = np.random.default_rng(seed)
     loaded, world_hash = load_server_world(str(write_world(Path(tempfile.mkdtemp()), entities)))
+    # every bot joins before the first heartbeats: all of them are pending at once
     server = Server(ServerSettings(tick_hz=TICK_HZ, max_clients=clients + 1,
-                                   dr_adaptive=adaptive), loaded, world_hash)
+                                   max_pending=clients + 1, dr_adaptive=adaptive),
+                    loaded, world_hash)
     handler = ControlHandler(server, RateLimitedLog(configure(False, "error")), 0.0)
     bots = []
     for i in range(clients):

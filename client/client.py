@@ -25,31 +25,35 @@ from typing import Self
 import numpy as np
 
 from dve.protocol.codec import AnyPdu
+from dve.protocol.errors import GroupAuthError
 from dve.protocol.extension import (
     AvatarControlPdu,
     GonePdu,
+    GroupKeyPdu,
     HeartbeatPdu,
     InterestPdu,
+    JoinChallengePdu,
     LeavePdu,
     MediumInterest,
     WelcomePdu,
 )
 from dve.protocol.pdus import StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId
-from dve.protocol.transport import MulticastReceiver, TransportError, UdpEndpoint
+from dve.protocol.transport import Address, MulticastReceiver, TransportError, UdpEndpoint
 from dve.server.logs import EventLog
 
 from .chat import chat_pdu
 from .config import ClientConfig
-from .errors import ClientError, MulticastUnavailable, ServerTimeout
+from .errors import ClientError, MulticastUnavailable
 from .group_sockets import GroupSockets
+from .joining import JoinAttempt
 from .logs import client_logger
 from .membership import CellMembership
 from .multicast_probe import MulticastProbe
 from .receiver import DatagramReader
 from .reliability import EventRecovery
 from .remote import Frame, RemoteEntities, entity_key
-from .session import Session
+from .session import NotJoined, Session
 from .snapshot import fetch_snapshot
 from .stats import ClientStats
 from .world import LocalWorld, match_world
@@ -89,6 +93,7 @@ class Client:
                                     kernel_stamps=self.config.kernel_stamps)
         self._tasks: set[asyncio.Task[None]] = set()
         self._welcomed: asyncio.Future[WelcomePdu] | None = None
+        self._joining: JoinAttempt | None = None
         self._busy: asyncio.Task[None] | None = None  # a rejoin or a re-sync in progress
         self._next_heartbeat = 0.0
         self.last_stop_reason = ""
@@ -112,12 +117,25 @@ class Client:
             self._spawn(self._maintain())  # heartbeats from the Welcome on, late join or not
             self._busy = asyncio.get_running_loop().create_task(
                 self._join(self.config.join_timeout))
-            await self._busy
+            await self._until_joined()
         except BaseException:
             await self.close()
             raise
         assert self.session.welcome is not None
         return self.session.welcome
+
+    async def _until_joined(self) -> None:
+        """Wait for the join in progress and for whatever replaced it: a Stop/Freeze during
+        the late join cancels it for a rejoin (:meth:`_server_stopped`), which is waited
+        for in turn. Awaiting the first task itself made its cancellation end ``start``,
+        and with it every bot, observer and viewer a flood of Stop/Freeze caught joining."""
+        while True:
+            busy = self._busy
+            assert busy is not None
+            await asyncio.wait({busy})
+            if self._busy is busy:
+                busy.result()  # its failure (a time-out, ...) is the start's
+                return
 
     async def close(self, reason: str = "client closed") -> None:
         """Leave (if joined), stop the tasks, close the sockets; safe to call twice."""
@@ -197,7 +215,7 @@ class Client:
 
     def _require_welcome(self) -> WelcomePdu:
         if self.session.welcome is None:
-            raise ClientError("not joined to a server")
+            raise NotJoined("not joined to a server")
         return self.session.welcome
 
     def _require_avatar(self) -> WelcomePdu:
@@ -213,22 +231,18 @@ class Client:
         self.stats.count_sent(self.clock(), len(datagram))
 
     # ---------------------------------------------------------------- joining
-    async def _join(self, timeout: float) -> None:
-        assert self._control is not None
+    async def _join(self, timeout: float | None) -> None:
+        """Join (``timeout`` None: until a server answers, with back-off) and late-join."""
+        control = self._control
+        assert control is not None
         started = self.clock()
-        join = self.session.join_datagram()
-        self._welcomed = asyncio.get_running_loop().create_future()
-        deadline = started + timeout
-        while not self._welcomed.done():
-            left = deadline - self.clock()
-            if left <= 0:
-                raise ServerTimeout("Welcome", self.config.control_address, timeout)
-            with contextlib.suppress(TransportError):  # ICMP refusals while the server is away
-                await self._control.send([join], self.config.control_address)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(asyncio.shield(self._welcomed),
-                                       min(self.config.join_retry, left))
-        welcome = self._welcomed.result()
+        address = self.config.control_address
+        self._joining = JoinAttempt(self.session)
+        self._welcomed = self._joining.welcomed
+        welcome = await self._joining.run(lambda datagram: control.send([datagram], address),
+                                          address, timeout, self.config.join_retry, self.clock,
+                                          None if timeout is not None
+                                          else self.config.rejoin_backoff)
         self.stats.join_latency = self.clock() - started
         await self._late_join(welcome)
 
@@ -289,7 +303,7 @@ class Client:
         welcome = self._require_welcome()
         self.recovery.begin_resync()
         started = self.clock()
-        snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
+        snapshot = await fetch_snapshot(welcome.world_url, self.session.snapshot_request(),
                                         self.config.snapshot_timeout)
         now = self.clock()
         self.stats.snapshot_latency = now - started
@@ -348,6 +362,7 @@ class Client:
             self.failure = task.exception()
 
     async def _pump(self, endpoint: UdpEndpoint | MulticastReceiver, unicast: bool) -> None:
+        group = None if unicast else endpoint.config.group
         while True:
             try:
                 data, sender, arrived = await endpoint.recv_stamped()
@@ -355,10 +370,32 @@ class Client:
                 if endpoint.closed:
                     return
                 continue  # an ICMP error from an earlier send; the socket still works
-            if unicast and sender != self.config.control_address:
-                self.reader.drops["foreign_sender"] += 1
-                continue
+            if unicast:
+                if sender != self.config.control_address:
+                    self.reader.drops["foreign_sender"] += 1
+                    continue
+            else:
+                opened = self._open_multicast(data, sender, group)
+                if opened is None:
+                    continue
+                data = opened
             self._on_datagram(data, unicast, arrived)
+
+    def _open_multicast(self, data: bytes, sender: Address, group: str | None) -> bytes | None:
+        """A group datagram's PDUs if it is the server's: from the Welcome's event source,
+        and with a group key, sealed under it (trailer stripped); None (counted) if not.
+        Between sessions nothing on the groups is for this client."""
+        if not self.session.joined:
+            return None
+        trust = self.session.trust
+        if sender != (trust.source or self.config.control_address):
+            self.reader.rejects.reject("foreign_multicast", source=f"{sender[0]}:{sender[1]}")
+            return None
+        try:
+            return trust.open(data, group)
+        except GroupAuthError as exc:
+            self.reader.rejects.reject(f"group_{exc.reason}", group=group)
+            return None
 
     def _on_datagram(self, data: bytes, unicast: bool, arrived: float | None = None) -> None:
         """One datagram; ``arrived`` is when it reached the socket (``time.monotonic()``)."""
@@ -375,8 +412,11 @@ class Client:
             self.remote.apply_states(now, parsed.states)
         for event in parsed.events:
             if isinstance(event.pdu, StopFreezePdu):
-                self._server_stopped("Stop/Freeze")
-                return
+                if self.recovery.in_window(event.channel, event.sequence):
+                    self._server_stopped("Stop/Freeze")
+                    return
+                self.reader.drops["stop_freeze_out_of_window"] += 1
+                continue
             if not self.session.joined:
                 continue
             for pdu in self.recovery.receive(event.channel, event.sequence, event.pdu, now):
@@ -389,8 +429,14 @@ class Client:
             if (self.session.accept_welcome(pdu, now) and self._welcomed is not None
                     and not self._welcomed.done()):
                 self._welcomed.set_result(pdu)
+        elif isinstance(pdu, JoinChallengePdu):
+            if self._joining is not None:
+                self._joining.take(pdu, now)
         elif isinstance(pdu, HeartbeatPdu):
             self.session.accept_heartbeat(pdu, now)
+        elif isinstance(pdu, GroupKeyPdu):
+            if not self.session.accept_group_key(pdu):
+                self.reader.drops["group_key_refused"] += 1
         elif isinstance(pdu, GonePdu):
             self.recovery.gone(pdu.channel, pdu.first_available)
         elif isinstance(pdu, StopFreezePdu):
@@ -408,7 +454,9 @@ class Client:
 
     # ---------------------------------------------------------------- upkeep
     def _server_stopped(self, why: str) -> None:
-        """Forget the world and rejoin in the background (the server may be restarting)."""
+        """Forget the world and rejoin in the background (the server may be restarting),
+        naming the old session so the server ends it at once. The rejoin never gives up:
+        a client outlives any Stop/Freeze, waiting (bounded back-off) for a server."""
         if not self.session.joined:
             return
         self.last_stop_reason = why
@@ -418,8 +466,7 @@ class Client:
         self.stats.rejoins += 1
         if self._busy is not None:
             self._busy.cancel()
-        self._busy = asyncio.get_running_loop().create_task(
-            self._join(self.config.rejoin_timeout))
+        self._busy = asyncio.get_running_loop().create_task(self._join(None))
         self._busy.add_done_callback(self._task_done)
 
     async def _maintain(self) -> None:
@@ -430,29 +477,37 @@ class Client:
             now = self.clock()
             if now >= self._next_heartbeat:  # also during a slow late join or resync, or
                 # the server drops the session before its snapshot has arrived
-                await self._send_raw(self.session.heartbeat_datagram(now))
                 self._next_heartbeat = now + self._require_welcome().heartbeat_interval
+                await self._send_raw(self.session.heartbeat_datagram(now))
             if self._busy is not None and not self._busy.done():
                 continue
-            if self.session.server_lost(now):
-                self._server_stopped("server silent past its time-out")
-                continue
-            nacks = self.recovery.poll(now)
-            if nacks:
-                await self.send(nacks)
-            if self.recovery.resync_needed:
-                self.stats.resyncs += 1
-                self._busy = asyncio.get_running_loop().create_task(self._resync())
-                self._busy.add_done_callback(self._task_done)
-                continue
-            self.remote.expire(now)
             try:
-                self._check_multicast(now)
-                await self._follow_focus()
-            except _RelayNeeded as why:
-                self._busy = asyncio.get_running_loop().create_task(
-                    self._switch_to_relay(str(why)))
-                self._busy.add_done_callback(self._task_done)
+                await self._upkeep(now)
+            except NotJoined:
+                continue  # a Stop/Freeze ended the session while this pass was sending
+
+    async def _upkeep(self, now: float) -> None:
+        """One maintenance pass of a joined, idle session; its sends raise
+        :class:`NotJoined` once a Stop/Freeze has ended the session meanwhile."""
+        if self.session.server_lost(now):
+            self._server_stopped("server silent past its time-out")
+            return
+        nacks = self.recovery.poll(now)
+        if nacks:
+            await self.send(nacks)
+        if self.recovery.resync_needed:
+            self.stats.resyncs += 1
+            self._busy = asyncio.get_running_loop().create_task(self._resync())
+            self._busy.add_done_callback(self._task_done)
+            return
+        self.remote.expire(now)
+        try:
+            self._check_multicast(now)
+            await self._follow_focus()
+        except _RelayNeeded as why:
+            self._busy = asyncio.get_running_loop().create_task(
+                self._switch_to_relay(str(why)))
+            self._busy.add_done_callback(self._task_done)
 
     def _check_multicast(self, now: float) -> None:
         """Raise :class:`_RelayNeeded` when the probe finds the joined groups silent."""

@@ -41,8 +41,9 @@ class ClientConfig:
     blend_time: float = 0.25
     view_radius: float = 50.0
     margin_cells: float = 0.5
-    #: Keep re-sending Join for this long after the server stopped (restart window).
-    rejoin_timeout: float = 60.0
+    #: After the server stopped the client re-sends Join until a server answers, never
+    #: giving up; the wait between tries doubles from ``join_retry`` up to this.
+    rejoin_backoff: float = 2.0
     #: The world file (for its building's room groups); None = the packaged default world.
     world: str | None = None
     room_pool: str = "239.255.2.0/24"

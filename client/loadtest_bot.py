@@ -44,6 +44,7 @@ from .config import ClientConfig
 from .errors import ClientError
 from .loadtest_latency import IntentMatcher, world_velocity
 from .remote import Frame, entity_keys
+from .session import NotJoined
 from .snapshot import fetch_snapshot
 from .stats import extrapolation_error
 from .world import LocalWorld
@@ -156,7 +157,8 @@ class LoadBot(Client):
         self.join_s: float | None = None
         self.started_at: float | None = None
         self.dr_errors: list[dict[str, float]] = []
-        self._inodes: list[int] = []
+        self._inodes: tuple[frozenset[tuple[str, int]], list[int]] = (frozenset(), [])
+        self._socket_drops: dict[int, int] = {}  # inode -> kernel drops last read
         self._membership_at: np.ndarray | None = None
         self._last_intent = -math.inf
         self.listeners.append(self._count_feedback)
@@ -281,7 +283,7 @@ class LoadBot(Client):
         if not self.role.probe or welcome is None:
             return None
         asked = self.clock()
-        snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
+        snapshot = await fetch_snapshot(welcome.world_url, self.session.snapshot_request(),
                                         self.config.snapshot_timeout)
         when = (asked + self.clock()) / 2  # the server cut it between asking and arrival
         frame = self.remote.frame(when)
@@ -302,11 +304,24 @@ class LoadBot(Client):
         return sample
 
     def inodes(self) -> list[int]:
-        """Socket inodes (control socket and multicast receivers), cached once joined."""
-        if not self._inodes:
+        """Socket inodes (control socket and multicast receivers), cached while the
+        memberships stay the same (each group has its own socket)."""
+        joined, inodes = self._inodes
+        if not inodes or joined != self._groups.joined:
+            joined = self._groups.joined
             endpoints = [self._control, *self._groups.receivers]
-            self._inodes = [i for i in map(socket_inode, endpoints) if i is not None]
-        return self._inodes
+            inodes = [i for i in map(socket_inode, endpoints) if i is not None]
+            self._inodes = (joined, inodes)
+        return inodes
+
+    def kernel_drops(self, drops: dict[int, int]) -> int:
+        """Kernel receive drops of every socket this bot has had, from a read of
+        /proc/net/udp (``drops`` by inode): a group's socket closes when the bot leaves
+        the group, and what it dropped still counts."""
+        for inode in self.inodes():
+            if inode in drops:
+                self._socket_drops[inode] = drops[inode]
+        return sum(self._socket_drops.values())
 
     def event_gaps(self) -> tuple[int, int]:
         """(events missed on multicast, events expected) between the first and last heard."""
@@ -317,7 +332,7 @@ class LoadBot(Client):
 
     def queue_drops(self) -> int:
         endpoints = [self._control, *self._groups.receivers]
-        return sum(e.dropped for e in endpoints if e is not None)
+        return self._groups.retired_drops + sum(e.dropped for e in endpoints if e is not None)
 
 
 #: Each worker's bots take their frames in this many evenly spaced slices of the frame
@@ -338,6 +353,8 @@ async def run_frames(bots: list[LoadBot], frame_hz: float, until: float,
         for bot in bots[part::FRAME_SLICES]:
             try:
                 await bot.step_frame(now)
+            except NotJoined:
+                pass  # a Stop/Freeze ended its session mid-frame: it is rejoining
             except (ClientError, OSError) as exc:
                 bot.failure = bot.failure or exc
         part = (part + 1) % FRAME_SLICES

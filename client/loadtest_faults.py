@@ -7,7 +7,9 @@ the same in user space, the way tests/test_server_loss.py does: it forwards the 
 traffic both ways and re-multicasts every server group to the same group on a mirror port,
 dropping each datagram with the given probability and holding it for the delay. Bots talk
 to the relay's control port and listen on the mirror port; the relay rewrites the port in
-the Welcome's group plan, so the bots' cell memberships follow the mirror unchanged.
+the Welcome's group plan, so the bots' cell memberships follow the mirror unchanged, and its
+event source, so the bots take the relay's multicast as the server's (with a secret the
+group trailers still verify: the relay forwards the bytes unchanged).
 """
 
 from __future__ import annotations
@@ -89,15 +91,17 @@ def clear_netem() -> None:
                    timeout=10, check=False)
 
 
-def rewrite_welcome_port(datagram: bytes, port: int) -> bytes:
-    """The datagram with any Welcome's group-plan port set to ``port`` (else unchanged)."""
+def rewrite_welcome(datagram: bytes, port: int, source: str) -> bytes:
+    """The datagram with any Welcome's group-plan port set to ``port`` and its event source
+    to ``source`` (``HOST:PORT``); anything else unchanged."""
     try:
         pdus = decode_datagram(datagram)
     except ProtocolError:
         return datagram
     if not any(isinstance(p, WelcomePdu) for p in pdus):
         return datagram
-    out = [dataclasses.replace(p, group_plan=dataclasses.replace(p.group_plan, port=port))
+    out = [dataclasses.replace(p, group_plan=dataclasses.replace(p.group_plan, port=port),
+                               event_source=source)
            if isinstance(p, WelcomePdu) else p for p in pdus]
     return b"".join(p.encode() for p in out)
 
@@ -122,6 +126,7 @@ class LossyRelay:
         self.dropped = self.passed = 0
         self.front_port = 0
         self.mirror_port = 0
+        self.mirror_source = ""  # HOST:PORT the mirror multicasts from
         self._pending: set[asyncio.Task[Any]] = set()
 
     def _keep(self) -> bool:
@@ -167,7 +172,7 @@ class LossyRelay:
     async def _downstream(self, front: UdpEndpoint, back: UdpEndpoint, bot: Address) -> None:
         while True:
             data, _ = await back.recv()
-            data = rewrite_welcome_port(data, self.mirror_port)
+            data = rewrite_welcome(data, self.mirror_port, self.mirror_source)
             self._forward(lambda d=data: front.send([d], bot))
 
     @contextlib.asynccontextmanager
@@ -178,6 +183,7 @@ class LossyRelay:
         self.mirror_port = free_port()
         sender = await MulticastSender.open(MulticastConfig(interface=host,
                                                             port=self.mirror_port))
+        self.mirror_source = "{}:{}".format(*sender.local_address)
         config = MulticastConfig(group=self.session_group, port=self.multicast_port,
                                  interface=host)
         receivers = []

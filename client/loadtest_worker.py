@@ -90,7 +90,7 @@ def bot_record(index: int, bot: LoadBot | None, error: str | None, now: float,
         "snapshot_s": stats.snapshot_latency, "active_s": now - bot.started_at,
         "rx_bytes": stats.bytes_total, "tx_bytes": bot.bytes_sent, "rx_pdus": stats.pdus_total,
         "rx_datagrams": bot.datagrams_received,
-        "socket_drops": sum(drops.get(i, 0) for i in bot.inodes()),
+        "socket_drops": bot.kernel_drops(drops),
         "queue_drops": bot.queue_drops(), "event_gaps": gaps, "events_expected": expected,
         "latencies_ms": [round(x * 1e3, 3) for x in bot.intents.latencies],
         "backlogs_ms": [round(x * 1e3, 3) for x in bot.intents.backlogs],
@@ -150,7 +150,7 @@ class Worker:
             tx += bot.bytes_sent
             datagrams += bot.datagrams_received
             gaps, _ = bot.event_gaps()
-            lost += sum(drops.get(i, 0) for i in bot.inodes()) + bot.queue_drops() + gaps
+            lost += bot.kernel_drops(drops) + bot.queue_drops() + gaps
         return {"type": "tick", "worker": self.plan.worker, "t": round(t, 3),
                 "connected": sum(b.session.joined for b in self.joined),
                 "failed": len(self.errors), "latencies_ms": [round(x * 1e3, 3) for x in latencies],
@@ -201,7 +201,7 @@ def main(argv: list[str]) -> int:
 
     plan = WorkerPlan.read(argv[1])
     os.nice(WORKER_NICENESS)
-    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # three sockets per bot
+    _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # a socket per group: ~27 a bot
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
     print(json.dumps({"type": "ready", "worker": plan.worker}), flush=True)
     if sys.stdin.readline().strip() != "go":

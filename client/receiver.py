@@ -21,6 +21,7 @@ from dve.protocol.extension import EventSequencePdu
 from dve.protocol.header import PduType
 from dve.protocol.pdus import EntityStatePdu
 
+from .rejects import Rejects
 from .remote import batch_from_pdus
 
 _ENTITY_STATE = int(PduType.ENTITY_STATE)
@@ -98,17 +99,25 @@ def concat_batches(batches: list[EntityStateBatch]) -> EntityStateBatch:
 
 
 class DatagramReader:
-    """:func:`parse_datagram` with drop counting: bad input is tallied, never raised."""
+    """:func:`parse_datagram` with drop counting: bad input is tallied, never raised.
 
-    def __init__(self) -> None:
-        self.drops: Counter[str] = Counter()
+    A :class:`ProtocolError` is counted by its reason; any other exception (a bug that
+    hostile bytes found) as ``unexpected_<type>`` with a rate-limited log line, so one
+    datagram can never end the client that reads it.
+    """
+
+    def __init__(self, rejects: Rejects | None = None) -> None:
+        self.rejects = rejects if rejects is not None else Rejects()
+        self.drops: Counter[str] = self.rejects.counts
 
     def read(self, datagram: bytes | memoryview) -> Parsed | None:
         try:
             return parse_datagram(datagram)
         except ProtocolError as exc:
             self.drops[exc.reason] += 1
-            return None
+        except Exception as exc:  # whatever else it raises: one counted reject
+            self.rejects.unexpected(exc, where="datagram")
+        return None
 
     @property
     def dropped(self) -> int:

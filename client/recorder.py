@@ -24,6 +24,7 @@ import socket
 import struct
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ import numpy as np
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import encode_entity_states
-from dve.protocol.codec import decode_datagram
+from dve.protocol.codec import AnyPdu, decode_datagram
 from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.session_file import (
@@ -61,9 +62,11 @@ from dve.protocol.transport import (
 )
 
 from .config import ClientConfig
-from .errors import ClientError, ServerTimeout
-from .group_sockets import membership_limit
+from .errors import ClientError
+from .group_sockets import raise_open_files_limit
+from .joining import JoinAttempt
 from .membership import pool_of
+from .rejects import Rejects
 from .session import Session
 from .snapshot import fetch_snapshot
 
@@ -113,6 +116,8 @@ class RecordStats:
     bytes: int = 0
     #: Datagrams the kernel dropped because the recorder fell behind (SO_RXQ_OVFL).
     kernel_drops: int = 0
+    #: Datagrams not recorded or not understood, by reason (``empty_datagram``, ...).
+    rejects: Counter[str] = field(default_factory=Counter)
     groups: int = 0
     seconds: float = 0.0
     stopped: str = ""
@@ -156,7 +161,8 @@ def selected_groups(plan: GroupPlan, config: ClientConfig, cells: tuple[tuple[in
 
 
 class GroupTap:
-    """Receive sockets holding many memberships each, read with recvmsg in batches.
+    """One receive socket per group, bound to its group (unicast to the port never reaches
+    them, as with every client's group sockets), read with recvmsg in batches.
 
     Each datagram's destination group comes from IP_PKTINFO, its receive time from the
     kernel (SO_TIMESTAMPNS) and the socket's drop count from SO_RXQ_OVFL.
@@ -167,23 +173,19 @@ class GroupTap:
         self.recv_buffer = recv_buffer
         self.sockets: list[tuple[socket.socket, int]] = []
         self._drops: dict[int, int] = {}
-        self._counts: dict[tuple[socket.socket, int], int] = {}
 
     def join_all(self, pairs: list[tuple[str, int]]) -> None:
-        limit = membership_limit()
+        raise_open_files_limit(len(pairs))
         for group, port in pairs:
-            slot = next((s for s in self.sockets
-                         if s[1] == port and self._counts[s] < limit), None)
-            if slot is None:
-                slot = (self._open(port), port)
-                self.sockets.append(slot)
-                self._counts[slot] = 0
-            join_group(slot[0], group, self.interface)
-            self._counts[slot] += 1
+            sock = self._open(group, port)
+            self.sockets.append((sock, port))
+            join_group(sock, group, self.interface)
 
-    def _open(self, port: int) -> socket.socket:
-        sock = open_receive_socket(MulticastConfig(port=port, interface=self.interface,
-                                                   recv_buffer=min(self.recv_buffer, 4 << 20)))
+    def _open(self, group: str, port: int) -> socket.socket:
+        sock = open_receive_socket(MulticastConfig(group=group, port=port,
+                                                   interface=self.interface,
+                                                   recv_buffer=min(self.recv_buffer, 4 << 20)),
+                                   bind_group=True)
         with contextlib.suppress(OSError):  # root may exceed net.core.rmem_max
             sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, self.recv_buffer)
         for level, option in ((socket.SOL_SOCKET, _SO_TIMESTAMPNS),
@@ -276,6 +278,7 @@ class Recorder:
         self.options = options
         self.out = out
         self.stats = RecordStats()
+        self.rejects = Rejects(self.stats.rejects)
         self.session = Session(options.name, wants_avatar=False, multicast=True,
                                secret=options.config.secret)
         self.stopping = asyncio.Event()
@@ -288,7 +291,7 @@ class Recorder:
         self._failure: RecordingError | None = None
         self._full = False  # --max-size reached: later datagrams are not kept
         self._control: UdpEndpoint | None = None
-        self._welcomed: asyncio.Future[WelcomePdu] | None = None
+        self._joining: JoinAttempt | None = None
 
     @property
     def rotating(self) -> bool:
@@ -311,7 +314,7 @@ class Recorder:
                      f"{opts.config.control_port} to {self.sink.path}")
             for sock, port in self.tap.sockets:
                 loop.add_reader(sock.fileno(), self._readable, sock, port)
-            snapshot = await fetch_snapshot(welcome.world_url, welcome.session_token,
+            snapshot = await fetch_snapshot(welcome.world_url, self.session.snapshot_request(),
                                             opts.config.snapshot_timeout)
             start = StartState(snapshot.simulation_time, snapshot.channels, snapshot.owners,
                                encode_entity_states(snapshot.states))
@@ -344,20 +347,13 @@ class Recorder:
     # ---------------------------------------------------------------- joining
     async def _join(self) -> WelcomePdu:
         config = self.options.config
-        assert self._control is not None
-        self._welcomed = asyncio.get_running_loop().create_future()
-        join = self.session.join_datagram()
-        deadline = time.monotonic() + config.join_timeout
-        while not self._welcomed.done():
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise ServerTimeout("Welcome", config.control_address, config.join_timeout)
-            with contextlib.suppress(TransportError):
-                await self._control.send([join], config.control_address)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(asyncio.shield(self._welcomed),
-                                       min(config.join_retry, left))
-        return self._welcomed.result()
+        control = self._control
+        assert control is not None
+        address = config.control_address
+        self._joining = JoinAttempt(self.session)
+        return await self._joining.run(lambda datagram: control.send([datagram], address),
+                                       address, config.join_timeout, config.join_retry,
+                                       time.monotonic)
 
     async def _pump(self) -> None:
         """Control replies: Welcome and heartbeat echoes (recorded, flagged unicast)."""
@@ -376,28 +372,54 @@ class Recorder:
             if self.sink is not None and data:
                 self._add(time.time_ns() - self.start_ns, ipv4_int(sender[0]), sender[1],
                           local[0], local[1], data, FLAG_UNICAST)
-            try:
-                pdus = decode_datagram(data)
-            except ProtocolError:
+            pdus = self._decode_reply(data)
+            if pdus is None:
                 continue
             now = time.monotonic()
             for pdu in pdus:
-                if isinstance(pdu, WelcomePdu) and self.session.accept_welcome(pdu, now):
-                    assert self._welcomed is not None
-                    if not self._welcomed.done():
-                        self._welcomed.set_result(pdu)
+                if self._joining is not None:
+                    self._joining.take(pdu, now)  # its Welcome or JoinChallenge
+
+    def _decode_reply(self, data: bytes) -> list[AnyPdu] | None:
+        """A control reply's PDUs, or None (counted) when it does not decode."""
+        try:
+            return decode_datagram(data)
+        except ProtocolError as exc:
+            self.rejects.counts[f"malformed_{exc.reason}"] += 1
+        except Exception as exc:  # whatever else it raises: one counted reject
+            self.rejects.unexpected(exc, where="control")
+        return None
 
     # ---------------------------------------------------------------- recording
     def _readable(self, sock: socket.socket, port: int) -> None:
         if self.sink is None:
             return
-        self.tap.drain(sock, port, self.start_ns, self._add)
+        self._drain(sock, port)
         self.stats.kernel_drops = self.tap.kernel_drops
+
+    def _drain(self, sock: socket.socket, port: int) -> int:
+        """One batch from a group socket (how many were read). This runs as an event-loop
+        callback, where an exception would only print a traceback and lose the rest of
+        the batch: whatever one datagram raises is one counted reject instead (the ones
+        after it are read on the next call)."""
+        try:
+            return self.tap.drain(sock, port, self.start_ns, self._add)
+        except RecordingError as exc:  # a rotation that could not start its next file
+            self._failure = self._failure or exc
+            self.stats.stopped = self.stats.stopped or "write error"
+            self.stopping.set()
+        except Exception as exc:
+            self.rejects.unexpected(exc, where="group")
+        return 1
 
     def _add(self, time_ns: int, src: int, src_port: int, dst: int, dst_port: int,
              data: bytes, flags: int = 0) -> None:
         sink = self.sink
         if sink is None or self._failure is not None or self._full:
+            return
+        if not data:  # a .dvr record holds 1..65535 bytes; an empty datagram carries nothing
+            self.rejects.reject("empty_datagram",
+                                source=f"{socket.inet_ntoa(src.to_bytes(4, 'big'))}:{src_port}")
             return
         opts = self.options
         if (opts.max_size or opts.rotate_size) and sink.encoder.header is not None:
@@ -493,8 +515,7 @@ class Recorder:
             # since a flood would refill the queues forever)
             deadline = time.monotonic() + 0.5
             for sock, port in self.tap.sockets:
-                while (self.tap.drain(sock, port, self.start_ns, self._add)
-                       and time.monotonic() < deadline):
+                while self._drain(sock, port) and time.monotonic() < deadline:
                     pass
             try:
                 sink.close(finish=self._failure is None and sink.encoder.header is not None)

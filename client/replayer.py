@@ -45,6 +45,8 @@ from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode
 from dve.protocol.errors import CaptureError, ProtocolError
 from dve.protocol.extension import (
+    EXTENSION_FAMILY,
+    AuthTrailerPdu,
     GonePdu,
     GroupPlan,
     HeartbeatPdu,
@@ -57,6 +59,7 @@ from dve.protocol.extension import (
     WelcomePdu,
 )
 from dve.protocol.frames import frame
+from dve.protocol.group_auth import TRAILER_SIZE
 from dve.protocol.header import TIMESTAMP_UNIT_S
 from dve.protocol.pcap import is_capture, read_udp_payloads
 from dve.protocol.pdus import StopFreezePdu
@@ -66,6 +69,7 @@ from dve.protocol.session_file import (
     FLAG_UNICAST,
     INDEX_DTYPE,
     DamagedChunk,
+    PduIndex,
     RecordChunk,
     SessionFileError,
     SessionHeader,
@@ -73,6 +77,7 @@ from dve.protocol.session_file import (
     chunk_from_datagrams,
     entity_state_starts,
     event_records,
+    gather,
     index_pdus,
     ipv4_int,
     ipv4_str,
@@ -80,6 +85,7 @@ from dve.protocol.session_file import (
     load_records,
     scan,
 )
+from dve.protocol.snapshot_request import TOKEN_SIZE
 from dve.protocol.transport import (
     DIS_PORT,
     LOCAL_SCOPE,
@@ -95,6 +101,7 @@ from dve.server.sessions import Session, SessionTable
 from dve.server.snapshot import FRAME_ENTITIES, LateJoinService
 
 from .errors import ClientError
+from .rejects import Rejects
 
 #: Wake this long before a send is due and spin the rest (the loop's timer is ms-coarse).
 SPIN_S = 0.0015
@@ -513,6 +520,13 @@ class Replayer:
         end = self.source.duration_ns
         return end if self.options.end is None else min(end, round(self.options.end * 1e9))
 
+    @property
+    def event_source(self) -> str:
+        """``HOST:PORT`` the replay sends from (its Welcome names it), "" before it runs."""
+        if self._sock is None or self._sock.fileno() < 0:
+            return ""
+        return "{}:{}".format(*self._sock.getsockname()[:2])
+
     def _open_socket(self) -> socket.socket:
         opts = self.options
         if opts.destination is not None:
@@ -614,7 +628,8 @@ class Replayer:
         if (np.diff(t) < 0).any():
             order = np.argsort(t, kind="stable")
             chunk, t = chunk.take(order), t[order]
-        pdus = index_pdus(chunk)
+        chunk, pdus = without_group_trailers(chunk, index_pdus(chunk))
+        t = chunk.time_ns.astype(np.int64)
         if self.options.exercise is not None:
             chunk.payload[pdus.start + 1] = self.options.exercise
         keys, state_starts, state_record = entity_state_starts(chunk, pdus)
@@ -777,7 +792,8 @@ class ReplayServer:
         self.control = control
         self.world_url = world_url
         self.sessions = SessionTable()
-        self.rejects: dict[str, int] = {}
+        self.rejected = Rejects()
+        self.rejects = self.rejected.counts
 
     @classmethod
     @contextlib.asynccontextmanager
@@ -833,7 +849,14 @@ class ReplayServer:
 
     def handle(self, data: bytes, address: tuple[str, int], now: float) -> None:
         """One control datagram: Join, Heartbeat, Leave, Nack, StatusRequest; the rest is
-        counted and ignored (nothing changes a recorded world)."""
+        counted and ignored (nothing changes a recorded world). Whatever one datagram
+        raises is one counted reject: the pump serves everyone and must not end."""
+        try:
+            self._handle(data, address, now)
+        except Exception as exc:
+            self.rejected.unexpected(exc, where="control", source=f"{address[0]}:{address[1]}")
+
+    def _handle(self, data: bytes, address: tuple[str, int], now: float) -> None:
         try:
             parts = unbundle(data)
             trailer = trailer_of(parts[-1])
@@ -874,7 +897,8 @@ class ReplayServer:
                     application=session.application, avatar=None,
                     group_plan=header.group_plan, world_hash=header.world_hash,
                     world_url=self.world_url, simulation_time=self.simulation_time,
-                    heartbeat_interval=1.0, timeout=SESSION_TIMEOUT_S)
+                    heartbeat_interval=1.0, timeout=SESSION_TIMEOUT_S,
+                    event_source=self.replayer.event_source)
             self._reply(address, session.welcome)
         elif isinstance(pdu, StatusRequestPdu):
             self._reply(address, self._status(pdu.nonce))
@@ -924,9 +948,12 @@ class ReplayServer:
     def _reply(self, address: tuple[str, int], pdu: object) -> None:
         self.control.send([pdu.encode()], address)  # type: ignore[attr-defined]
 
-    def late_join(self, token: bytes) -> list[bytes] | None:
-        """The snapshot frames at the replay's position, for a joined session's token."""
-        if self.sessions.get(token) is None:
+    def late_join(self, request: bytes) -> list[bytes] | None:
+        """The snapshot frames at the replay's position, for a joined session's request.
+
+        The replay holds no secret, so a client that signs its request (it was given one)
+        is served by the token that starts it, like any other."""
+        if self.sessions.get(bytes(request[:TOKEN_SIZE])) is None:
             return None
         state = self.replayer.state
         rows = snapshot_rows(self.replayer)
@@ -955,6 +982,29 @@ class ReplayServer:
             self.replayer._sock.sendto(stop.encode(), target)
         for session in list(self.sessions):
             self.sessions.drop(session)
+
+
+def without_group_trailers(chunk: RecordChunk, pdus: PduIndex) -> tuple[RecordChunk, PduIndex]:
+    """The chunk with the multicast group trailers cut off (records that held nothing else
+    dropped). A recording keeps the live server's trailers, which no longer verify once
+    replayed (the DIS timestamps are rewritten, the counters are old), and a replay's
+    Welcome hands out no group key, so its clients check none."""
+    if not len(pdus.record):
+        return chunk, pdus
+    payload = chunk.payload
+    last = np.r_[pdus.record[1:] != pdus.record[:-1], True]
+    trailer = (last & (pdus.length == TRAILER_SIZE)
+               & (pdus.types(payload) == AuthTrailerPdu.PDU_TYPE)
+               & (pdus.families(payload) == EXTENSION_FAMILY))
+    if not trailer.any():
+        return chunk, pdus
+    length = chunk.length.astype(np.int64)
+    length[pdus.record[trailer]] -= TRAILER_SIZE
+    cut = replace(chunk, length=length.astype(chunk.length.dtype),
+                  payload=gather(payload, chunk.starts, length))
+    if not length.all():
+        cut = cut.take(length > 0)
+    return cut, index_pdus(cut)
 
 
 def _send_range(sock: socket.socket, view: memoryview, batch: _Batch, k: int, m: int) -> int:

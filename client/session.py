@@ -4,6 +4,11 @@ Sans-I/O: this object builds the datagrams and digests the answers; :mod:`.clien
 them over the control socket. Every client→server datagram after Welcome ends with an
 AuthTrailer whose counter rises strictly (the server drops replays), with an HMAC when a
 shared secret is configured (docs/SESSION_PROTOCOL.md, "Authentication").
+
+Joining takes one or two round trips: the server answers a Join without its cookie with a
+JoinChallenge, and the client repeats the Join (same nonce) with the cookie copied in
+(:meth:`Session.answer_challenge`). A Join after a lost session names that session's token
+(``previous_token``), so the server ends it at once instead of keeping a zombie.
 """
 
 from __future__ import annotations
@@ -13,13 +18,17 @@ from collections.abc import Sequence
 
 from dve.protocol.auth import sign
 from dve.protocol.extension import (
+    GroupKeyPdu,
     HeartbeatPdu,
+    JoinChallengePdu,
     JoinPdu,
     LeavePdu,
     WelcomePdu,
 )
+from dve.protocol.snapshot_request import snapshot_request
 
 from .errors import ClientError
+from .group_trust import GroupTrust
 
 #: The nonce is a msgpack integer; 63 bits keep it a plain signed int everywhere.
 _NONCE_BITS = 63
@@ -27,6 +36,13 @@ _NONCE_BITS = 63
 
 class NotJoined(ClientError):
     """A datagram for the server was asked for before a Welcome arrived."""
+
+
+def join_bytes(join: JoinPdu, secret: bytes | None) -> bytes:
+    """A Join as sent: with a shared secret even the Join proves it (an AuthTrailer with the
+    empty token, counter 0 and a mac over the whole Join, its cookie included)."""
+    encoded = join.encode()
+    return encoded if secret is None else sign(encoded, b"", 0, secret)
 
 
 class Session:
@@ -40,29 +56,44 @@ class Session:
         self.secret = secret
         self.nonce = 0
         self.welcome: WelcomePdu | None = None
+        self._join: JoinPdu | None = None
+        #: The token of the session lost last (named in the next Join), b"" if none.
+        self.previous_token = b""
         self.counter = 0
+        self.snapshot_counter = 0
         self.heartbeat_sequence = 0
         self.rtt: float | None = None
         self.last_heard = 0.0
+        #: The event source and group keys of the Welcome (what multicast is believed).
+        self.trust = GroupTrust(secret)
 
     # ---------------------------------------------------------------- join
     def join_datagram(self) -> bytes:
-        """A Join with a fresh nonce; repeat the *same* bytes on retries (same Welcome back)."""
+        """A Join with a fresh nonce; repeat the *same* bytes on retries (same Welcome back)
+        until a challenge asks for :meth:`answer_challenge`'s instead."""
         self.nonce = secrets.randbits(_NONCE_BITS)
         self.welcome = None
-        join = JoinPdu(client_name=self.name, nonce=self.nonce,
-                       wants_avatar=self.wants_avatar, multicast=self.multicast).encode()
-        if self.secret is None:
-            return join
-        # with a shared secret even the Join proves it: empty token, counter 0, a valid mac
-        return sign(join, b"", 0, self.secret)
+        self._join = JoinPdu(client_name=self.name, nonce=self.nonce,
+                             wants_avatar=self.wants_avatar, multicast=self.multicast,
+                             previous_token=self.previous_token)
+        return join_bytes(self._join, self.secret)
+
+    def answer_challenge(self, challenge: JoinChallengePdu) -> bytes | None:
+        """The Join repeated with the server's cookie (same nonce); None when the challenge
+        answers no Join of ours (another nonce, or we are joined already)."""
+        if self._join is None or challenge.nonce != self.nonce or self.welcome is not None:
+            return None
+        return join_bytes(self._join.replace(cookie=challenge.cookie), self.secret)
 
     def accept_welcome(self, welcome: WelcomePdu, now: float) -> bool:
         """Take a Welcome that answers our Join; False for another client's or a stale one."""
         if welcome.nonce != self.nonce or self.welcome is not None:
             return False
         self.welcome = welcome
+        self.trust.welcome(welcome)
+        self.previous_token = b""
         self.counter = 0
+        self.snapshot_counter = 0
         self.heartbeat_sequence = 0
         self.rtt = None
         self.last_heard = now
@@ -89,8 +120,19 @@ class Session:
     def heartbeat_datagram(self, now: float) -> bytes:
         self.heartbeat_sequence += 1
         pdu = HeartbeatPdu(session_token=self.token, sequence=self.heartbeat_sequence,
-                           sent_time=now)
+                           sent_time=now, group_key_id=self.trust.newest_key)
         return self.seal([pdu.encode()])
+
+    def accept_group_key(self, pdu: GroupKeyPdu) -> bool:
+        """The next group key (a heartbeat's answer), unwrapped with this session's token."""
+        return self.welcome is not None and self.trust.add_key(
+            self.welcome.session_token, pdu.group_key_id, pdu.group_key)
+
+    def snapshot_request(self) -> bytes:
+        """The late-join request frame's payload: the token, signed with a fresh counter
+        when a secret is configured (:mod:`dve.protocol.snapshot_request`)."""
+        self.snapshot_counter += 1
+        return snapshot_request(self.token, self.snapshot_counter, self.secret)
 
     def leave_datagram(self, reason: str = "") -> bytes:
         return self.seal([LeavePdu(session_token=self.token, reason=reason).encode()])
@@ -115,5 +157,8 @@ class Session:
         return self.welcome is not None and self.silent_for(now) > self.welcome.timeout
 
     def forget(self) -> None:
-        """The server stopped or dropped us: the token is void until the next Welcome."""
+        """The server stopped or dropped us: the token is void until the next Welcome, which
+        the next Join asks for naming this token (the server ends that session at once)."""
+        if self.welcome is not None:
+            self.previous_token = self.welcome.session_token
         self.welcome = None

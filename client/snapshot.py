@@ -1,8 +1,10 @@
 """The late-join snapshot: one TCP exchange with the server's snapshot port.
 
 Framing (docs/SESSION_PROTOCOL.md, "Late join"): 4-byte big-endian length, then the
-payload. The client sends one frame holding its session token; the server answers with a
-msgpack header frame, frames of back-to-back 144-byte Entity State PDUs and an empty frame.
+payload. The client sends one frame holding its request (the session token; with a shared
+secret the token signed with a fresh counter, ``Session.snapshot_request``); the server
+answers with a msgpack header frame, frames of back-to-back 144-byte Entity State PDUs and
+an empty frame.
 The parsing is sans-I/O (:class:`SnapshotAssembler`); :func:`fetch_snapshot` does the I/O.
 """
 
@@ -107,11 +109,12 @@ def _parse_header(payload: bytes) -> dict:
     return head
 
 
-async def fetch_snapshot(url: str, token: bytes, timeout: float) -> Snapshot:
-    """Connect to the snapshot port, send the token, read frames until the end frame."""
+async def fetch_snapshot(url: str, request: bytes, timeout: float) -> Snapshot:
+    """Connect to the snapshot port, send the request (``Session.snapshot_request()``),
+    read frames until the end frame."""
     address = parse_world_url(url)
     try:
-        return await asyncio.wait_for(_fetch(address, token), timeout)
+        return await asyncio.wait_for(_fetch(address, request), timeout)
     except TimeoutError as exc:
         raise ServerTimeout("snapshot", address, timeout) from exc
     except OSError as exc:
@@ -120,10 +123,10 @@ async def fetch_snapshot(url: str, token: bytes, timeout: float) -> Snapshot:
         ) from exc
 
 
-async def _fetch(address: tuple[str, int], token: bytes) -> Snapshot:
+async def _fetch(address: tuple[str, int], request: bytes) -> Snapshot:
     reader, writer = await asyncio.open_connection(*address)
     try:
-        writer.write(frame(token))
+        writer.write(frame(request))
         await writer.drain()
         assembler = SnapshotAssembler()
         while not assembler.done:

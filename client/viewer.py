@@ -26,8 +26,9 @@ from .config import ClientConfig
 from .errors import ClientError
 from .view import stats_line
 from .viewer_feed import ViewerFeed
-from .viewer_http import PageHub, ViewerCommandError, viewer_app
+from .viewer_http import PageHub, ViewerCommandError, finite_number, viewer_app
 from .viewer_interest import ViewMembership
+from .viewer_origin import AllowedNameError, OriginPolicy
 from .viewer_replay import ReplayControl
 
 
@@ -43,10 +44,16 @@ class ViewerOptions:
     duration: float | None = None
     stats_interval: float = 5.0
     replay: str | None = None  # a recording (.dvr or pcap) to replay instead of a server
+    #: Names besides 127.0.0.1/localhost/[::1] that pages may use (``--allow-origin``).
+    allow_origins: tuple[str, ...] = ()
 
 
 class ViewerError(ClientError):
     """Settings the viewer cannot work with."""
+
+
+#: The farthest focus a page may ask for, metres from the world's origin in each axis.
+MAX_FOCUS_M = 1e7
 
 
 def observer_config(config: ClientConfig) -> ClientConfig:
@@ -59,11 +66,15 @@ def observer_config(config: ClientConfig) -> ClientConfig:
 
 
 def _vector(command: dict[str, Any], key: str) -> tuple[float, float, float]:
+    """Three finite coordinates within :data:`MAX_FOCUS_M` (a NaN focus would follow the
+    client into its group memberships)."""
     value = command.get(key)
-    if not (isinstance(value, list) and len(value) == 3
-            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
-        raise ViewerCommandError(f'"{key}" must be a list of three numbers')
-    return (float(value[0]), float(value[1]), float(value[2]))
+    numbers = [finite_number(v) for v in value] if isinstance(value, list) else []
+    if len(numbers) != 3 or any(v is None or abs(v) > MAX_FOCUS_M for v in numbers):
+        raise ViewerCommandError(f'"{key}" must be a list of three numbers within '
+                                 f'{MAX_FOCUS_M:g} m')
+    x, y, z = numbers
+    return (x, y, z)
 
 
 class Viewer:
@@ -75,6 +86,10 @@ class Viewer:
         self.replay = (ReplayControl(options.replay, options.config.interface, out)
                        if options.replay else None)
         self.hub = PageHub()
+        try:
+            self.origins = OriginPolicy.of(options.allow_origins)
+        except AllowedNameError as exc:
+            raise ViewerError(str(exc)) from None
         self.url = ""
         self.stop = asyncio.Event()
         self._view: ViewMembership | None = None
@@ -126,7 +141,8 @@ class Viewer:
                 await self.replay.stop()
 
     async def _serve(self) -> dict[str, float]:
-        runner = web.AppRunner(viewer_app(self.hub, self.command), access_log=None)
+        runner = web.AppRunner(viewer_app(self.hub, self.command, origins=self.origins),
+                               access_log=None)
         async with self.client:
             focus = self.options.focus
             self.client.set_focus(focus if focus is not None else self.feed.scene().centre())
@@ -142,7 +158,8 @@ class Viewer:
             finally:
                 await runner.cleanup()
             return {**self.client.summary(), "pages": float(self.hub.pages_seen),
-                    "frames_dropped": float(self.hub.dropped())}
+                    "frames_dropped": float(self.hub.dropped()),
+                    "page_rejects": float(self.hub.rejects.total)}
 
     async def _frames(self) -> None:
         client = self.client

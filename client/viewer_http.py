@@ -5,7 +5,9 @@ changes) and binary frames (:mod:`.viewer_frames`), each frame only after the pa
 for it with ``{"type": "next"}``: every page has a :class:`LatestFrameSlot`, so a slow one
 drops frames instead of queueing them. Up come small JSON commands: ``next``, ``focus``
 and, for a replay, ``pause``, ``resume``, ``seek`` and ``speed``; the viewer handles them.
-Bad messages are answered with ``{"type": "error"}`` and counted, never fatal.
+Bad messages (too long, nested too deep, NaN or infinite numbers, or anything a command
+raises) are answered with ``{"type": "error"}`` and counted, never fatal: the socket stays
+up. Requests from other sites are refused with 403 first (:mod:`.viewer_origin`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
+import re
 from collections import Counter
 from collections.abc import Awaitable, Callable
 from importlib import resources
@@ -21,10 +25,17 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
+from .rejects import Rejects
 from .viewer_feed import FeedItem
+from .viewer_origin import OriginPolicy, origin_middleware
 from .viewer_slot import LatestFrameSlot, SlotClosed
 
 MAX_COMMAND_BYTES = 4096
+#: Commands are flat objects holding at most a list: deeper JSON is refused unparsed
+#: (Python's parser recurses, and 4 KB of brackets would exceed its recursion limit).
+MAX_COMMAND_DEPTH = 8
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_BRACKET = re.compile(r"[\[\]{}]")
 PING_S = 10.0  # WebSocket heartbeat: a vanished page is noticed within two of these
 
 
@@ -45,7 +56,8 @@ class PageHub:
 
     def __init__(self) -> None:
         self.slots: set[LatestFrameSlot[FeedItem]] = set()
-        self.rejected: Counter[str] = Counter()
+        self.rejects = Rejects()
+        self.rejected: Counter[str] = self.rejects.counts
         self.pages_seen = 0
         self._dropped_by_gone = 0  # frames the pages that left had dropped
 
@@ -92,20 +104,65 @@ async def _send_items(ws: web.WebSocketResponse, slot: LatestFrameSlot[FeedItem]
             await ws.send_bytes(item.frame)
 
 
-def _parse(text: str) -> dict[str, Any]:
+def _nesting(text: str) -> int:
+    """How deep the brackets of JSON ``text`` nest (outside strings), without parsing it."""
+    depth = deepest = 0
+    for bracket in _BRACKET.findall(_JSON_STRING.sub('""', text)):
+        depth += 1 if bracket in "[{" else -1
+        deepest = max(deepest, depth)
+    return deepest
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # 1e999 parses as infinity
+        raise ValueError("a number too large for a float")
+    return value
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number")
+
+
+def finite_number(value: Any) -> float | None:
+    """``value`` as a float if it is a number with a finite float value, else None (JSON
+    integers have no size limit: 10**400 is a valid one)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
+def parse_command(text: str) -> dict[str, Any]:
+    """A page's command, or :class:`ViewerCommandError`: bounded size and nesting, finite
+    numbers only (Python's JSON parser would accept NaN and Infinity)."""
     if len(text) > MAX_COMMAND_BYTES:
         raise ViewerCommandError(f"command of {len(text)} bytes (at most {MAX_COMMAND_BYTES})")
+    if _nesting(text) > MAX_COMMAND_DEPTH:
+        raise ViewerCommandError(f"command nested deeper than {MAX_COMMAND_DEPTH} levels")
     try:
-        command = json.loads(text)
+        command = json.loads(text, parse_float=_finite, parse_constant=_no_constant)
     except json.JSONDecodeError as exc:
         raise ViewerCommandError(f"not JSON: {exc.msg}") from None
+    except ValueError as exc:
+        raise ViewerCommandError(f"not usable JSON: {exc}") from None
     if not isinstance(command, dict) or not isinstance(command.get("type"), str):
         raise ViewerCommandError('a command is a JSON object with a string "type"')
     return command
 
 
-def viewer_app(hub: PageHub, commands: Commands, static: Path | None = None) -> web.Application:
-    """The page at ``/``, its files under ``/static/``, its socket at ``/ws``."""
+async def _send_error(ws: web.WebSocketResponse, message: str) -> None:
+    with contextlib.suppress(ConnectionResetError):
+        await ws.send_str(json.dumps({"type": "error", "message": message}))
+
+
+def viewer_app(hub: PageHub, commands: Commands, static: Path | None = None,
+               origins: OriginPolicy | None = None) -> web.Application:
+    """The page at ``/``, its files under ``/static/``, its socket at ``/ws``; only for
+    requests that ``origins`` (default: loopback names only) permits."""
     folder = static or static_folder()
 
     async def index(_: web.Request) -> web.FileResponse:
@@ -119,17 +176,19 @@ def viewer_app(hub: PageHub, commands: Commands, static: Path | None = None) -> 
         try:
             async for message in ws:
                 if message.type != WSMsgType.TEXT:
-                    hub.rejected["not_text"] += 1
+                    hub.rejects.reject("not_text")
                     continue
                 try:
-                    command = _parse(message.data)
+                    command = parse_command(message.data)
                     if command["type"] == "next":
                         slot.ack()
                     else:
                         await commands(command)
                 except ViewerCommandError as exc:
-                    hub.rejected["bad_command"] += 1
-                    await ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
+                    hub.rejects.reject("bad_command")
+                    await _send_error(ws, str(exc))
+                except Exception as exc:  # whatever one command raises: one counted reject
+                    await _send_error(ws, hub.rejects.unexpected(exc, where="command"))
         finally:
             hub.detach(slot)
             sender.cancel()
@@ -137,7 +196,11 @@ def viewer_app(hub: PageHub, commands: Commands, static: Path | None = None) -> 
                 await sender
         return ws
 
-    app = web.Application()
+    def refused(reason: str, request: web.Request) -> None:
+        hub.rejects.reject(reason, host=request.headers.get("Host", "")[:100],
+                           origin=request.headers.get("Origin", "")[:100])
+
+    app = web.Application(middlewares=[origin_middleware(origins or OriginPolicy(), refused)])
     app.router.add_get("/", index)
     app.router.add_get("/ws", page_socket)
     app.router.add_static("/static/", folder)

@@ -21,7 +21,7 @@ from typing import Any
 
 from .config import ClientConfig
 from .replayer import Replayer, ReplayError, ReplayOptions
-from .viewer_http import ViewerCommandError
+from .viewer_http import ViewerCommandError, finite_number
 
 #: A replay may stay paused for as long as the user likes: entities never time out.
 REPLAY_ENTITY_TIMEOUT = 365 * 86400.0
@@ -29,10 +29,10 @@ SERVING_TIMEOUT_S = 10.0
 
 
 def _number(command: dict[str, Any], key: str) -> float:
-    value = command.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ViewerCommandError(f'"{key}" must be a number')
-    return float(value)
+    number = finite_number(command.get(key))
+    if number is None:
+        raise ViewerCommandError(f'"{key}" must be a finite number')
+    return number
 
 
 class ReplayControl:

@@ -23,6 +23,10 @@ import click
 @click.option("--metrics-port", type=int, help="Prometheus port (0 = off).")
 @click.option("--timeout", type=float, help="Seconds of silence before a client is dropped.")
 @click.option("--max-clients", type=int, help="Joins beyond this many clients are refused.")
+@click.option("--pending-timeout", type=float,
+              help="Seconds a welcomed client may stay silent before it is dropped (3).")
+@click.option("--max-pending", type=int,
+              help="Welcomed-but-silent clients kept; a new Join ends the oldest (256).")
 @click.option("--heartbeat-interval", type=float, help="Heartbeat period told to clients.")
 @click.option("--recovery-window", type=int, help="Event PDUs kept for Nack recovery.")
 @click.option("--dr-heartbeat", type=float, help="Seconds between updates of an idle entity.")
@@ -51,7 +55,9 @@ def server_command(config_file: str | None, **options: object) -> None:
               help="The server's control port ADDR:PORT.")
 @click.option("--timeout", type=float, default=3.0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print the stats as one JSON object.")
-def status_command(address: str, timeout: float, as_json: bool) -> None:
+@click.option("--secret", envvar="DVE_SECRET",
+              help="The server's shared secret (it answers only signed requests).")
+def status_command(address: str, timeout: float, as_json: bool, secret: str | None) -> None:
     """Print a running server's live summary (tick rate and times, entities, clients, rates)."""
     from dve.server.status import StatusUnavailable, format_status, query_status
 
@@ -59,7 +65,7 @@ def status_command(address: str, timeout: float, as_json: bool) -> None:
     if not host or not port.isdigit():
         raise click.BadParameter(f"{address!r} is not ADDR:PORT", param_hint="--server")
     try:
-        stats = query_status((host, int(port)), timeout)
+        stats = query_status((host, int(port)), timeout, secret.encode() if secret else None)
     except (StatusUnavailable, OSError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
     if as_json:

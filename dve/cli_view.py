@@ -27,9 +27,13 @@ from dve.cli_client import _config, _run, _vec, session_options
               metavar="SESSION.dvr",
               help="Show a recording (.dvr or pcap) instead of a live server: the page gets "
                    "a timeline, play/pause and speed (the --server options are ignored).")
+@click.option("--allow-origin", "allow_origins", multiple=True, metavar="NAME[:PORT]",
+              help="A host name pages may use besides 127.0.0.1, localhost and [::1] (an "
+                   "SSH tunnel's or a proxy's; any port unless given). Requests whose Host "
+                   "or Origin names anything else get 403. Repeatable.")
 def view_command(name: str, http_port: int, frame_rate: float, view_radius: float,
-                 focus: str | None, replay: str | None, duration: float | None,
-                 **session: Any) -> None:
+                 focus: str | None, replay: str | None, allow_origins: tuple[str, ...],
+                 duration: float | None, **session: Any) -> None:
     """Show the world in a browser: join as an observer and serve a 3D page on localhost.
 
     Open the printed address; drag to orbit, right-drag to pan, scroll to zoom, click an
@@ -40,7 +44,7 @@ def view_command(name: str, http_port: int, frame_rate: float, view_radius: floa
 
     options = ViewerOptions(config=_config(name, False, view_radius, session),
                             http_port=http_port, frame_rate=frame_rate, focus=_vec(focus),
-                            duration=duration, replay=replay)
+                            duration=duration, replay=replay, allow_origins=allow_origins)
     summary = _run(lambda: run_viewer(options, out=click.echo))
     if summary is not None:
         click.echo("final " + " ".join(f"{k}={v:g}" for k, v in summary.items()))

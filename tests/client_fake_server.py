@@ -243,6 +243,7 @@ class FakeServer:
                 simulation_time=0.0,
                 heartbeat_interval=0.2,
                 timeout=2.0,
+                event_source="{}:{}".format(*self.sender.local_address),
             )
             self.by_nonce[join.nonce] = welcome
             self.clients[welcome.session_token] = FakeClient(

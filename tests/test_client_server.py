@@ -117,7 +117,7 @@ async def test_observer_sees_avatar_join_move_and_leave(server: subprocess.Popen
 async def test_rejoin_after_server_restart(netns: NetNamespace, tmp_path: Path) -> None:
     log = tmp_path / "server.log"
     first = start_server(netns, log)
-    client = Client(config(name="stayer", wants_avatar=True, rejoin_timeout=START_S))
+    client = Client(config(name="stayer", wants_avatar=True))
     second = None
     try:
         await client.start()

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from dve.cli import cli
 from dve.client.loadtest import LoadTestOptions, plan_workers
 from dve.client.loadtest_bot import BehaviourSpecError, make_behaviour
-from dve.client.loadtest_faults import netem_argv, private_netns_name, rewrite_welcome_port
+from dve.client.loadtest_faults import netem_argv, private_netns_name, rewrite_welcome
 from dve.client.loadtest_latency import IntentMatcher, world_velocity
 from dve.client.loadtest_report import (
     Requirement,
@@ -280,17 +280,18 @@ def test_generated_world_has_the_entity_count() -> None:
         world_document(10, "floating")
 
 
-def test_relay_rewrites_only_the_welcome_port() -> None:
+def test_relay_rewrites_only_the_welcome_port_and_source() -> None:
     welcome = WelcomePdu(nonce=1, session_token=b"t" * 16, site=2, application=1,
                          avatar=EntityId(1, 1, 5),
                          group_plan=GroupPlan(25.0, "239.255.1.0/24", 256, 3000),
                          world_hash="0" * 64, world_url="tcp://127.0.0.1:3002",
                          simulation_time=1.0, heartbeat_interval=1.0, timeout=12.0)
-    (rewritten,) = decode_datagram(rewrite_welcome_port(welcome.encode(), 4242))
+    (rewritten,) = decode_datagram(rewrite_welcome(welcome.encode(), 4242, "127.0.0.1:9"))
     assert rewritten.group_plan.port == 4242 and rewritten.nonce == 1
+    assert rewritten.event_source == "127.0.0.1:9"
     other = HeartbeatPdu(session_token=b"t" * 16, sequence=1, sent_time=0.0).encode()
-    assert rewrite_welcome_port(other, 4242) == other
-    assert rewrite_welcome_port(b"garbage", 4242) == b"garbage"
+    assert rewrite_welcome(other, 4242, "127.0.0.1:9") == other
+    assert rewrite_welcome(b"garbage", 4242, "127.0.0.1:9") == b"garbage"
     assert netem_argv(1.0, 20.0)[-4:] == ["loss", "1.0%", "delay", "20.0ms"]
 
 
