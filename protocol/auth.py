@@ -12,6 +12,7 @@ import hmac
 import struct
 
 from .extension import AuthTrailerPdu
+from .header import PduHeader
 
 MAC_SIZE = 16
 _COUNTER = struct.Struct(">Q")
@@ -24,7 +25,10 @@ def compute_mac(secret: bytes, token: bytes, counter: int, body: bytes | memoryv
     return mac.digest()[:MAC_SIZE]
 
 
-def sign(body: bytes, token: bytes, counter: int, secret: bytes | None) -> bytes:
-    """``body`` with its AuthTrailer appended (what a client sends)."""
+def sign(body: bytes, token: bytes, counter: int, secret: bytes | None,
+         timestamp: int = 0) -> bytes:
+    """``body`` with its AuthTrailer appended (what a client sends), stamped ``timestamp``
+    (the DIS timestamp of the PDUs before it)."""
     mac = compute_mac(secret, token, counter, body) if secret else b""
-    return body + AuthTrailerPdu(session_token=token, counter=counter, mac=mac).encode()
+    return body + AuthTrailerPdu(header=PduHeader(timestamp=timestamp), session_token=token,
+                                 counter=counter, mac=mac).encode()

@@ -14,8 +14,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .codec import decode
+from .enums import DeadReckoningAlgorithm
 from .errors import EncodeError, LengthMismatch, UnknownPduType
-from .header import DIS_VERSION, PduType, ProtocolFamily
+from .header import DIS_VERSION, OLDEST_READABLE_VERSION, PduType, ProtocolFamily
 from .wordplan import WordPlan
 
 ESPDU_SIZE = 144
@@ -112,7 +113,7 @@ class EntityStateBatch:
             location=np.zeros((n, 3), np.float64),
             linear_velocity=np.zeros((n, 3), np.float32),
             orientation=np.zeros((n, 3), np.float32),
-            dr_algorithm=np.full(n, 2, np.uint8),
+            dr_algorithm=np.full(n, DeadReckoningAlgorithm.FPW, np.uint8),
             dr_linear_acceleration=np.zeros((n, 3), np.float32),
             dr_angular_velocity=np.zeros((n, 3), np.float32),
             entity_type=np.zeros((n, 7), np.uint16),
@@ -249,7 +250,7 @@ def decode_entity_states(block: bytes | memoryview) -> EntityStateBatch:
 def _check_block(block: bytes | memoryview, cols: dict[str, np.ndarray]) -> None:
     """Raise the same error class the scalar codec would for the first bad PDU."""
     version = cols["protocol_version"]
-    ok = (version == 7) | (version == 6)
+    ok = (version >= OLDEST_READABLE_VERSION) & (version <= DIS_VERSION)  # READABLE_VERSIONS
     ok &= cols["pdu_type"] == PduType.ENTITY_STATE
     ok &= cols["length"] == ESPDU_SIZE
     ok &= cols["number_of_variable_parameters"] == 0

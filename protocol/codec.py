@@ -7,7 +7,7 @@ from collections.abc import Callable
 from .bundle import unbundle
 from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu, UnknownPduType
 from .extension import EXTENSION_FAMILY, EXTENSION_PDUS, ExtensionPdu
-from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduType
+from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_TEXT, READABLE_VERSIONS, PduType
 from .pdu import Pdu, make_fast_decoder
 from .pdus import STANDARD_PDUS
 
@@ -69,7 +69,7 @@ def _raise_header_error(data: bytes | memoryview) -> None:
     if n > MAX_PDU_SIZE:
         raise OversizeMessage(f"{n} bytes above the DIS maximum {MAX_PDU_SIZE}")
     if data[0] not in READABLE_VERSIONS:
-        raise BadVersion(f"protocol version {data[0]} (reads 6 and 7)")
+        raise BadVersion(f"protocol version {data[0]} ({READABLE_TEXT})")
     length = (data[8] << 8) | data[9]
     if length > n:
         raise TruncatedPdu(f"header says {length} bytes, only {n} present")

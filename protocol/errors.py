@@ -19,6 +19,22 @@ class TruncatedPdu(ProtocolError):
     reason = "truncated"
 
 
+class UnpaddedDatum(TruncatedPdu):
+    """The PDU ends right after the value of its last Variable Datum or its Signal data,
+    without the padding the standard puts there (64 bits for a datum, §6.2.93; 32 bits
+    for Signal data, §7.7.3), as opendis 1.0 (Python) writes Signal data.
+
+    The strict codec rejects it; a lenient reader (:mod:`.lenient`) appends the
+    ``missing`` zero bytes and counts an ``unpadded_datum`` warning. One rule for both.
+    """
+
+    reason = "unpadded_datum"
+
+    def __init__(self, message: str, missing: int) -> None:
+        super().__init__(message)
+        self.missing = missing
+
+
 class LengthMismatch(ProtocolError):
     """The header's length field disagrees with the bytes or the layout."""
 

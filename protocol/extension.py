@@ -390,7 +390,8 @@ class NackPdu(ExtensionPdu):
 
 @extension_pdu(pdu_type=159)
 class EventSequencePdu(ExtensionPdu):
-    """Sequence number of the event PDU that follows it in the same datagram."""
+    """Sequence number of the event PDU before it in the same datagram (after it in the old
+    layout of older recordings: :mod:`dve.protocol.event_datagram`)."""
 
     channel: int
     sequence: int

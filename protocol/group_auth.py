@@ -68,7 +68,11 @@ _COUNTER_AT = _TEMPLATE.index(b"\xcf" + b"\xff" * 8) + 1
 _MAC_AT = TRAILER_SIZE - MAC_SIZE
 _TRAILER_TYPE = AuthTrailerPdu.PDU_TYPE
 assert _KEY_AT + 4 < _COUNTER_AT and _COUNTER_AT + 8 < _MAC_AT  # the fields' order
-_FIXED = ((0, _TEMPLATE[:_KEY_AT]), (_KEY_AT + 4, _TEMPLATE[_KEY_AT + 4:_COUNTER_AT]),
+#: The header's timestamp (bytes 4-7) is left out: a trailer carries the timestamp of the
+#: PDU that starts its datagram.
+_STAMP_AT = 4
+_FIXED = ((0, _TEMPLATE[:_STAMP_AT]), (_STAMP_AT + 4, _TEMPLATE[_STAMP_AT + 4:_KEY_AT]),
+          (_KEY_AT + 4, _TEMPLATE[_KEY_AT + 4:_COUNTER_AT]),
           (_COUNTER_AT + 8, _TEMPLATE[_COUNTER_AT + 8:_MAC_AT]))
 
 
@@ -143,9 +147,12 @@ class GroupSealer:
         return mac.digest()[:MAC_SIZE]
 
     def seal(self, body: bytes, counter: int) -> bytes:
-        """``body`` with its trailer appended."""
-        return b"".join((body, self._head, _COUNTER.pack(counter), self._middle,
-                         self.mac(counter, body)))
+        """``body`` with its trailer appended; the trailer's header takes the timestamp of
+        the PDU ``body`` starts with."""
+        head = self._head
+        stamp = body[_STAMP_AT:_STAMP_AT + 4] if len(body) >= _STAMP_AT + 4 else bytes(4)
+        return b"".join((body, head[:_STAMP_AT], stamp, head[_STAMP_AT + 4:],
+                         _COUNTER.pack(counter), self._middle, self.mac(counter, body)))
 
 
 def _trailer_fields(datagram: bytes | memoryview) -> tuple[int, int, bytes] | None:
@@ -157,6 +164,11 @@ def _trailer_fields(datagram: bytes | memoryview) -> tuple[int, int, bytes] | No
     for at, fixed in _FIXED:
         if not tail.startswith(fixed, at):
             return None
+    body = len(datagram) - TRAILER_SIZE
+    stamp = (bytes(datagram[_STAMP_AT:_STAMP_AT + 4]) if body >= _STAMP_AT + 4
+             else bytes(4))
+    if tail[_STAMP_AT:_STAMP_AT + 4] != stamp:  # a trailer repeats its datagram's stamp
+        return None
     return (_KEY_ID.unpack_from(tail, _KEY_AT)[0], _COUNTER.unpack_from(tail, _COUNTER_AT)[0],
             tail[_MAC_AT:])
 

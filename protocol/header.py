@@ -15,8 +15,14 @@ from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu
 HEADER = struct.Struct(">BBBBIHBB")
 HEADER_SIZE = HEADER.size
 DIS_VERSION = 7
-#: Versions whose layouts of the PDUs we model are identical to DIS 7 (DIS 6 = IEEE 1278.1a-1998).
-READABLE_VERSIONS = frozenset({6, 7})
+#: The oldest version read: DIS 4 (IEEE 1278-1993), DIS 5 (IEEE 1278.1-1995) and DIS 6
+#: (IEEE 1278.1a-1998) lay out every PDU dve models in the same bytes as DIS 7 (the
+#: header's last two bytes were padding before DIS 7 named them PDU status and padding).
+OLDEST_READABLE_VERSION = 4
+#: Versions read (a contiguous range, so hot paths test two bounds); encode writes 7 only.
+READABLE_VERSIONS = frozenset(range(OLDEST_READABLE_VERSION, DIS_VERSION + 1))
+#: How a rejection names what is read.
+READABLE_TEXT = f"reads {OLDEST_READABLE_VERSION} to {DIS_VERSION}"
 #: The largest PDU the standard allows (the length field is 16 bits, DIS caps it at 8192).
 MAX_PDU_SIZE = 8192
 
@@ -44,16 +50,29 @@ class PduType(IntEnum):
     """The standard PDU types dve reads and writes (SISO-REF-010 numbers)."""
 
     ENTITY_STATE = 1
+    FIRE = 2
+    DETONATION = 3
     COLLISION = 4
     CREATE_ENTITY = 11
     REMOVE_ENTITY = 12
     START_RESUME = 13
     STOP_FREEZE = 14
     ACKNOWLEDGE = 15
+    ACTION_REQUEST = 16
+    ACTION_RESPONSE = 17
+    DATA_QUERY = 18
     SET_DATA = 19
     DATA = 20
+    EVENT_REPORT = 21
+    COMMENT = 22
+    ELECTROMAGNETIC_EMISSION = 23
+    DESIGNATOR = 24
+    TRANSMITTER = 25
     SIGNAL = 26
+    RECEIVER = 27
+    IFF = 28
     TRANSFER_OWNERSHIP = 35
+    ENTITY_STATE_UPDATE = 67
 
 
 class PduHeader(NamedTuple):
@@ -76,7 +95,7 @@ def parse_header(data: bytes | memoryview) -> PduHeader:
         raise TruncatedPdu(f"{size} bytes is shorter than the {HEADER_SIZE}-byte PDU header")
     header = PduHeader._make(HEADER.unpack_from(data))
     if header.protocol_version not in READABLE_VERSIONS:
-        raise BadVersion(f"protocol version {header.protocol_version} (reads 6 and 7)")
+        raise BadVersion(f"protocol version {header.protocol_version} ({READABLE_TEXT})")
     if header.length > MAX_PDU_SIZE:
         raise OversizeMessage(f"PDU length {header.length} above the DIS maximum {MAX_PDU_SIZE}")
     if header.length != size:
@@ -94,6 +113,12 @@ def dis_timestamp(seconds_past_hour: float, absolute: bool = True) -> int:
     """
     units = int((seconds_past_hour % 3600.0) / TIMESTAMP_UNIT_S) % _UNITS_PER_HOUR
     return (units << 1) | (1 if absolute else 0)
+
+
+def with_timestamp(encoded: bytes, timestamp: int) -> bytes:
+    """One encoded PDU with its header's timestamp (bytes 4-7) replaced: a sender stamps
+    what it sends at the moment it sends it, whoever built the PDU."""
+    return encoded[:4] + timestamp.to_bytes(4, "big") + encoded[8:]
 
 
 def timestamp_seconds(timestamp: int) -> tuple[float, bool]:

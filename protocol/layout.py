@@ -71,6 +71,7 @@ class Count:
 U8 = Scalar("B", int, 0)
 U16 = Scalar("H", int, 0)
 U32 = Scalar("I", int, 0)
+U64 = Scalar("Q", int, 0)
 I32 = Scalar("i", int, 0)
 F32 = Scalar("f", float, 0.0)
 F64 = Scalar("d", float, 0.0)

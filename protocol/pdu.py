@@ -15,7 +15,7 @@ from operator import itemgetter
 from typing import Any, ClassVar
 
 from .errors import EncodeError, LengthMismatch, NonFiniteValue, TruncatedPdu
-from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduHeader
+from .header import DIS_VERSION, HEADER_SIZE, MAX_PDU_SIZE, OLDEST_READABLE_VERSION, PduHeader
 from .layout import (
     FINITE_CHECK_NAMES,
     Count,
@@ -33,7 +33,7 @@ from .layout import (
     width,
     wire_code,
 )
-from .tails import BitData, Tail
+from .tails import Tail
 
 _HEADER_FIELDS = tuple(
     (name, Scalar(code, int, 0)) for name, code in zip(PduHeader._fields, "BBBBIHBB", strict=True)
@@ -157,7 +157,9 @@ class Pdu(tuple):
         out: dict[str, Any] = {"header": self.header}
         out.update((name, getattr(self, name)) for name in self.field_specs)
         for name, tail in self.TAILS:
-            if isinstance(tail, BitData):  # a bit count need not be whole bytes
+            # a count that holds more than the tail says: a bit count need not be whole
+            # bytes, the IFF Information Layers byte has bits of its own
+            if getattr(tail, "keeps_count", False):
                 out[_count_field_name(type(self), name)] = self[self._count_slots[name]]
         return out
 
@@ -244,7 +246,7 @@ def make_fast_decoder(cls: type[Pdu], checked: Callable[[Any], Any]) -> Any:
     counts = "".join(f" and not v[{cls._count_slots[name]}]" for name, _ in cls.TAILS)
     namespace = {"_unpack": unpack, "_tn": tuple.__new__, "_cls": cls, "_checked": checked,
                  **FINITE_CHECK_NAMES}
-    versions = " or ".join(f"v[0] == {version}" for version in sorted(READABLE_VERSIONS))
+    versions = f"{OLDEST_READABLE_VERSION} <= v[0] <= {DIS_VERSION}"  # READABLE_VERSIONS
     finite = finite_check_source(cls._float_slots)
     lines = [
         "def decode(view):",

@@ -4,6 +4,12 @@ Sizes without variable parts (checked by the tests): Entity State 144 (+16 per
 variable parameter), Collision 60, Create/Remove Entity 28, Start/Resume 44,
 Stop/Freeze 40, Acknowledge 32, Set Data/Data 40, Signal 32 (+ data padded to
 32 bits), Transfer Ownership 40 (+ record sets).
+
+``STANDARD_PDUS`` also registers the PDUs declared beside this module: Action Request /
+Response, Data Query, Event Report and Comment (``pdus_simman.py``) and Entity State
+Update (``pdus_entity_update.py``); Fire and Detonation (``pdus_warfare.py``);
+Electromagnetic Emission, Designator and IFF (``pdus_emission.py``); Transmitter and
+Receiver (``pdus_radio.py``).
 """
 
 from __future__ import annotations
@@ -14,6 +20,20 @@ from .header import PduType
 from .header import ProtocolFamily as Family
 from .layout import F32, U8, U16, U32, Count, Pad
 from .pdu import Pdu
+from .pdus_emission import DesignatorPdu, ElectromagneticEmissionPdu, IffPdu
+from .pdus_entity_update import EntityStateUpdatePdu
+from .pdus_radio import ReceiverPdu, TransmitterPdu
+from .pdus_simman import (
+    ORIGIN_AND_RECEIVER,
+    ActionRequestPdu,
+    ActionResponsePdu,
+    CommentPdu,
+    DataQueryPdu,
+    DatumSpecificationPdu,
+    EventReportPdu,
+    datum_fields,
+)
+from .pdus_warfare import DetonationPdu, FirePdu
 from .records import (
     ClockTime,
     DeadReckoningParameters,
@@ -22,16 +42,12 @@ from .records import (
     EntityType,
     EulerAngles,
     EventId,
-    FixedDatum,
     RecordSet,
-    VariableDatum,
     VariableParameter,
     Vector3Double,
     Vector3Float,
 )
-from .tails import BitData, RecordList, RecordSets, VariableDatums
-
-_ORIGIN_AND_RECEIVER = (("originating_id", EntityId), ("receiving_id", EntityId))
+from .tails import BitData, RecordList, RecordSets
 
 
 class EntityStatePdu(Pdu):
@@ -101,7 +117,7 @@ class _RequestPdu(Pdu):
     """Simulation-management PDUs that carry only the two ids and a request id."""
 
     FAMILY = Family.SIMULATION_MANAGEMENT
-    FIELDS = (*_ORIGIN_AND_RECEIVER, ("request_id", U32))
+    FIELDS = (*ORIGIN_AND_RECEIVER, ("request_id", U32))
 
     if TYPE_CHECKING:
         originating_id: EntityId
@@ -127,7 +143,7 @@ class StartResumePdu(Pdu):
     PDU_TYPE = PduType.START_RESUME
     FAMILY = Family.SIMULATION_MANAGEMENT
     FIELDS = (
-        *_ORIGIN_AND_RECEIVER,
+        *ORIGIN_AND_RECEIVER,
         ("real_world_time", ClockTime),
         ("simulation_time", ClockTime),
         ("request_id", U32),
@@ -147,7 +163,7 @@ class StopFreezePdu(Pdu):
     PDU_TYPE = PduType.STOP_FREEZE
     FAMILY = Family.SIMULATION_MANAGEMENT
     FIELDS = (
-        *_ORIGIN_AND_RECEIVER,
+        *ORIGIN_AND_RECEIVER,
         ("real_world_time", ClockTime),
         ("reason", U8),
         ("frozen_behavior", U8),
@@ -170,7 +186,7 @@ class AcknowledgePdu(Pdu):
     PDU_TYPE = PduType.ACKNOWLEDGE
     FAMILY = Family.SIMULATION_MANAGEMENT
     FIELDS = (
-        *_ORIGIN_AND_RECEIVER,
+        *ORIGIN_AND_RECEIVER,
         ("acknowledge_flag", U16),
         ("response_flag", U16),
         ("request_id", U32),
@@ -184,30 +200,13 @@ class AcknowledgePdu(Pdu):
         request_id: int
 
 
-class _DatumPdu(Pdu):
-    """Set Data and Data share one layout: fixed then variable datum records."""
+class _DatumPdu(DatumSpecificationPdu):
+    """Set Data and Data share one layout: a request id, then fixed and variable datums."""
 
-    FAMILY = Family.SIMULATION_MANAGEMENT
-    FIELDS = (
-        *_ORIGIN_AND_RECEIVER,
-        ("request_id", U32),
-        ("_pad", Pad(4)),
-        ("number_of_fixed_datums", Count(U32, "fixed_datums")),
-        ("number_of_variable_datums", Count(U32, "variable_datums")),
-    )
-    TAILS = (
-        ("fixed_datums", RecordList(FixedDatum)),
-        ("variable_datums", VariableDatums()),
-    )
+    FIELDS = datum_fields(("request_id", U32), ("_pad", Pad(4)))
 
     if TYPE_CHECKING:
-        originating_id: EntityId
-        receiving_id: EntityId
         request_id: int
-        number_of_fixed_datums: int
-        number_of_variable_datums: int
-        fixed_datums: tuple[FixedDatum, ...]
-        variable_datums: tuple[VariableDatum, ...]
 
 
 class SetDataPdu(_DatumPdu):
@@ -250,16 +249,24 @@ class SignalPdu(Pdu):
 
 
 class TransferOwnershipPdu(Pdu):
-    """Transfer Ownership (type 35, Entity Management family), §7.9.4."""
+    """Transfer Ownership (type 35, Entity Management family): IEEE 1278.1-2012 §7.8.4
+    (the format; its use is §5.9.4), checked field by field against it and the open-dis
+    layout (``EntityManagementFamilyPdus.xml``). 40 bytes before the record sets.
+    """
 
     PDU_TYPE = PduType.TRANSFER_OWNERSHIP
     FAMILY = Family.ENTITY_MANAGEMENT
     FIELDS = (
-        *_ORIGIN_AND_RECEIVER,
-        ("request_id", U32),
+        # bytes 0-11: PDU Header record (§6.2.66)
+        *ORIGIN_AND_RECEIVER,  # 12-17, 18-23: Entity Identifier records (§6.2.28)
+        ("request_id", U32),  # 24-27: Request ID, 32-bit unsigned (§7.8.4)
+        # 28: Required Reliability Service, 8-bit enumeration (SISO-REF-010 uid 74, §7.8.4)
         ("required_reliability_service", U8),
+        # 29: Transfer Type, 8-bit enumeration (SISO-REF-010 uid 224, §7.8.4)
         ("transfer_type", U8),
-        ("transfer_entity_id", EntityId),
+        ("transfer_entity_id", EntityId),  # 30-35: Entity Identifier record (§6.2.28)
+        # 36-39: Record Information, a Record Specification record (§6.2.73): its Number
+        # of Record Sets, 32-bit unsigned; the sets follow (:class:`.tails.RecordSets`)
         ("number_of_record_sets", Count(U32, "record_sets")),
     )
     TAILS = (("record_sets", RecordSets()),)
@@ -280,26 +287,45 @@ STANDARD_PDUS: dict[int, type[Pdu]] = {
     cls.PDU_TYPE: cls
     for cls in (
         EntityStatePdu,
+        FirePdu,
+        DetonationPdu,
         CollisionPdu,
         CreateEntityPdu,
         RemoveEntityPdu,
         StartResumePdu,
         StopFreezePdu,
         AcknowledgePdu,
+        ActionRequestPdu,
+        ActionResponsePdu,
+        DataQueryPdu,
         SetDataPdu,
         DataPdu,
+        EventReportPdu,
+        CommentPdu,
+        ElectromagneticEmissionPdu,
+        DesignatorPdu,
+        TransmitterPdu,
         SignalPdu,
+        ReceiverPdu,
+        IffPdu,
         TransferOwnershipPdu,
+        EntityStateUpdatePdu,
     )
 }
 
 __all__ = [
     "STANDARD_PDUS",
     "AcknowledgePdu",
+    "ActionRequestPdu",
+    "ActionResponsePdu",
     "CollisionPdu",
+    "CommentPdu",
     "CreateEntityPdu",
     "DataPdu",
+    "DataQueryPdu",
     "EntityStatePdu",
+    "EntityStateUpdatePdu",
+    "EventReportPdu",
     "RemoveEntityPdu",
     "SetDataPdu",
     "SignalPdu",

@@ -14,11 +14,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from .bundle import DEFAULT_BUNDLE_SIZE, bundle, unbundle
-from .codec import AnyPdu, decode
+from .bundle import DEFAULT_BUNDLE_SIZE, bundle
 from .errors import CaptureError, ProtocolError
-from .header import HEADER_SIZE, MAX_PDU_SIZE
+from .header import HEADER_SIZE, MAX_PDU_SIZE, PduHeader
 from .jsonio import PduSpecError, pdu_from_json, pdu_name, pdu_to_json
+from .lenient import Decoded, Forgiven, Item, Leniency, UnknownPdu, read_datagram
 from .pcap import is_capture, read_udp_payloads
 
 #: Keys of a ``decode --json`` line that describe where a PDU came from, not the PDU.
@@ -42,6 +42,8 @@ class DecodeSummary:
 
     pdus: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
+    #: What the lenient read forgave, by warning name (see :mod:`.lenient`).
+    leniency: Leniency = field(default_factory=Leniency)
     skipped_packets: dict[str, int] = field(default_factory=dict)
     input_error: str | None = None
 
@@ -50,6 +52,7 @@ class DecodeSummary:
             "summary": {
                 "pdus": dict(self.pdus),
                 "rejected": dict(self.rejected),
+                "warnings": dict(self.leniency.counts),
                 "skipped_packets": self.skipped_packets,
                 "input_error": self.input_error,
             }
@@ -60,6 +63,10 @@ class DecodeSummary:
         out += [f"  {name:<18} {count}" for name, count in sorted(self.pdus.items())]
         out += [
             f"  rejected {reason:<12} {count}" for reason, count in sorted(self.rejected.items())
+        ]
+        out += [
+            f"  warning {name:<13} {count}"
+            for name, count in sorted(self.leniency.counts.items())
         ]
         out += [
             f"  skipped packets: {reason} {count}" for reason, count in self.skipped_packets.items()
@@ -132,35 +139,38 @@ def _stream_datagrams(data: bytes) -> list[Datagram]:
     return out
 
 
+Shown = Item | Forgiven
+
+
 def decode_datagrams(
     datagrams: Iterable[Datagram], summary: DecodeSummary
-) -> Iterator[tuple[Datagram, int, AnyPdu | ProtocolError]]:
-    """Each PDU (or the error that rejected it) with its datagram and offset; counts as it goes.
+) -> Iterator[tuple[Datagram, int, Shown]]:
+    """Each PDU (or the error that rejected it) with its datagram and offset, then what
+    reading the datagram forgave; counts as it goes.
 
-    A datagram whose lengths do not add up is one rejection; inside a good bundle each
-    PDU stands or falls alone.
+    Reading is lenient (:mod:`.lenient`): each PDU stands or falls alone, trailing bytes,
+    a Length field the layout contradicts and a missing last padding are warnings, and a
+    type dve does not implement is counted as "unknown type N", not rejected.
     """
     for datagram in datagrams:
-        try:
-            parts = unbundle(datagram.data)
-        except ProtocolError as exc:
-            summary.rejected[exc.reason] += 1
-            yield datagram, 0, exc
-            continue
-        offset = 0
-        for part in parts:
-            try:
-                pdu = decode(part)
-            except ProtocolError as exc:
-                summary.rejected[exc.reason] += 1
-                yield datagram, offset, exc
+        read = read_datagram(datagram.data, summary.leniency)
+        for part in read.parts:
+            item = part.item
+            if isinstance(item, ProtocolError):
+                summary.rejected[item.reason] += 1
             else:
-                summary.pdus[pdu_name(type(pdu))] += 1
-                yield datagram, offset, pdu
-            offset += len(part)
+                summary.pdus[shown_name(item)] += 1
+            yield datagram, part.offset, item
+        for forgiven in read.forgiven:
+            yield datagram, forgiven.offset, forgiven
 
 
-def describe(datagram: Datagram, offset: int, item: AnyPdu | ProtocolError) -> str:
+def shown_name(pdu: Decoded) -> str:
+    """The name a PDU is shown and counted under."""
+    return pdu.name if isinstance(pdu, UnknownPdu) else pdu_name(type(pdu))
+
+
+def describe(datagram: Datagram, offset: int, item: Shown) -> str:
     """One human line: where it came from, then the PDU's non-default fields."""
     where = []
     if datagram.frame is not None:
@@ -173,6 +183,12 @@ def describe(datagram: Datagram, offset: int, item: AnyPdu | ProtocolError) -> s
     prefix = " ".join(where)
     if isinstance(item, ProtocolError):
         return f"{prefix} REJECTED {item.reason}: {item}"
+    if isinstance(item, Forgiven):
+        return f"{prefix} WARNING {item.name}: {item.detail}"
+    if isinstance(item, UnknownPdu):
+        head = item.header
+        return (f"{prefix} {item.name} family={head.protocol_family} ex={head.exercise_id} "
+                f"len={head.length} body={len(item.body)} bytes")
     fields = pdu_to_json(item)
     name = fields.pop("pdu")
     header = fields.pop("header")
@@ -180,14 +196,20 @@ def describe(datagram: Datagram, offset: int, item: AnyPdu | ProtocolError) -> s
     return f"{prefix} {name} ex={header['exercise_id']} len={header['length']} {shown}".rstrip()
 
 
-def as_json_line(datagram: Datagram, offset: int, item: AnyPdu | ProtocolError) -> dict[str, Any]:
-    """One JSON object: where it came from plus every field (or the rejection)."""
+def as_json_line(datagram: Datagram, offset: int, item: Shown) -> dict[str, Any]:
+    """One JSON object: where it came from plus every field (or the rejection, or the
+    warning); an unknown type gives its header and its body in hex."""
     meta: dict[str, Any] = {"frame": datagram.frame, "time": datagram.time}
     if datagram.src:
         meta.update(src=datagram.src, dst=datagram.dst)
     meta["offset"] = offset
     if isinstance(item, ProtocolError):
         return {**meta, "error": item.reason, "message": str(item)}
+    if isinstance(item, Forgiven):
+        return {**meta, "warning": item.name, "message": item.detail}
+    if isinstance(item, UnknownPdu):
+        return {**meta, "pdu": item.name, "header": item.header._asdict(),
+                "body": item.body.hex()}
     return {**meta, **pdu_to_json(item)}
 
 
@@ -211,10 +233,11 @@ def _compact(value: Any) -> str:
     return str(value)
 
 
-def parse_spec(text: str) -> list[AnyPdu]:
+def parse_spec(text: str) -> list[Decoded]:
     """PDUs from a JSON spec: one map, a list of maps, or JSON lines (``decode --json`` output).
 
-    Lines that carry a rejection or the summary are ignored, so decode output feeds
+    Lines that carry a rejection, a warning or the summary are ignored, and a PDU of an
+    unknown type is written back from its header and body, so decode output feeds
     straight back in.
     """
     text = text.strip()
@@ -228,19 +251,30 @@ def parse_spec(text: str) -> list[AnyPdu]:
             items = [json.loads(line) for line in text.splitlines() if line.strip()]
         except json.JSONDecodeError as exc:
             raise PduSpecError(f"not JSON: {exc}") from exc
-    pdus = []
+    pdus: list[Decoded] = []
     for index, item in enumerate(items):
-        if isinstance(item, dict) and ("summary" in item or "error" in item):
+        if isinstance(item, dict) and ({"summary", "error", "warning"} & item.keys()):
             continue
         if not isinstance(item, dict):
             raise PduSpecError(f"item {index}: a PDU description is a map")
+        fields = {k: v for k, v in item.items() if k not in META_KEYS}
         try:
-            pdus.append(pdu_from_json({k: v for k, v in item.items() if k not in META_KEYS}))
+            pdus.append(_unknown_from_json(fields) if "body" in fields else pdu_from_json(fields))
         except PduSpecError as exc:
             raise PduSpecError(f"item {index}: {exc}") from exc
     return pdus
 
 
-def encode_spec(pdus: list[AnyPdu], max_size: int = DEFAULT_BUNDLE_SIZE) -> list[bytes]:
+def _unknown_from_json(fields: dict[str, Any]) -> UnknownPdu:
+    """An unknown type's PDU from its ``decode --json`` line: ``header`` and ``body`` hex."""
+    try:
+        pdu = UnknownPdu(PduHeader(**fields["header"]), bytes.fromhex(fields["body"]))
+        pdu.encode()  # every header value fits its field
+    except (KeyError, TypeError, ValueError, struct.error) as exc:
+        raise PduSpecError(f"unknown-type PDU needs a header map and body hex: {exc}") from exc
+    return pdu
+
+
+def encode_spec(pdus: list[Decoded], max_size: int = DEFAULT_BUNDLE_SIZE) -> list[bytes]:
     """The datagrams (bundles of at most ``max_size`` bytes) that carry the PDUs in order."""
     return bundle((pdu.encode() for pdu in pdus), max_size)

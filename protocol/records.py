@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from .enums import DeadReckoningAlgorithm
 from .layout import F32, F64, I32, U8, U16, U32, Pad, Text, raw, record
 
 
@@ -87,7 +88,7 @@ class EulerAngles(NamedTuple):
 class DeadReckoningParameters(NamedTuple):
     """Dead Reckoning Parameters (§6.2.19); angular velocity is in body axes."""
 
-    algorithm: int = 1
+    algorithm: int = DeadReckoningAlgorithm.STATIC
     other_parameters: bytes = bytes(15)
     linear_acceleration: Vector3Float = Vector3Float()
     angular_velocity: Vector3Float = Vector3Float()
@@ -151,6 +152,19 @@ class RecordSet(NamedTuple):
     values: bytes = b""
 
 
+class VariableRecord(NamedTuple):
+    """A record in the standard variable record format (§6.2.82): a 32-bit record type, a 16-bit
+    length in octets, record-specific fields padded to 64 bits on the wire (the Transmitter
+    PDU's Variable Transmitter Parameters, §6.2.95).
+
+    ``data`` is what follows the 6-byte type and length; a decoded record keeps its padding
+    in ``data``, so it re-encodes to the same bytes.
+    """
+
+    record_type: int = 0
+    data: bytes = b""
+
+
 __all__ = [
     "ClockTime",
     "DeadReckoningParameters",
@@ -164,6 +178,7 @@ __all__ = [
     "RecordSet",
     "VariableDatum",
     "VariableParameter",
+    "VariableRecord",
     "Vector3Double",
     "Vector3Float",
 ]

@@ -31,7 +31,9 @@ import numpy as np
 from .batch import ESPDU_SIZE
 from .bundle import unbundle
 from .codec import decode
+from .enums import TransferRole
 from .errors import ProtocolError
+from .event_datagram import tagged_events
 from .extension import EXTENSION_FAMILY, EventSequencePdu, GroupPlan
 from .header import PduType
 from .pdus import RemoveEntityPdu, TransferOwnershipPdu
@@ -737,6 +739,9 @@ def entity_state_starts(
     pdus = index_pdus(chunk) if pdus is None else pdus
     payload = chunk.payload
     pick = (pdus.types(payload) == _ESPDU) & (pdus.length == ESPDU_SIZE)
+    # and a Length field that says so: a lenient index (a capture's PDU whose Length
+    # field its layout contradicts) never puts a row in a snapshot that clients reject
+    pick &= (payload[pdus.start + 8] == 0) & (payload[pdus.start + 9] == ESPDU_SIZE)
     starts = pdus.start[pick]
     ids = espdu_rows(payload, starts, slice(12, 18))
     return packed_entity_keys(ids, 0), starts, pdus.record[pick]
@@ -760,18 +765,14 @@ def latest_rows(
 
 
 def event_records(chunk: RecordChunk, pdus: PduIndex | None = None) -> np.ndarray:
-    """Records whose first PDU is an EventSequence (a sequenced event datagram)."""
+    """Records holding an EventSequence (sequenced event datagrams, in either layout of
+    :mod:`dve.protocol.event_datagram`), sorted, each once."""
     pdus = index_pdus(chunk) if pdus is None else pdus
     payload = chunk.payload
-    first = (
-        np.r_[True, pdus.record[1:] != pdus.record[:-1]] if len(pdus.record) else np.zeros(0, bool)
+    tagged = (pdus.types(payload) == EventSequencePdu.PDU_TYPE) & (
+        pdus.families(payload) == EXTENSION_FAMILY
     )
-    tagged = (
-        first
-        & (pdus.types(payload) == EventSequencePdu.PDU_TYPE)
-        & (pdus.families(payload) == EXTENSION_FAMILY)
-    )
-    return pdus.record[tagged]
+    return np.unique(pdus.record[tagged])
 
 
 def ipv4_int(address: str) -> int:
@@ -848,16 +849,18 @@ class SessionState:
                 self._merge()  # bounded memory: a long replay nobody joins stays small
 
     def apply_event(self, datagram: bytes) -> tuple[int, int] | None:
-        """Follow one EventSequence + event datagram; its (channel, sequence), or None for
+        """Follow one event datagram (either layout); its (channel, sequence), or None for
         a datagram that is not one (malformed events pass through replays, ignored here)."""
         try:
             parts = unbundle(datagram)
-            tag = decode(parts[0])
-            event = decode(parts[1]) if len(parts) > 1 else None
+            tagged = tagged_events(parts)
+            if not tagged:
+                return None
+            at, tag_at = next(iter(tagged.items()))
+            tag, event = decode(parts[tag_at]), decode(parts[at])
         except ProtocolError:
             return None
-        if not isinstance(tag, EventSequencePdu):
-            return None
+        assert isinstance(tag, EventSequencePdu)
         # the latest, not the highest: a restarted server counts from 1 again
         self.channels[tag.channel] = tag.sequence
         if isinstance(event, RemoveEntityPdu):
@@ -865,7 +868,8 @@ class SessionState:
             keep = self.keys != _key(event.receiving_id)
             self.keys, self.rows = self.keys[keep], self.rows[keep]
             self.owners.pop(_key(event.receiving_id), None)
-        elif isinstance(event, TransferOwnershipPdu) and event.transfer_type == 2:
+        elif (isinstance(event, TransferOwnershipPdu)
+              and event.transfer_type == TransferRole.ANNOUNCE):
             entity = _key(event.transfer_entity_id)
             if tuple(event.receiving_id) == tuple(event.originating_id):
                 self.owners.pop(entity, None)  # back to the server

@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
-from dve.protocol import pdus, records
+from dve.protocol import emission_records, pdus, pdus_emission, pdus_radio, pdus_warfare, records
 from dve.protocol.header import PduHeader
 
 T = TypeVar("T")
@@ -127,6 +127,10 @@ class PduFields:
     signal_data: st.SearchStrategy[Kwargs] | dict[str, st.SearchStrategy[Any]]
     #: Whether the Transfer Ownership PDU (type 35) is included.
     transfer_ownership: bool = True
+    #: Whether the Warfare, Distributed Emission and Radio PDUs of issue 17 (Fire,
+    #: Detonation, Electromagnetic Emission, Designator, Transmitter, Receiver, IFF) are
+    #: included; tests/test_opendis_emission_radio.py checks those against opendis.
+    warfare_emission_radio: bool = True
 
 
 #: Everything the standard allows, within sizes that keep the examples quick.
@@ -147,12 +151,12 @@ def pdu_kwargs(fields: PduFields = STANDARD_FIELDS) -> dict[type, st.SearchStrat
         "originating_id": entity_ids,
         "receiving_id": entity_ids,
     }
-    datums = {
+    datum_records = {
         **request,
-        "request_id": u32,
         "fixed_datums": fields.fixed_datums,
         "variable_datums": fields.variable_datums,
     }
+    datums = {**datum_records, "request_id": u32}
     signal = {
         "header": fields.headers,
         "entity_id": entity_ids,
@@ -216,6 +220,30 @@ def pdu_kwargs(fields: PduFields = STANDARD_FIELDS) -> dict[type, st.SearchStrat
         ),
         pdus.SetDataPdu: st.fixed_dictionaries(datums),
         pdus.DataPdu: st.fixed_dictionaries(datums),
+        pdus.ActionRequestPdu: st.fixed_dictionaries({**datums, "action_id": u32}),
+        pdus.ActionResponsePdu: st.fixed_dictionaries({**datums, "request_status": u32}),
+        pdus.DataQueryPdu: st.fixed_dictionaries(
+            {
+                **request,
+                "request_id": u32,
+                "time_interval": u32,
+                "fixed_datum_ids": tuples_of(u32, 6),
+                "variable_datum_ids": tuples_of(u32, 6),
+            }
+        ),
+        pdus.EventReportPdu: st.fixed_dictionaries({**datum_records, "event_type": u32}),
+        pdus.CommentPdu: st.fixed_dictionaries(datum_records),
+        pdus.EntityStateUpdatePdu: st.fixed_dictionaries(
+            {
+                "header": fields.headers,
+                "entity_id": entity_ids,
+                "linear_velocity": vec3f,
+                "location": vec3d,
+                "orientation": eulers,
+                "appearance": u32,
+                "variable_parameters": fields.variable_parameters,
+            }
+        ),
     }
     if isinstance(fields.signal_data, dict):
         kwargs[pdus.SignalPdu] = st.fixed_dictionaries({**signal, **fields.signal_data})
@@ -234,4 +262,158 @@ def pdu_kwargs(fields: PduFields = STANDARD_FIELDS) -> dict[type, st.SearchStrat
                 "record_sets": tuples_of(record_sets(), 4),
             }
         )
+    if fields.warfare_emission_radio:
+        kwargs.update(warfare_emission_radio_kwargs(fields))
     return kwargs
+
+
+# --- Warfare, Distributed Emission and Radio PDUs ------------------------------------------
+
+u64 = st.integers(0, 2**64 - 1)
+munition_descriptors = st.builds(pdus_warfare.MunitionDescriptor, entity_types, u16, u16, u16, u16)
+#: Data lengths as a sender sets them: any byte (decoding keeps them as received).
+data_lengths = u8
+track_jams = st.builds(emission_records.TrackJamData, entity_ids, u8, u8)
+emitter_beams = st.builds(
+    emission_records.EmitterBeam,
+    beam_number=u8,
+    beam_parameter_index=u16,
+    fundamental_parameter_data=st.builds(
+        emission_records.EEFundamentalParameterData, f32, f32, f32, f32, f32
+    ),
+    beam_data=st.builds(emission_records.BeamData, f32, f32, f32, f32, f32),
+    beam_function=u8,
+    high_density_track_jam=u8,
+    beam_status=u8,
+    jamming_technique=st.builds(emission_records.JammingTechnique, u8, u8, u8, u8),
+    track_jam_data=tuples_of(track_jams, 4),
+    beam_data_length=data_lengths,
+)
+emission_systems = st.builds(
+    emission_records.EmissionSystem,
+    emitter_system=st.builds(emission_records.EmitterSystem, u16, u8, u8),
+    location=vec3f,
+    beams=tuples_of(emitter_beams, 3),
+    system_data_length=data_lengths,
+)
+#: Variable transmitter parameter records as decoded: their data holds the 64-bit padding.
+variable_records = st.builds(
+    records.VariableRecord,
+    u32,
+    st.integers(0, 3).flatmap(lambda k: st.binary(min_size=2 + 8 * k, max_size=2 + 8 * k)),
+)
+
+
+@st.composite
+def iff_layers(draw: Any) -> Kwargs:
+    """Layers 2 to 7 in increasing order and an Information Layers byte that names them."""
+    numbers = sorted(draw(st.sets(st.integers(2, 7), max_size=3)))
+    layers = tuple(
+        emission_records.IffLayer(n, draw(u8), draw(st.binary(max_size=12))) for n in numbers
+    )
+    own_bits = draw(st.integers(0, 3))  # bit 0 not used, bit 1 layer 1 present
+    return {"layers": layers, "information_layers": own_bits | sum(1 << n for n in numbers)}
+
+
+def warfare_emission_radio_kwargs(fields: PduFields) -> dict[type, st.SearchStrategy[Kwargs]]:
+    """Keyword-argument strategies for the Fire, Detonation, Electromagnetic Emission,
+    Designator, Transmitter, Receiver and IFF PDUs."""
+    warfare = {
+        "header": fields.headers,
+        "target_entity_id": entity_ids,
+        "event_id": event_ids,
+        "location_in_world_coordinates": vec3d,
+        "descriptor": munition_descriptors,
+        "velocity": vec3f,
+    }
+    radio = {"header": fields.headers, "radio_reference_id": entity_ids, "radio_number": u16}
+    iff = {
+        "header": fields.headers,
+        "emitting_entity_id": entity_ids,
+        "event_id": event_ids,
+        "relative_antenna_location": vec3f,
+        "system_id": st.builds(emission_records.SystemIdentifier, u16, u16, u8, u8),
+        "system_designator": u8,
+        "system_specific_data": u8,
+        "system_status": u8,
+        "data_field_1": u8,
+        "data_field_2": u8,
+        **{f"parameter_{i}": u16 for i in range(1, 7)},
+    }
+    return {
+        pdus_warfare.FirePdu: st.fixed_dictionaries(
+            {
+                **warfare,
+                "firing_entity_id": entity_ids,
+                "munition_expendable_id": entity_ids,
+                "fire_mission_index": u32,
+                "range": f32,
+            }
+        ),
+        pdus_warfare.DetonationPdu: st.fixed_dictionaries(
+            {
+                **warfare,
+                "source_entity_id": entity_ids,
+                "exploding_entity_id": entity_ids,
+                "location_in_entity_coordinates": vec3f,
+                "detonation_result": u8,
+                "variable_parameters": fields.variable_parameters,
+            }
+        ),
+        pdus_emission.ElectromagneticEmissionPdu: st.fixed_dictionaries(
+            {
+                "header": fields.headers,
+                "emitting_entity_id": entity_ids,
+                "event_id": event_ids,
+                "state_update_indicator": u8,
+                "systems": tuples_of(emission_systems, 3),
+            }
+        ),
+        pdus_emission.DesignatorPdu: st.fixed_dictionaries(
+            {
+                "header": fields.headers,
+                "designating_entity_id": entity_ids,
+                "code_name": u16,
+                "designated_entity_id": entity_ids,
+                "designator_code": u16,
+                "designator_power": f32,
+                "designator_wavelength": f32,
+                "designator_spot_wrt_designated_entity": vec3f,
+                "designator_spot_location": vec3d,
+                "dead_reckoning_algorithm": u8,
+                "entity_linear_acceleration": vec3f,
+            }
+        ),
+        pdus_radio.TransmitterPdu: st.fixed_dictionaries(
+            {
+                **radio,
+                "radio_entity_type": entity_types,
+                "transmit_state": u8,
+                "input_source": u8,
+                "antenna_location": vec3d,
+                "relative_antenna_location": vec3f,
+                "antenna_pattern_type": u16,
+                "frequency": u64,
+                "transmit_frequency_bandwidth": f32,
+                "power": f32,
+                "modulation_type": st.builds(pdus_radio.ModulationType, u16, u16, u16, u16),
+                "crypto_system": u16,
+                "crypto_key_id": u16,
+                "modulation_parameters": st.binary(max_size=24),
+                "antenna_pattern": st.binary(max_size=48),
+                "variable_transmitter_parameters": tuples_of(variable_records, 3),
+            }
+        ),
+        pdus_radio.ReceiverPdu: st.fixed_dictionaries(
+            {
+                **radio,
+                "receiver_state": u16,
+                "received_power": f32,
+                "transmitter_radio_reference_id": entity_ids,
+                "transmitter_radio_number": u16,
+            }
+        ),
+        pdus_emission.IffPdu: st.tuples(st.fixed_dictionaries(iff), iff_layers()).map(
+            lambda parts: {**parts[0], **parts[1]}
+        ),
+    }

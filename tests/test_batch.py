@@ -356,9 +356,9 @@ def _patch_row(row: int, offset: int, value: bytes, block: bytes = GOOD_BLOCK) -
 @pytest.mark.parametrize(
     ("block", "error"),
     [
-        (_patch_row(2, 0, b"\x05"), errors.BadVersion),
+        (_patch_row(2, 0, b"\x03"), errors.BadVersion),
         (_patch_row(4, 0, b"\xff"), errors.BadVersion),
-        (_patch_row(1, 2, b"\x02"), errors.UnknownPduType),
+        (_patch_row(1, 2, b"\x05"), errors.UnknownPduType),  # Service Request: not read
         (_patch_row(0, 2, b"\x63"), errors.UnknownPduType),
         (_patch_row(3, 48, struct.pack(">d", math.nan)), errors.NonFiniteValue),
         (_patch_row(3, 36, struct.pack(">f", math.inf)), errors.NonFiniteValue),
@@ -368,7 +368,7 @@ def _patch_row(row: int, offset: int, value: bytes, block: bytes = GOOD_BLOCK) -
     ids=[
         "version-5",
         "version-255",
-        "fire",
+        "service-request",
         "type-99",
         "nan-location",
         "inf-velocity",

@@ -223,7 +223,7 @@ def test_unbundle_checks_lengths_only() -> None:
 
 
 def test_a_bad_pdu_rejects_the_whole_datagram() -> None:
-    bad_version = b"\x05" + espdu(2)[1:]
+    bad_version = b"\x03" + espdu(2)[1:]
     with pytest.raises(errors.BadVersion):
         decode_datagram(espdu(1) + bad_version)
     with pytest.raises(errors.BadBundle):

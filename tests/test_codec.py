@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.protocol import errors
+from dve.protocol import emission_records, errors, pdus_emission, pdus_radio, pdus_warfare
 from dve.protocol.codec import decode, decode_datagram, encode, pdu_class
 from dve.protocol.header import (
     HEADER_SIZE,
@@ -30,6 +30,7 @@ from dve.protocol.header import (
     parse_header,
     timestamp_seconds,
 )
+from dve.protocol.lenient import Leniency, read_datagram
 from dve.protocol.pdus import (
     STANDARD_PDUS,
     AcknowledgePdu,
@@ -56,11 +57,15 @@ from dve.protocol.records import (
     RecordSet,
     VariableDatum,
     VariableParameter,
+    VariableRecord,
     Vector3Double,
     Vector3Float,
 )
 
 import pdu_strategies as ps
+
+#: The modules of the Warfare, Distributed Emission and Radio PDUs and their records.
+_FAMILY_MODULES = (emission_records, pdus_emission, pdus_radio, pdus_warfare)
 
 SETTINGS = ps.hypothesis_settings(max_examples=60)
 
@@ -411,7 +416,7 @@ def test_parse_header_agrees_with_decode() -> None:
     with pytest.raises(errors.LengthMismatch):
         parse_header(data + b"\0")
     with pytest.raises(errors.BadVersion):
-        parse_header(b"\x05" + data[1:])
+        parse_header(b"\x03" + data[1:])
 
 
 # --- timestamps -------------------------------------------------------------------------------
@@ -511,8 +516,11 @@ _REPR_NAMES = {
             FixedDatum,
             VariableDatum,
             RecordSet,
+            VariableRecord,
         )
     },
+    # the records of the Warfare, Distributed Emission and Radio PDUs
+    **{name: getattr(module, name) for module in _FAMILY_MODULES for name in module.__all__},
 }
 
 
@@ -918,11 +926,11 @@ MALFORMED: list[tuple[str, bytes, type[errors.ProtocolError]]] = [
     ),
     ("record set count below", _patched(RECORDS, 36, struct.pack(">I", 0)), errors.LengthMismatch),
     ("version 0", _patched(ESPDU, 0, b"\x00"), errors.BadVersion),
-    ("version 5", _patched(ESPDU, 0, b"\x05"), errors.BadVersion),
+    ("version 3", _patched(ESPDU, 0, b"\x03"), errors.BadVersion),
     ("version 8", _patched(ESPDU, 0, b"\x08"), errors.BadVersion),
     ("version 255", _patched(ESPDU, 0, b"\xff"), errors.BadVersion),
     ("type 0", _patched(ESPDU, 2, b"\x00"), errors.UnknownPduType),
-    ("type 2 (fire)", _patched(ESPDU, 2, b"\x02"), errors.UnknownPduType),
+    ("type 5 (service request)", _patched(ESPDU, 2, b"\x05"), errors.UnknownPduType),
     ("type 72", _patched(ESPDU, 2, b"\x48"), errors.UnknownPduType),
     ("type 255", _patched(ESPDU, 2, b"\xff"), errors.UnknownPduType),
     ("extension type, standard family", _patched(ESPDU, 2, b"\x96"), errors.UnknownPduType),
@@ -986,6 +994,7 @@ def test_malformed_cases_cover_every_decode_error() -> None:
 def test_error_reasons_are_distinct() -> None:
     classes = [
         errors.TruncatedPdu,
+        errors.UnpaddedDatum,
         errors.LengthMismatch,
         errors.BadVersion,
         errors.UnknownPduType,
@@ -1003,19 +1012,48 @@ def test_unknown_pdu_class() -> None:
     assert pdu_class(1, 1) is EntityStatePdu
     assert pdu_class(35, 7) is TransferOwnershipPdu
     with pytest.raises(errors.UnknownPduType):
-        pdu_class(2, 2)
+        pdu_class(5, 3)  # Service Request: not implemented
     with pytest.raises(errors.UnknownPduType):
         pdu_class(150, 1)
 
 
-def test_signal_accepts_unpadded_data() -> None:
-    """Signal data without its 32-bit padding (as opendis writes it) is read."""
-    padded = encode(SignalPdu(data=b"hello"))
-    unpadded = _with_length(padded[:37], 37)
-    pdu = decode(unpadded)
-    assert pdu.data == b"hello" and pdu.data_length == 40
-    assert encode(pdu) == unpadded  # kept as received
-    assert pdu.replace() == decode(padded)
+@pytest.mark.parametrize(
+    ("pdu", "cut"),
+    [
+        (SignalPdu(data=b"hello"), 3),  # 5 bytes + 3 padding to 32 bits
+        (SignalPdu(data=b"hello"), 1),  # part of the padding there
+        (DataPdu(variable_datums=[VariableDatum(1, b"abc")]), 5),  # 3 bytes + 5 to 64 bits
+        (SetDataPdu(fixed_datums=[FixedDatum(1, 2)],
+                    variable_datums=[VariableDatum(1, b"12345678"), VariableDatum(2, b"a")]), 7),
+    ],
+)
+def test_missing_last_padding_is_one_rule_for_signal_and_datums(pdu: Any, cut: int) -> None:
+    """Signal data and a Variable Datum that lack their padding at the end of the PDU (as
+    open-dis writes them) are the same case: the strict codec rejects it as
+    ``unpadded_datum``; only a lenient read (the capture tools) decodes it, padded."""
+    padded = encode(pdu)
+    unpadded = _with_length(padded[:-cut], len(padded) - cut)
+    with pytest.raises(errors.UnpaddedDatum) as caught:
+        decode(unpadded)
+    assert caught.value.reason == "unpadded_datum" and caught.value.missing == cut
+    with pytest.raises(errors.UnpaddedDatum):
+        decode_datagram(unpadded)
+    leniency = Leniency()
+    (part,) = read_datagram(unpadded, leniency).parts
+    assert part.item == pdu and part.data == padded
+    assert dict(leniency.counts) == {"unpadded_datum": 1}
+
+
+def test_a_datum_without_padding_before_another_is_rejected_even_leniently() -> None:
+    """Only the last datum may lack its padding: one inside the PDU shifts the next."""
+    pdu = DataPdu(variable_datums=[VariableDatum(1, b"abc"), VariableDatum(2, b"defgh")])
+    data = encode(pdu)
+    shifted = data[:40 + 11] + data[40 + 16:]  # the first datum's 5 padding bytes cut
+    shifted = _with_length(shifted, len(shifted))
+    with pytest.raises(errors.TruncatedPdu):
+        decode(shifted)
+    (part,) = read_datagram(shifted, Leniency()).parts
+    assert isinstance(part.item, errors.ProtocolError)
 
 
 def test_datum_padding_bits_are_kept() -> None:
@@ -1033,7 +1071,6 @@ def test_any_truncation_raises_protocol_error(case: tuple[type, dict[str, Any]],
         decode(encoded[:cut])
     # With the length field patched to the cut, it is still refused, unless the cut lands on
     # a record boundary the counts allow (it never does: every count is fixed by the header).
-    if cut >= HEADER_SIZE and not (cls is SignalPdu and cut >= 32):
-        # (unpadded signal data is accepted by design)
+    if cut >= HEADER_SIZE:
         with pytest.raises((errors.TruncatedPdu, errors.LengthMismatch)):
             decode(_with_length(encoded[:cut], cut))

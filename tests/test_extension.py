@@ -525,7 +525,7 @@ def test_undeclared_extension_type_is_unknown() -> None:
 def test_extension_bad_version_and_lengths() -> None:
     data = frame(150, packed(JOIN))
     with pytest.raises(errors.BadVersion):
-        decode(frame(150, packed(JOIN), version=5))
+        decode(frame(150, packed(JOIN), version=3))
     with pytest.raises(errors.TruncatedPdu):
         decode(data[:-1])
     with pytest.raises(errors.LengthMismatch):

@@ -20,6 +20,15 @@ import msgpack
 from dve.protocol import errors
 from dve.protocol.bundle import bundle
 from dve.protocol.codec import decode, decode_datagram, encode
+from dve.protocol.emission_records import (
+    BeamData,
+    EEFundamentalParameterData,
+    EmissionSystem,
+    EmitterBeam,
+    EmitterSystem,
+    IffLayer,
+    TrackJamData,
+)
 from dve.protocol.extension import (
     EXTENSION_PDUS,
     ForceFeedbackPdu,
@@ -50,6 +59,17 @@ from dve.protocol.pdus import (
     StopFreezePdu,
     TransferOwnershipPdu,
 )
+from dve.protocol.pdus_emission import DesignatorPdu, ElectromagneticEmissionPdu, IffPdu
+from dve.protocol.pdus_entity_update import EntityStateUpdatePdu
+from dve.protocol.pdus_radio import ReceiverPdu, TransmitterPdu
+from dve.protocol.pdus_simman import (
+    ActionRequestPdu,
+    ActionResponsePdu,
+    CommentPdu,
+    DataQueryPdu,
+    EventReportPdu,
+)
+from dve.protocol.pdus_warfare import DetonationPdu, FirePdu
 from dve.protocol.records import (
     ClockTime,
     DeadReckoningParameters,
@@ -62,6 +82,7 @@ from dve.protocol.records import (
     RecordSet,
     VariableDatum,
     VariableParameter,
+    VariableRecord,
     Vector3Double,
     Vector3Float,
 )
@@ -110,6 +131,57 @@ def _header(rng: random.Random) -> PduHeader:
         timestamp=rng.randrange(2**32),
         pdu_status=rng.randrange(256),
     )
+
+
+def _warfare_emission_radio_pdus(rng: random.Random) -> list[Any]:
+    """Fire, Detonation, Electromagnetic Emission (systems > beams > targets), Designator,
+    Transmitter (with its three variable parts), Receiver and IFF (with layers)."""
+    beams = [
+        EmitterBeam(
+            beam_number=rng.randrange(256),
+            fundamental_parameter_data=EEFundamentalParameterData(*(_f32(rng) for _ in range(5))),
+            beam_data=BeamData(*(_f32(rng) for _ in range(5))),
+            beam_status=rng.randrange(2),
+            track_jam_data=tuple(
+                TrackJamData(_id(rng), rng.randrange(256), rng.randrange(256))
+                for _ in range(rng.randrange(3))
+            ),
+        )
+        for _ in range(rng.randrange(3))
+    ]
+    layers = [IffLayer(n, rng.randrange(256), rng.randbytes(rng.randrange(12))) for n in (2, 3)]
+    return [
+        FirePdu(header=_header(rng), firing_entity_id=_id(rng), range=_f32(rng)),
+        DetonationPdu(
+            header=_header(rng),
+            source_entity_id=_id(rng),
+            location_in_entity_coordinates=_v3f(rng),
+            variable_parameters=[
+                VariableParameter(rng.randrange(256), rng.randbytes(15))
+                for _ in range(rng.choice([0, 1, 3]))
+            ],
+        ),
+        ElectromagneticEmissionPdu(
+            header=_header(rng),
+            emitting_entity_id=_id(rng),
+            systems=[EmissionSystem(EmitterSystem(rng.randrange(65536)), _v3f(rng), tuple(beams))]
+            * rng.randrange(3),
+        ),
+        DesignatorPdu(header=_header(rng), designator_power=_f32(rng), designator_code=7),
+        TransmitterPdu(
+            header=_header(rng),
+            radio_reference_id=_id(rng),
+            frequency=rng.randrange(2**64),
+            modulation_parameters=rng.randbytes(rng.choice([0, 8, 16])),
+            antenna_pattern=rng.randbytes(rng.choice([0, 40])),
+            variable_transmitter_parameters=[
+                VariableRecord(rng.randrange(2**32), rng.randbytes(rng.randrange(20)))
+                for _ in range(rng.randrange(3))
+            ],
+        ),
+        ReceiverPdu(header=_header(rng), received_power=_f32(rng)),
+        IffPdu(header=_header(rng), emitting_entity_id=_id(rng), layers=layers[: rng.randrange(3)]),
+    ]
 
 
 def standard_pdus(rng: random.Random) -> list[bytes]:
@@ -166,6 +238,29 @@ def standard_pdus(rng: random.Random) -> list[bytes]:
             AcknowledgePdu(**ids, acknowledge_flag=1, response_flag=2, request_id=4),
             SetDataPdu(**ids, request_id=5, **datums),
             DataPdu(**ids, request_id=6, **datums),
+            ActionRequestPdu(**ids, request_id=8, action_id=rng.randrange(2**32), **datums),
+            ActionResponsePdu(**ids, request_id=8, request_status=rng.randrange(9), **datums),
+            DataQueryPdu(
+                **ids,
+                request_id=9,
+                time_interval=rng.randrange(2**32),
+                fixed_datum_ids=[rng.randrange(2**32) for _ in range(rng.randrange(4))],
+                variable_datum_ids=[rng.randrange(2**32) for _ in range(rng.randrange(4))],
+            ),
+            EventReportPdu(**ids, event_type=rng.randrange(2**32), **datums),
+            CommentPdu(**ids, **datums),
+            EntityStateUpdatePdu(
+                header=_header(rng),
+                entity_id=_id(rng),
+                linear_velocity=_v3f(rng),
+                location=Vector3Double(rng.uniform(-1e7, 1e7), rng.uniform(-1e7, 1e7), 0.5),
+                orientation=EulerAngles(_f32(rng), _f32(rng), _f32(rng)),
+                appearance=rng.randrange(2**32),
+                variable_parameters=[
+                    VariableParameter(rng.randrange(256), rng.randbytes(15))
+                    for _ in range(rng.choice([0, 1, 3]))
+                ],
+            ),
             SignalPdu(
                 header=_header(rng),
                 entity_id=_id(rng),
@@ -185,6 +280,7 @@ def standard_pdus(rng: random.Random) -> list[bytes]:
                     for length, count in [(rng.randrange(70), rng.randrange(5))] * rng.randrange(3)
                 ],
             ),
+            *_warfare_emission_radio_pdus(rng),
         ]
         out.extend(encode(p) for p in pdus)
     assert {data[2] for data in out} == set(STANDARD_PDUS)

@@ -6,14 +6,18 @@ values. Where opendis 1.0 deviates from IEEE 1278.1-2012 the strategies stay ins
 it gets right, and each deviation is noted where it matters:
 
 - it has no Transfer Ownership PDU (type 35 is not in its factory);
-- it writes Signal data without the padding to 32 bits (our decoder accepts unpadded
-  data by design and keeps it as received);
+- it writes Signal data without the padding to 32 bits (the strict codec rejects it;
+  the capture tools' lenient read, :mod:`dve.protocol.lenient`, pads it and warns);
 - it reads and writes Variable Datum and Signal values as whole bytes (``bits // 8``)
   while padding by ``bits % 64``, so a bit length that is not a multiple of 8 is misread;
 - it writes Clock Time's hour as an unsigned 32-bit integer (the standard: signed);
 - it reads the marking characters as signed bytes (so Latin-1 letters come out < 0);
 - a default PDU cannot be serialised: pduType, protocolFamily, pduStatus, length (and
-  for Entity State entityAppearance / capabilities) must be set by hand.
+  for Entity State entityAppearance / capabilities, for Entity State Update
+  entityAppearance, whose default is the bytes ``b'0000'``) must be set by hand;
+- the Data Query constructor drops its requestID and timeInterval arguments (both are
+  set afterwards), and Event Report keeps its datums only in ``_datums`` (the other
+  datum PDUs also expose them as properties).
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from dve.protocol import errors
 from dve.protocol.codec import decode, encode
+from dve.protocol.lenient import Leniency, read_datagram
 from dve.protocol.pdus import (
     AcknowledgePdu,
     CollisionPdu,
@@ -34,11 +40,12 @@ from dve.protocol.pdus import (
     DataPdu,
     EntityStatePdu,
     RemoveEntityPdu,
-    SetDataPdu,
     SignalPdu,
     StartResumePdu,
     StopFreezePdu,
 )
+from dve.protocol.pdus_entity_update import EntityStateUpdatePdu
+from dve.protocol.pdus_simman import DataQueryPdu, DatumSpecificationPdu
 from dve.protocol.records import (
     ClockTime,
     EntityId,
@@ -78,6 +85,7 @@ OPENDIS_FIELDS = ps.PduFields(
     # whole bytes: opendis counts bits as 8 * bytes
     signal_data={"data": st.binary(max_size=64)},
     transfer_ownership=False,  # opendis has no Transfer Ownership PDU
+    warfare_emission_radio=False,  # tests/test_opendis_emission_radio.py
 )
 OUR_KWARGS = ps.pdu_kwargs(OPENDIS_FIELDS)
 CLASSES = sorted(OUR_KWARGS, key=lambda cls: cls.PDU_TYPE)
@@ -108,6 +116,22 @@ def _od_clock(value: ClockTime) -> Any:
     return dis7.ClockTime(value.hour, value.time_past_hour)
 
 
+def _od_variable_parameters(values: Any) -> list[Any]:
+    return [
+        dis7.VariableParameter(vp.record_type, *struct.unpack(">dIHB", vp.data)) for vp in values
+    ]
+
+
+#: Our names of the Simulation Management PDUs' own fields and opendis's.
+_OD_NAMES = {
+    "request_id": "requestID",
+    "action_id": "actionID",
+    "request_status": "requestStatus",
+    "event_type": "eventType",
+    "time_interval": "timeInterval",
+}
+
+
 def build_opendis(cls: type, kwargs: dict[str, Any]) -> Any:
     """The opendis PDU for our constructor arguments, with the fields it leaves unset."""
     k = kwargs
@@ -134,10 +158,16 @@ def build_opendis(cls: type, kwargs: dict[str, Any]) -> Any:
                 k["marking"].character_set, [b - 256 if b > 127 else b for b in marking]
             ),
             capabilities=k["capabilities"],
-            variableParameters=[
-                dis7.VariableParameter(vp.record_type, *struct.unpack(">dIHB", vp.data))
-                for vp in k["variable_parameters"]
-            ],
+            variableParameters=_od_variable_parameters(k["variable_parameters"]),
+        )
+    elif cls is EntityStateUpdatePdu:
+        pdu = dis7.EntityStateUpdatePdu(
+            entityID=_od_id(k["entity_id"]),
+            entityLinearVelocity=_od_v3f(k["linear_velocity"]),
+            entityLocation=dis7.Vector3Double(*k["location"]),
+            entityOrientation=dis7.EulerAngles(*k["orientation"]),
+            entityAppearance=k["appearance"],
+            variableParameters=_od_variable_parameters(k["variable_parameters"]),
         )
     elif cls is CollisionPdu:
         event = k["event_id"]
@@ -178,15 +208,22 @@ def build_opendis(cls: type, kwargs: dict[str, Any]) -> Any:
             )
         elif cls is AcknowledgePdu:
             pdu = dis7.AcknowledgePdu(k["acknowledge_flag"], k["response_flag"], k["request_id"])
-        elif cls in (SetDataPdu, DataPdu):
+        elif issubclass(cls, DatumSpecificationPdu):
             pdu = getattr(dis7, cls.__name__)(
-                requestID=k["request_id"],
+                **{theirs: k[ours] for ours, theirs in _OD_NAMES.items() if ours in k},
                 fixedDatumRecords=[dis7.FixedDatum(*d) for d in k["fixed_datums"]],
                 variableDatumRecords=[
                     dis7.VariableDatum(d.datum_id, d.length_bits, list(d.value))
                     for d in k["variable_datums"]
                 ],
             )
+        elif cls is DataQueryPdu:
+            pdu = dis7.DataQueryPdu(
+                fixedDatumIDs=list(k["fixed_datum_ids"]),
+                variableDatumIDs=list(k["variable_datum_ids"]),
+            )
+            pdu.requestID = k["request_id"]  # its constructor drops these two
+            pdu.timeInterval = k["time_interval"]
         else:  # pragma: no cover - every class is listed above
             raise AssertionError(cls)
         pdu.originatingEntityID = _od_id(k["originating_id"])
@@ -233,6 +270,29 @@ def assert_same_clock(theirs: Any, ours: ClockTime) -> None:
     assert (theirs.hour, theirs.timePastHour) == (ours.hour, ours.time_past_hour)
 
 
+def assert_same_variable_parameters(theirs: Any, ours: Any) -> None:
+    assert len(theirs.variableParameters) == len(ours.variable_parameters)
+    for vp_theirs, vp_ours in zip(theirs.variableParameters, ours.variable_parameters, strict=True):
+        assert vp_theirs.recordType == vp_ours.record_type
+        fields = (
+            vp_theirs.variableParameterFields1,
+            vp_theirs.variableParameterFields2,
+            vp_theirs.variableParameterFields3,
+            vp_theirs.variableParameterFields4,
+        )
+        assert struct.pack(">dIHB", *fields) == vp_ours.data
+
+
+def assert_same_motion(theirs: Any, ours: Any) -> None:
+    """Entity ID, velocity, location, orientation and appearance (Entity State and Update)."""
+    assert_same_id(theirs.entityID, ours.entity_id)
+    assert_same_v3(theirs.entityLinearVelocity, ours.linear_velocity)
+    assert_same_v3(theirs.entityLocation, ours.location)
+    orientation = theirs.entityOrientation
+    assert (orientation.psi, orientation.theta, orientation.phi) == tuple(ours.orientation)
+    assert theirs.entityAppearance == ours.appearance
+
+
 def assert_same(theirs: Any, ours: Any) -> None:
     """Every field of an opendis PDU equals the same field of ours."""
     header = ours.header
@@ -255,16 +315,11 @@ def assert_same(theirs: Any, ours: Any) -> None:
     )
     cls = type(ours)
     if cls is EntityStatePdu:
-        assert_same_id(theirs.entityID, ours.entity_id)
+        assert_same_motion(theirs, ours)
         assert theirs.forceId == ours.force_id
         assert theirs.numberOfVariableParameters == ours.number_of_variable_parameters
         assert_same_type(theirs.entityType, ours.entity_type)
         assert_same_type(theirs.alternativeEntityType, ours.alternative_entity_type)
-        assert_same_v3(theirs.entityLinearVelocity, ours.linear_velocity)
-        assert_same_v3(theirs.entityLocation, ours.location)
-        orientation = theirs.entityOrientation
-        assert (orientation.psi, orientation.theta, orientation.phi) == tuple(ours.orientation)
-        assert theirs.entityAppearance == ours.appearance
         dr = theirs.deadReckoningParameters
         assert dr.deadReckoningAlgorithm == ours.dead_reckoning.algorithm
         assert bytes(dr.parameters) == ours.dead_reckoning.other_parameters
@@ -274,18 +329,12 @@ def assert_same(theirs: Any, ours: Any) -> None:
         characters = bytes(c & 0xFF for c in theirs.marking.characters)  # signed in opendis
         assert characters == ours.marking.text.encode("latin-1").ljust(11, b"\0")
         assert theirs.capabilities == ours.capabilities
-        assert len(theirs.variableParameters) == len(ours.variable_parameters)
-        for vp_theirs, vp_ours in zip(
-            theirs.variableParameters, ours.variable_parameters, strict=True
-        ):
-            assert vp_theirs.recordType == vp_ours.record_type
-            fields = (
-                vp_theirs.variableParameterFields1,
-                vp_theirs.variableParameterFields2,
-                vp_theirs.variableParameterFields3,
-                vp_theirs.variableParameterFields4,
-            )
-            assert struct.pack(">dIHB", *fields) == vp_ours.data
+        assert_same_variable_parameters(theirs, ours)
+    elif cls is EntityStateUpdatePdu:
+        assert_same_motion(theirs, ours)
+        assert theirs.padding1 == 0
+        assert theirs.numberOfVariableParameters == ours.number_of_variable_parameters
+        assert_same_variable_parameters(theirs, ours)
     elif cls is CollisionPdu:
         assert_same_id(theirs.issuingEntityID, ours.issuing_entity_id)
         assert_same_id(theirs.collidingEntityID, ours.colliding_entity_id)
@@ -311,7 +360,9 @@ def assert_same(theirs: Any, ours: Any) -> None:
     else:
         assert_same_id(theirs.originatingEntityID, ours.originating_id)
         assert_same_id(theirs.receivingEntityID, ours.receiving_id)
-        assert theirs.requestID == ours.request_id
+        for our_name, their_name in _OD_NAMES.items():
+            if our_name in cls.field_specs:
+                assert getattr(theirs, their_name) == getattr(ours, our_name), our_name
         if cls is StartResumePdu:
             assert_same_clock(theirs.realWorldTime, ours.real_world_time)
             assert_same_clock(theirs.simulationTime, ours.simulation_time)
@@ -322,14 +373,18 @@ def assert_same(theirs: Any, ours: Any) -> None:
         elif cls is AcknowledgePdu:
             assert theirs.acknowledgeFlag == ours.acknowledge_flag
             assert theirs.responseFlag == ours.response_flag
-        elif cls in (SetDataPdu, DataPdu):
-            assert [(d.fixedDatumID, d.fixedDatumValue) for d in theirs.fixedDatumRecords] == [
+        elif issubclass(cls, DatumSpecificationPdu):
+            datums = theirs._datums  # Event Report has no public accessor
+            assert [(d.fixedDatumID, d.fixedDatumValue) for d in datums.fixedDatumRecords] == [
                 tuple(d) for d in ours.fixed_datums
             ]
             assert [
                 (d.variableDatumID, d.variableDatumLength, bytes(d.variableData))
-                for d in theirs.variableDatumRecords
+                for d in datums.variableDatumRecords
             ] == [(d.datum_id, d.length_bits, d.value) for d in ours.variable_datums]
+        elif cls is DataQueryPdu:
+            assert theirs.fixedDatumIDs == list(ours.fixed_datum_ids)
+            assert theirs.variableDatumIDs == list(ours.variable_datum_ids)
 
 
 # --- the tests ------------------------------------------------------------------------------
@@ -362,20 +417,26 @@ def test_opendis_bytes_parse_in_ours(cls: type) -> None:
     def check(kwargs: dict[str, Any]) -> None:
         theirs = build_opendis(cls, kwargs)
         data = serialize(theirs)
-        ours = decode(data)
-        assert type(ours) is cls
-        assert ours.header.length == len(data)
-        assert_same(theirs, ours)
         expected = cls(**kwargs)
         if cls is SignalPdu:
-            # unpadded Signal data: accepted by design and kept as received; re-encoding
-            # (replace) pads it as the standard says
+            # opendis writes Signal data without its padding: the strict codec rejects it,
+            # the capture tools' lenient read pads it and counts the warning
             assert len(data) == 32 + len(kwargs["data"])
-            assert encode(ours) == data
-            assert ours.replace() == expected
+            if len(data) % 4:
+                with pytest.raises(errors.UnpaddedDatum):
+                    decode(data)
+            leniency = Leniency()
+            (part,) = read_datagram(data, leniency).parts
+            ours = part.item
+            assert dict(leniency.counts) == ({"unpadded_datum": 1} if len(data) % 4 else {})
+            assert part.data == encode(expected)
         else:
-            assert ours == expected
+            ours = decode(data)
+            assert ours.header.length == len(data)
             assert data == encode(expected)  # byte for byte the same PDU
+        assert type(ours) is cls
+        assert_same(theirs, ours)
+        assert ours == expected
 
     check()
 
