@@ -2,10 +2,11 @@
 
 Starts ``dve server`` on the loopback interface (TTL 0, ports apart from the defaults),
 joins it with a haptic client whose virtual tool presses a crate, and measures the servo
-loop over the run: achieved rate and the period error |actual period - 1 ms| (p50, p99,
-max). The peer is the plain way to write such a loop in Python: a thread that calls
-``time.sleep(period)`` (no spin, no real-time priority, sharing the client's GIL), measured
-in the same conditions. Target (issue 7): 1,000 Hz +/- 1 % with p99 period error <= 0.2 ms.
+loop over the run (at real-time priority, as ``dve haptic --realtime``): achieved rate and
+the period error |actual period - 1 ms| (p50, p99, max). The peer is the plain way to write
+such a loop in Python: a thread that calls ``time.sleep(period)`` (no spin, no real-time
+priority, sharing the client's GIL), measured in the same conditions. Target (issue 7):
+1,000 Hz +/- 1 % with p99 period error <= 0.2 ms.
 
     python bench/bench_haptic_loop.py [--quick] [--json PATH]
 """
@@ -63,7 +64,10 @@ async def measure(seconds: float) -> tuple[ServoStats, ServoStats, dict[str, flo
             await receive_while(client, seconds)
 
         framing = asyncio.create_task(frames())
-        stats = await run_haptic(client, device, HapticSettings(), duration=seconds)
+        # as `dve haptic --realtime`: the figure is the servo's best (SCHED_FIFO where
+        # permitted; off by default, since it runs ahead of a server on the same machine)
+        stats = await run_haptic(client, device, HapticSettings(realtime=True),
+                                 duration=seconds)
         await framing
         traffic = client.summary()
         traffic.update(published=float(stats.published), feedbacks=float(stats.feedbacks),

@@ -12,6 +12,10 @@ Peer in the same run: the same pipeline publishing every entity every tick (no d
 reckoning, the "send everything" baseline of game netcode): the PDU ratio is what dead
 reckoning saves, the time ratio what it costs.
 
+The idle server (the default world with no clients, while it settles and once every
+dynamic body sleeps) is measured too: see ``server_idle.py``; and the same world with one
+haptic client pushing the crate against it, tick by tick in turn: see ``server_haptic.py``.
+
     python bench/bench_server.py [--quick] [--json PATH]
 """
 
@@ -26,6 +30,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from server_haptic import describe as describe_haptic
+from server_haptic import haptic_metrics, measure_haptic
+from server_idle import describe, idle_metrics, measure_idle
 
 from dve.server import app as server_app
 from dve.server.app import Server
@@ -184,6 +191,18 @@ def main() -> int:
     print(f"target: {sizes[-1]} entities at 60 Hz, p99 tick <= {BUDGET_MS:.1f} ms: "
           f"measured {metrics[f'tick_p99_ms_{big}']:.2f} ms "
           f"(server's own work p99 {metrics[f'server_p99_ms_{big}']:.2f} ms)")
+    print("... default world, no clients", file=sys.stderr, flush=True)
+    idle = measure_idle(300 if args.quick else 1200)
+    idle_values, idle_targets = idle_metrics(idle)
+    metrics.update(idle_values)
+    targets.update(idle_targets)
+    print(describe(idle))
+    print("... default world, one haptic client, against idle", file=sys.stderr, flush=True)
+    haptic = measure_haptic()  # the idle window's length even with --quick: it settles
+    haptic_values, haptic_targets = haptic_metrics(haptic)
+    metrics.update(haptic_values)
+    targets.update(haptic_targets)
+    print(describe_haptic(haptic))
     if args.json_path:
         with open(args.json_path, "w") as handle:
             json.dump({"benchmark": "server", "metrics": metrics, "targets": targets}, handle,

@@ -30,10 +30,11 @@ closed forms lose their digits to cancellation.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntEnum
 from math import factorial
 
 import numpy as np
+
+from dve.protocol.enums import DeadReckoningAlgorithm
 
 from . import quat
 from .errors import SimError
@@ -46,19 +47,8 @@ class DeadReckoningError(SimError, ValueError):
     """An algorithm code outside the DIS range 0-9, or arrays of mismatched length."""
 
 
-class DRAlgorithm(IntEnum):
-    """DIS dead-reckoning algorithm codes (Entity State PDU byte 88)."""
-
-    OTHER = 0
-    STATIC = 1
-    FPW = 2
-    RPW = 3
-    RVW = 4
-    FVW = 5
-    FPB = 6
-    RPB = 7
-    RVB = 8
-    FVB = 9
+#: DIS dead-reckoning algorithm codes (Entity State PDU byte 88, SISO-REF-010 UID 44).
+DRAlgorithm = DeadReckoningAlgorithm
 
 
 _CODES = len(DRAlgorithm)

@@ -54,6 +54,9 @@ DEFAULT_SHADOW_BUDGET = 500
 _GOLDEN = 0.6180339887498949
 #: Peak error of a shadow not scored since its entity last published.
 _UNSCORED = -1.0
+#: Orientation thresholds (rad) below which a resting entity's rounding errors could count
+#: as a turn: such entities are always dead-reckoned in full (see ``_live_rows``).
+_FINEST_ANGLE = 1e-6
 
 DEFAULT_CANDIDATES: tuple[DRAlgorithm, ...] = (
     DRAlgorithm.FPW,
@@ -141,6 +144,7 @@ class DeadReckoningPublisher:
         self._fresh = np.zeros(0, bool)  # never published: must publish (created)
         self._published_wall = np.zeros(0)  # wall-clock time of the last publication
         self._first_beat = np.zeros(0, bool)  # not published since its creation update
+        self._motionless = np.zeros(0, bool)  # published with zero velocities and acceleration
         self._prev_time = np.zeros(0)
         self._prev_velocity = np.zeros((0, 3))
         self._accel_history = np.zeros((3, 0, 3))
@@ -190,6 +194,7 @@ class DeadReckoningPublisher:
         self._fresh = grow(self._fresh, True)
         self._published_wall = grow(self._published_wall, -np.inf)
         self._first_beat = grow(self._first_beat, True)
+        self._motionless = grow(self._motionless, False)
         self._prev_time = grow(self._prev_time, np.nan)
         self._prev_velocity = grow(self._prev_velocity, 0.0)
         self._accel_history = grow(self._accel_history, 0.0, axis=1)
@@ -223,6 +228,7 @@ class DeadReckoningPublisher:
             self._fresh,
             self._published_wall,
             self._first_beat,
+            self._motionless,
             self._prev_time,
             self._prev_velocity,
             *self.published.fields().values(),
@@ -245,6 +251,7 @@ class DeadReckoningPublisher:
             "_fresh",
             "_published_wall",
             "_first_beat",
+            "_motionless",
             "_prev_time",
             "_prev_velocity",
         ):
@@ -283,15 +290,11 @@ class DeadReckoningPublisher:
             jump |= discontinuous
         history = self._acceleration_history(now, velocity, jump)
 
-        believed_p, believed_q = self.published.at(now)
-        pos_err = norm(believed_p - position)
-        thr = self.orientation_threshold  # angle > thr  <=>  cos(angle / 2) < cos(thr / 2)
-        turned = half_angle_cos(believed_q, orientation) < np.where(  # (no cos of inf)
-            thr < np.pi, np.cos(0.5 * np.minimum(thr, np.pi)), -1.0)
+        live = self._live_rows(position, orientation, jump)
         age = now - self.published.time
         reasons = np.zeros(self.count, np.uint8)
-        reasons[pos_err > self.position_threshold] |= np.uint8(PublishReason.POSITION)
-        reasons[turned] |= np.uint8(PublishReason.ORIENTATION)
+        if live.shape[0]:
+            reasons[live] = self._errors(now, position, orientation, live)
         beat = self._heartbeat_limit()
         due = age >= beat
         if wall is not None:
@@ -299,7 +302,7 @@ class DeadReckoningPublisher:
         reasons[due] |= np.uint8(PublishReason.HEARTBEAT)
         reasons[jump] |= np.uint8(PublishReason.DISCONTINUITY)
 
-        self._score_shadows(now, position, orientation, age)
+        self._score_shadows(now, position, orientation, age, live)
         rows = np.flatnonzero(reasons)
         if rows.size:
             scored = self._shadow.peak[0, rows] != _UNSCORED if len(self.candidates) else True
@@ -377,10 +380,44 @@ class DeadReckoningPublisher:
         self._prev_time = np.full(self.count, float(now))
         return hist
 
-    def _score_shadows(self, now, position, orientation, age) -> None:
+    def _errors(self, now: float, position: np.ndarray, orientation: np.ndarray,
+                live: np.ndarray) -> np.ndarray:
+        """POSITION and ORIENTATION bits of the ``live`` rows: what receivers extrapolate
+        from the published states against the true ones."""
+        every = live.shape[0] == self.count
+        rows = slice(None) if every else live  # no gathers when everything moves
+        published = self.published if every else self.published.take(live)
+        believed_p, believed_q = published.at(now)
+        pos_err = norm(believed_p - position[rows])
+        thr = self.orientation_threshold[rows]  # angle > thr <=> cos(angle/2) < cos(thr/2)
+        turned = half_angle_cos(believed_q, orientation[rows]) < np.where(  # (no cos of inf)
+            thr < np.pi, np.cos(0.5 * np.minimum(thr, np.pi)), -1.0)
+        bits = np.zeros(live.shape[0], np.uint8)
+        bits[pos_err > self.position_threshold[rows]] |= np.uint8(PublishReason.POSITION)
+        bits[turned] |= np.uint8(PublishReason.ORIENTATION)
+        return bits
+
+    def _live_rows(self, position: np.ndarray, orientation: np.ndarray,
+                   jump: np.ndarray) -> np.ndarray:
+        """The rows whose dead-reckoning error must be computed this tick (ascending).
+
+        The others rest: published motionless and still exactly at the published pose.
+        Their extrapolation is the published pose whatever the time, so their error is
+        zero (up to the rounding of a quaternion, far below ``_FINEST_ANGLE``) and their
+        shadows' errors are constants: scored once after a publication, scoring them again
+        changes nothing. Only heartbeats and discontinuities make them publish.
+        """
+        p = self.published
+        resting = self._motionless & ~jump & (self.orientation_threshold >= _FINEST_ANGLE)
+        resting &= (position == p.position).all(axis=1)
+        resting &= (orientation == p.orientation).all(axis=1)
+        return np.flatnonzero(~resting)
+
+    def _score_shadows(self, now, position, orientation, age, live) -> None:
         """Score a slice of the entities, a different one each tick: every
         ``shadow_stride``-th, or sparser so that at most about ``shadow_budget`` are
-        scored per tick.
+        scored per tick; of the resting ones (not in ``live``) only those not scored since
+        they last published (see :meth:`_live_rows`).
 
         Each candidate costs an extrapolation per scored entity, so a large world scores
         its shadows in slices at a bounded cost per tick; an entity is then sampled at the
@@ -395,6 +432,12 @@ class DeadReckoningPublisher:
         stride = max(self.shadow_stride, -(-adaptive.shape[0] // self.shadow_budget))
         rows = adaptive[self._ticks % stride::stride]
         s = self._shadow
+        if live.shape[0] < self.count:
+            scoring = np.zeros(self.count, bool)
+            scoring[live] = True
+            rows = rows[scoring[rows] | (s.peak[0, rows] == _UNSCORED)]
+            if not rows.shape[0]:
+                return
         c, k = len(self.candidates), rows.shape[0]
         pub = self.published.take(rows)
 
@@ -438,6 +481,7 @@ class DeadReckoningPublisher:
         q = orientation[rows]
         v_world, a_world, w_world = velocity[rows], accel, angular_velocity[rows]
         v, a, w_body = dr_parameters(self.algorithm[rows], q, v_world, a_world, w_world)
+        self._motionless[rows] = ~(v.any(axis=1) | a.any(axis=1) | w_body.any(axis=1))
         self.published.put(
             rows,
             DRState(

@@ -32,10 +32,11 @@ class BackendError(SimError, RuntimeError):
 
 
 class WorldFileError(SimError, ValueError):
-    """A world file is malformed; the message names the file and the offending field."""
+    """A world file is malformed; the message names the file and the offending field
+    (``field`` is empty where the whole file is at fault: unreadable, not TOML/JSON)."""
 
     def __init__(self, path: str, field: str, problem: str) -> None:
         self.path = path
         self.field = field
         self.problem = problem
-        super().__init__(f"{path}: {field}: {problem}")
+        super().__init__(f"{path}: {field}: {problem}" if field else f"{path}: {problem}")

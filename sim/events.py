@@ -27,6 +27,12 @@ class CollisionEvents:
     def __len__(self) -> int:
         return self.id_a.shape[0]
 
+    @staticmethod
+    def empty() -> CollisionEvents:
+        z = np.zeros(0, np.int64)
+        return CollisionEvents(z, z.copy(), np.zeros((0, 3)), np.zeros((0, 3)),
+                               np.zeros((0, 3)), np.zeros(0))
+
 
 def touching_pairs(pair: np.ndarray, impulse: np.ndarray) -> np.ndarray:
     """Sorted unique pair keys that carried a positive normal impulse."""
@@ -40,9 +46,7 @@ def begin_touch_events(contacts: Contacts, pair: np.ndarray, impulse: np.ndarray
     hit = impulse > 0.0
     fresh = hit & ~np.isin(pair, previous)
     if not np.any(fresh):
-        z = np.zeros(0, np.int64)
-        return CollisionEvents(z, z.copy(), np.zeros((0, 3)), np.zeros((0, 3)),
-                               np.zeros((0, 3)), np.zeros(0))
+        return CollisionEvents.empty()
     sel = np.nonzero(fresh)[0]
     keys, group = np.unique(pair[sel], return_inverse=True)
     w = impulse[sel]

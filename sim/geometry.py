@@ -18,7 +18,10 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ``np.cross`` on the per-tick arrays (which goes through ``moveaxis`` on every call)."""
     a = np.asarray(a)
     b = np.asarray(b)
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
+    if a.shape == b.shape and a.dtype == b.dtype:  # the usual case, without the 5 us of
+        out = np.empty(a.shape, a.dtype)            # broadcast_shapes and result_type
+    else:
+        out = np.empty(np.broadcast_shapes(a.shape, b.shape), np.result_type(a, b))
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     np.subtract(a1 * b2, a2 * b1, out=out[..., 0])

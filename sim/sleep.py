@@ -1,7 +1,11 @@
 """Putting resting bodies to sleep, island by island.
 
 A body is *quiet* once it has moved slower than the thresholds for ``time_to_sleep``
-seconds. Bodies joined by contacts form an island (found by vectorized union-find with
+seconds. Rotation counts as quiet below ``angular_threshold`` or when the surface speed it
+gives the body (angular speed times the bounding radius) is below ``linear_threshold``: a
+ball rolling slower than a sliding box that would sleep is just as much at rest, and a pure
+angular threshold would keep a small slow ball (0.04 m/s at r = 0.15 m is 0.27 rad/s)
+awake forever. Bodies joined by contacts form an island (found by vectorized union-find with
 pointer jumping); an island sleeps only when all its bodies are quiet, so a quiet box under
 a moving one stays awake. Sleeping bodies are skipped by integration and act as static in
 the solver until something awake touches them.
@@ -14,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import norm
+from .shapes import bounding_radius
 from .world import BodyKind, World
 
 
@@ -60,8 +65,10 @@ def update_sleep(world: World, dt: float, a: np.ndarray, b: np.ndarray,
         return
     dyn = world.kind == BodyKind.DYNAMIC
     awake_dyn = dyn & world.awake
+    turn_limit = np.maximum(config.angular_threshold, config.linear_threshold
+                            / bounding_radius(world.shape_type, world.shape_dims))
     quiet = (norm(world.linear_velocity) < config.linear_threshold) & (
-        norm(world.angular_velocity) < config.angular_threshold)
+        norm(world.angular_velocity) < turn_limit)
     world.sleep_time[:] = np.where(awake_dyn & quiet, world.sleep_time + dt,
                                    np.where(awake_dyn, 0.0, world.sleep_time))
     link = dyn[a] & dyn[b]

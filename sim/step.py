@@ -15,7 +15,7 @@ import numpy as np
 from .backend import select_backend
 from .collision import CollisionCache, CollisionConfig, find_contacts
 from .contacts import Contacts
-from .coupling import apply_couplings
+from .coupling import apply_couplings, table
 from .events import CollisionEvents, begin_touch_events, touching_pairs
 from .integrate import integrate_positions, kinematic_velocities
 from .sleep import SleepConfig, update_sleep, wake_touched
@@ -43,6 +43,9 @@ class StepCache:
     touching: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     backend_name: str = ""
     backend: Any = None
+    #: The world's bodies (count, next id, static version) when the last full step found
+    #: nothing that could move and no contact; None otherwise (see ``step``).
+    rest: tuple[int, int, int] | None = None
 
 
 @dataclass
@@ -62,8 +65,31 @@ class StepResult:
 DEFAULT_CONFIG = StepConfig()
 
 
+def _bodies_key(world: World) -> tuple[int, int, int]:
+    """Changes when a body is added or removed, or static geometry changes."""
+    return world.count, world.next_id, world.static_version
+
+
+def _still(world: World) -> bool:
+    """Nothing can move in this step: every dynamic body sleeps, and no kinematic or
+    coupled body could push one (a kinematic body integrates its pose every step)."""
+    kind = world.kind
+    return (not np.any(kind == BodyKind.KINEMATIC) and not np.any(world.awake[
+        kind == BodyKind.DYNAMIC]) and table(world).body.shape[0] == 0)
+
+
+def _resting_result() -> StepResult:
+    """What a full step of a world at rest returns: no contact, no event."""
+    return StepResult(CollisionEvents.empty(), Contacts.empty(), np.zeros(0))
+
+
 def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepResult:
-    """Advance ``world`` by ``dt`` seconds."""
+    """Advance ``world`` by ``dt`` seconds.
+
+    A world at rest (nothing can move, and the previous step already found it so, with no
+    contact) only advances its clock: a full step would change nothing else, so a resting
+    world costs a few array checks instead of a broad phase and a solve.
+    """
     if not dt > 0.0:
         raise ValueError(f"dt must be positive, got {dt}")
     cache = world.contact_cache
@@ -71,6 +97,10 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
         cache = world.contact_cache = StepCache()
     if cache.backend_name != config.backend:
         cache.backend, cache.backend_name = select_backend(config.backend), config.backend
+    still = _still(world)
+    if still and cache.rest == _bodies_key(world):
+        world.time += dt
+        return _resting_result()
     targets = kinematic_velocities(world, dt)
     apply_couplings(world, dt)
     contacts = find_contacts(world, dt, config.collision, cache.collision, cache.backend)
@@ -84,11 +114,13 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
     world.angular_velocity[rows] = result.angular_velocity[rows]
     integrate_positions(world, dt, result.displacement, result.rotation, targets,
                         cache.backend)
-    touching = result.normal_impulse > 0.0
-    update_sleep(world, dt, contacts.a[touching], contacts.b[touching], config.sleep)
+    # Islands join over every contact that wake_touched would wake through, not only the
+    # pushing ones: else two balls side by side fall asleep in turn and wake each other.
+    update_sleep(world, dt, contacts.a, contacts.b, config.sleep)
     pair = pair_keys(world.id[contacts.a], world.id[contacts.b])
     events = begin_touch_events(contacts, pair, result.normal_impulse, result.relative_velocity,
                                 cache.touching, world.id, config.event_impulse)
     cache.touching = touching_pairs(pair, result.normal_impulse)
+    cache.rest = _bodies_key(world) if still and not len(contacts) else None
     world.time += dt
     return StepResult(events, contacts, result.normal_impulse)

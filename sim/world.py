@@ -46,6 +46,7 @@ _FIELDS: dict[str, tuple[Any, tuple[int, ...], Any]] = {
     "inv_inertia": (np.float64, (3,), 0.0),
     "restitution": (np.float64, (), 0.0),
     "friction": (np.float64, (), 0.5),
+    "rolling_resistance": (np.float64, (), 0.0),
     "kind": (np.int8, (), BodyKind.STATIC),
     "awake": (np.bool_, (), True),
     "sleep_time": (np.float64, (), 0.0),
@@ -88,6 +89,7 @@ class World:
     inv_inertia = _Column()
     restitution = _Column()
     friction = _Column()
+    rolling_resistance = _Column()
     kind = _Column()
     awake = _Column()
     sleep_time = _Column()
@@ -149,6 +151,11 @@ class World:
         ok[ok] = self._row_of_id[ids[ok]] >= 0
         return ok
 
+    @property
+    def next_id(self) -> int:
+        """The id the next added body gets (ids are never reused)."""
+        return self._next_id
+
     def __contains__(self, body_id: int) -> bool:
         return 0 <= body_id < self._row_of_id.shape[0] and self._row_of_id[body_id] >= 0
 
@@ -164,6 +171,7 @@ class World:
         mass: float | None = None,
         restitution: float = 0.0,
         friction: float = 0.5,
+        rolling_resistance: float = 0.0,
         linear_velocity: Sequence[float] = (0.0, 0.0, 0.0),
         angular_velocity: Sequence[float] = (0.0, 0.0, 0.0),
         group: int = 1,
@@ -184,7 +192,7 @@ class World:
             np.array([shape.type]), np.array([shape.dims]), np.array([position], dtype=float),
             None if orientation is None else np.array([orientation], dtype=float),
             kind=kind, density=density, mass=None if mass is None else np.array([mass]),
-            restitution=restitution, friction=friction,
+            restitution=restitution, friction=friction, rolling_resistance=rolling_resistance,
             linear_velocity=np.array([linear_velocity], dtype=float),
             angular_velocity=np.array([angular_velocity], dtype=float),
             group=group, mask=mask, owner=owner, mesh_index=np.array([mesh_index]),
@@ -206,6 +214,7 @@ class World:
         mass: np.ndarray | None = None,
         restitution: float | np.ndarray = 0.0,
         friction: float | np.ndarray = 0.5,
+        rolling_resistance: float | np.ndarray = 0.0,
         linear_velocity: np.ndarray | None = None,
         angular_velocity: np.ndarray | None = None,
         group: int | np.ndarray = 1,
@@ -239,6 +248,8 @@ class World:
             body_mass, inertia = scale_to_mass(body_mass, inertia, mass)
         elif np.any(dynamic & ~(np.asarray(density) > 0.0)):
             raise BodyError(f"density must be positive, got {density}")
+        if not np.all(np.isfinite(rolling_resistance) & (np.asarray(rolling_resistance) >= 0.0)):
+            raise BodyError(f"rolling resistance must be finite and >= 0, got {rolling_resistance}")
         moving_inv = np.where(dynamic, 1.0, 0.0)
 
         self._grow(self.count + n)
@@ -267,6 +278,7 @@ class World:
         c["inv_inertia"][rows] = moving_inv[:, None] / np.where(dynamic[:, None], inertia, 1.0)
         c["restitution"][rows] = restitution
         c["friction"][rows] = friction
+        c["rolling_resistance"][rows] = rolling_resistance
         c["kind"][rows] = kind_arr
         c["group"][rows] = group
         c["mask"][rows] = mask

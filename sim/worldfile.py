@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from . import shapes
+from .boundary import Boundary, default_boundary
 from .errors import MeshError, SimError, WorldFileError
 from .mesh import TriangleMesh, load_mesh
 from .world import ALL_GROUPS, BodyKind, World
@@ -25,7 +26,10 @@ from .world import ALL_GROUPS, BodyKind, World
 FORMAT = "dve-world/1"
 _KINDS = {"static": BodyKind.STATIC, "dynamic": BodyKind.DYNAMIC, "kinematic": BodyKind.KINEMATIC}
 _SHAPES = ("sphere", "box", "capsule", "plane", "mesh")
-_DEFAULT_MATERIAL = {"density": 1000.0, "restitution": 0.0, "friction": 0.5}
+#: A material's values where the file gives none. Rolling resistance 0.01 is a hard ball or
+#: tyre on a hard floor (WORLD_FORMAT.md), so round bodies in any world come to rest.
+_DEFAULT_MATERIAL = {"density": 1000.0, "restitution": 0.0, "friction": 0.5,
+                     "rolling_resistance": 0.01}
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,14 @@ class LoadedWorld:
     rooms: list[Room] = field(default_factory=list)
     portals: list[Portal] = field(default_factory=list)
     bodies: dict[str, int] = field(default_factory=dict)  # body name -> entity id
+    #: The file's ``[boundary]``; None derives :attr:`boundary` from the world's extent.
+    given_boundary: InitVar[Boundary | None] = None
+    #: What a body must stay inside to remain in the world.
+    boundary: Boundary = field(init=False)
+
+    def __post_init__(self, given_boundary: Boundary | None) -> None:
+        self.boundary = given_boundary if given_boundary is not None else default_boundary(
+            self.world, ((r.min, r.max) for r in self.rooms))
 
 
 class _Reader:
@@ -139,9 +151,10 @@ def _parse_bytes(raw: bytes, source: str) -> dict[str, Any]:
         else:
             data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise WorldFileError(source, "(syntax)", str(exc)) from exc
+        kind = "JSON" if source.endswith(".json") else "TOML"
+        raise WorldFileError(source, "", f"not valid {kind}: {exc}") from exc
     if not isinstance(data, dict):
-        raise WorldFileError(source, "(top level)", "expected a table/object")
+        raise WorldFileError(source, "", "the top level is not a table/object")
     return data
 
 
@@ -156,9 +169,13 @@ def _materials(top: _Reader) -> dict[str, dict[str, float]]:
             "density": r.number("density", _DEFAULT_MATERIAL["density"], positive=True),
             "restitution": r.number("restitution", 0.0, non_negative=True),
             "friction": r.number("friction", 0.5, non_negative=True),
+            "rolling_resistance": r.number("rolling_resistance",
+                                           _DEFAULT_MATERIAL["rolling_resistance"],
+                                           non_negative=True),
         }
-        if mats[name]["restitution"] > 1.0:
-            r.fail("restitution", "must be at most 1")
+        for key in ("restitution", "rolling_resistance"):
+            if mats[name][key] > 1.0:
+                r.fail(key, "must be at most 1")
     return mats
 
 
@@ -228,6 +245,8 @@ def _add_body(world: World, r: _Reader, mats: dict[str, dict[str, float]],
         mass=mass,
         restitution=r.number("restitution", mat["restitution"], non_negative=True),
         friction=r.number("friction", mat["friction"], non_negative=True),
+        rolling_resistance=r.number("rolling_resistance", mat["rolling_resistance"],
+                                    non_negative=True),
         linear_velocity=r.vector("velocity", 3, (0.0, 0.0, 0.0)),
         angular_velocity=r.vector("angular_velocity", 3, (0.0, 0.0, 0.0)),
         group=r.integer("group", 1),
@@ -263,6 +282,23 @@ def _rooms_and_portals(top: _Reader) -> tuple[list[Room], list[Portal]]:
     return rooms, portals
 
 
+def _boundary(top: _Reader, world: World) -> Boundary | None:
+    """The file's ``[boundary]`` (None without one: LoadedWorld derives it); every body must
+    start inside it."""
+    if not top.has("boundary"):
+        return None
+    r = _Reader(top.source, "boundary", top.table["boundary"])
+    boundary = Boundary(r.vector("min", 3), r.vector("max", 3))
+    if np.any(boundary.max <= boundary.min):
+        r.fail("max", "must be greater than min on every axis")
+    outside = np.flatnonzero(boundary.outside(world.position))
+    if outside.shape[0]:  # rows are the file's bodies in order: nothing was removed yet
+        top.fail(f"bodies[{outside[0]}].position",
+                 f"{world.position[outside[0]].tolist()} lies outside the boundary "
+                 f"{boundary.describe()}")
+    return boundary
+
+
 def parse_world(raw: bytes, source: str, base: Path | None = None) -> LoadedWorld:
     """Build a world from file contents; ``source`` names the file in error messages."""
     top = _Reader(source, "", _parse_bytes(raw, source))
@@ -281,7 +317,8 @@ def parse_world(raw: bytes, source: str, base: Path | None = None) -> LoadedWorl
                 r.fail("name", f"duplicate body name {r.table['name']!r}")
             bodies[r.table["name"]] = body_id
     rooms, portals = _rooms_and_portals(top)
-    return LoadedWorld(world, top.text("name", Path(source).stem), source, rooms, portals, bodies)
+    return LoadedWorld(world, top.text("name", Path(source).stem), source, rooms, portals, bodies,
+                       _boundary(top, world))
 
 
 def load_world(path: str | Path) -> LoadedWorld:
@@ -290,7 +327,7 @@ def load_world(path: str | Path) -> LoadedWorld:
     try:
         raw = path.read_bytes()
     except OSError as exc:
-        raise WorldFileError(str(path), "(file)", f"cannot read: {exc.strerror}") from exc
+        raise WorldFileError(str(path), "", f"cannot read: {exc.strerror}") from exc
     return parse_world(raw, str(path), path.parent)
 
 

@@ -156,5 +156,5 @@ def test_json_world_and_syntax_error(tmp_path: Path) -> None:
                        {"shape": "box", "half_extents": [1, 1, 1], "position": [0, 0, 1]}]}
     loaded = load_world(_write(tmp_path, json.dumps(data), "w.json"))
     assert loaded.world.count == 2
-    with pytest.raises(WorldFileError, match="syntax"):
+    with pytest.raises(WorldFileError, match=r"bad\.toml: not valid TOML: "):
         load_world(_write(tmp_path, "bodies = [", "bad.toml"))
