@@ -18,6 +18,14 @@ import numpy as np
 from dve.interest_mgmt.building import Building, building_from_world
 from dve.protocol.batch import ESPDU_SIZE
 from dve.protocol.codec import AnyPdu
+from dve.protocol.enums import (
+    AcknowledgeFlag,
+    AcknowledgeResponseFlag,
+    CollisionType,
+    EntityKind,
+    StopFreezeReason,
+    TransferRole,
+)
 from dve.protocol.extension import (
     GonePdu,
     HapticStatePdu,
@@ -28,7 +36,7 @@ from dve.protocol.extension import (
     TrackerStatePdu,
     WelcomePdu,
 )
-from dve.protocol.header import PduHeader, dis_timestamp
+from dve.protocol.header import PduHeader, dis_timestamp, with_timestamp
 from dve.protocol.pdus import (
     AcknowledgePdu,
     CollisionPdu,
@@ -57,9 +65,9 @@ from dve.sim.events import CollisionEvents
 from dve.sim.orientation import euler_to_quat
 
 from .auth import RateLimit, TokenBucket
-from .avatars import AvatarTable
+from .avatars import AvatarTable, heading
 from .config import ServerSettings
-from .entities import KIND_LIFEFORM, EntityLimitError, EntityTable, Identity, Thresholds
+from .entities import EntityLimitError, EntityTable, Identity, Thresholds
 from .group_keys import GroupKeySchedule
 from .haptics import HapticTools
 from .metrics import ServerMetrics
@@ -69,11 +77,6 @@ from .reliability import SESSION_CHANNEL, EventChannel
 from .sessions import Session, SessionLimitError, SessionTable
 from .snapshot import late_join_frames
 
-#: DIS Acknowledge flag for Transfer Ownership, and response flags.
-ACK_TRANSFER = 5
-ABLE_TO_COMPLY, UNABLE_TO_COMPLY = 1, 2
-TRANSFER_REQUEST, TRANSFER_GRANTED, TRANSFER_RELEASE = 1, 2, 3
-STOP_REASON_TERMINATION = 2
 #: Where avatars appear: rows of slots along the yard, one slot per site, further rows
 #: southwards (-y), so hundreds of avatars never stand inside each other (overlapping
 #: capsules cost the physics a contact pair each, every tick).
@@ -86,8 +89,8 @@ HAND_RADIUS = 0.08
 #: (a PDU holds at most 64 sensors; ``dve tracker`` numbers them from 0).
 HAND_SENSORS = (1, 2)
 TRACKER_SENSOR_IDS = range(64)
-#: Metres (or m/s) from the origin beyond which a body has left the world: client input
-#: past it is refused, and bodies that fly past it (or turn non-finite) are removed.
+#: Metres (or m/s) from the origin beyond which client input is refused, and the speed
+#: past which a body is removed (positions: the world's boundary, ``LoadedWorld.boundary``).
 WORLD_LIMIT = 1.0e5
 
 
@@ -100,10 +103,16 @@ class Outbox:
     events: list[bytes] = field(default_factory=list)
     #: PDUs queued outside ``multicast`` by type (events, replies, relayed), for the metrics
     kinds: collections.Counter[str] = field(default_factory=collections.Counter)
+    #: The DIS timestamp given to replies built without one (the extension PDUs)
+    timestamp: int = 0
 
     def reply(self, address: Address, *pdus: AnyPdu) -> None:
-        self.unicast.append((address, [b"".join(p.encode() for p in pdus)]))
+        self.unicast.append((address, [b"".join(self._stamped(p) for p in pdus)]))
         self.kinds.update(type(p).__name__ for p in pdus)
+
+    def _stamped(self, pdu: AnyPdu) -> bytes:
+        encoded = pdu.encode()
+        return encoded if pdu.header.timestamp else with_timestamp(encoded, self.timestamp)
 
     def event(self, datagram: bytes, pdu: AnyPdu) -> None:
         self.events.append(datagram)
@@ -195,7 +204,7 @@ class Server:
         #: The rows :meth:`advance` published early and their datagrams, for :meth:`publish`
         self._early: tuple[PublishDecision, list[Outgoing]] = (NO_DECISION, [])
         self.group_relays: list[Session] = []  # relayed by the groups they name (no avatar)
-        self.pending = Outbox()
+        self.pending = Outbox(timestamp=self._header().timestamp)
         #: Where the late-join snapshot is served (the daemon sets the bound port).
         self.world_url = f"tcp://{settings.iface}:{settings.snapshot_port}"
         #: ``HOST:PORT`` the multicast leaves from (the daemon sets its sender's address).
@@ -371,7 +380,10 @@ class Server:
         return True
 
     def tracker_state(self, session: Session, pdu: TrackerStatePdu) -> bool:
-        """Sensor 0 drives the avatar, sensors 1 and 2 its hands (made on first report)."""
+        """Sensor 0 drives the avatar, sensors 1 and 2 its hands (made on first report).
+
+        The head sensor gives the avatar its position and only its heading: the body stays
+        upright (:func:`~dve.server.avatars.heading`)."""
         body = self.table.body_of(pdu.entity_id)
         if body is None or body != session.avatar:
             return False
@@ -379,18 +391,19 @@ class Server:
         for sensor in used:  # all checked before any is applied
             _check_within(sensor.position, "tracker position")
         for sensor in used:
+            orientation = sensor.orientation
             if sensor.sensor == 0:
-                driven = body
+                driven, orientation = body, tuple(heading(orientation))
             else:
                 driven = session.hands.get(sensor.sensor)
                 if driven is None:
                     driven = self.table.add_body(sphere(HAND_RADIUS), sensor.position,
-                                                 BodyKind.KINEMATIC, KIND_LIFEFORM,
+                                                 BodyKind.KINEMATIC, EntityKind.LIFE_FORM,
                                                  f"{session.name[:6]}-hand{sensor.sensor}")
                     session.hands[sensor.sensor] = driven
                     self.avatars.add(driven)
                     self._announce_created(driven)
-            self.avatars.track(driven, sensor.position, sensor.orientation)
+            self.avatars.track(driven, sensor.position, orientation)
         return True
 
     def haptic_state(self, session: Session, pdu: HapticStatePdu) -> None:
@@ -402,11 +415,11 @@ class Server:
             self._announce_created(created)
 
     def chat(self, session: Session, pdu: SignalPdu) -> bool:
-        """Announce a client's Signal (text chat) unchanged as an event, if it speaks as its
-        own avatar."""
+        """Announce a client's Signal (text chat) as an event, if it speaks as its own avatar;
+        stamped with the server's time like every event on the session group."""
         if session.avatar is None or self.table.body_of(pdu.entity_id) != session.avatar:
             return False
-        self.emit(pdu)
+        self.emit(pdu.replace(header=self._header()))
         return True
 
     def owned_state(self, session: Session, pdu: EntityStatePdu) -> bool:
@@ -427,17 +440,17 @@ class Server:
         """Grant, refuse or take back ownership (the Mu3D lock)."""
         body = self.table.body_of(pdu.transfer_entity_id)
         ok, why = False, "unknown_entity" if body is None else "bad_transfer_type"
-        if (body is not None and pdu.transfer_type == TRANSFER_REQUEST
+        if (body is not None and pdu.transfer_type == TransferRole.REQUEST
                 and body not in session.owned
                 and len(session.owned) >= self.settings.max_owned_per_session):
             why = "owned_limit"  # a bound on what one session can lock away from everyone
-        elif body is not None and pdu.transfer_type == TRANSFER_REQUEST:
+        elif body is not None and pdu.transfer_type == TransferRole.REQUEST:
             grant = self.ownership.request(body, session.site)
             ok, why = grant.granted, grant.reason
             if ok and body not in session.owned:
                 session.owned.add(body)
                 self._announce_owner(body, self.client_id(session))
-        elif body is not None and pdu.transfer_type == TRANSFER_RELEASE:
+        elif body is not None and pdu.transfer_type == TransferRole.RELEASE:
             ok, why = self.ownership.release(body, session.site), "not_the_owner"
             if ok:
                 session.owned.discard(body)
@@ -446,15 +459,16 @@ class Server:
             self.metrics.reject(f"ownership_{why}")
         return AcknowledgePdu(header=self._header(), originating_id=self.server_id,
                               receiving_id=self.client_id(session),
-                              acknowledge_flag=ACK_TRANSFER,
-                              response_flag=ABLE_TO_COMPLY if ok else UNABLE_TO_COMPLY,
+                              acknowledge_flag=AcknowledgeFlag.TRANSFER_OWNERSHIP,
+                              response_flag=AcknowledgeResponseFlag.ABLE_TO_COMPLY if ok
+                              else AcknowledgeResponseFlag.UNABLE_TO_COMPLY,
                               request_id=pdu.request_id)
 
     def _announce_owner(self, body: int, owner: EntityId) -> None:
         self.emit(TransferOwnershipPdu(
             header=self._header(), originating_id=self.server_id, receiving_id=owner,
             request_id=self._next_request(), required_reliability_service=0,
-            transfer_type=TRANSFER_GRANTED, transfer_entity_id=self.table.entity_id(body)))
+            transfer_type=TransferRole.ANNOUNCE, transfer_entity_id=self.table.entity_id(body)))
 
     def nack(self, session: Session, pdu: NackPdu, now: float) -> None:
         """Answer a Nack by unicast to the session's own address (never one a PDU names),
@@ -516,14 +530,14 @@ class Server:
         """
         dt = self.settings.tick_period
         events = []
+        self.haptics.apply(self.world)  # the latest HapticState of each tool
         for _ in range(physics_steps):
             self.avatars.apply(self.world, dt, self.settings.max_avatar_speed)
             result: StepResult = step(self.world, dt)
             if len(result.events):
                 events.append(result.events)
-            pushed = self.haptics.pushed(self.world, result, self.world.time)
+            pushed, feedback = self.haptics.contacts(self.world, result, self.world.time)
             self.table.discontinuous[pushed] = True
-            feedback = self.haptics.feedback(self.world, result, self.world.time)
             for token, pdu in feedback:
                 session = self.sessions.get(token)
                 if session is not None:
@@ -572,14 +586,20 @@ class Server:
                                            for d in o.datagrams])
 
     def _cull(self) -> None:
-        """Remove server-owned bodies that left the world or went non-finite (a sim fault
-        must not stop publishing for everyone)."""
+        """Remove server-owned bodies that left the world's boundary (``[boundary]`` of the
+        world file, or the box derived from its extent), move faster than ``WORLD_LIMIT`` or
+        went non-finite (a sim fault must not stop publishing for everyone).
+
+        Removed, not parked: Remove Entity is how DIS says an entity left the exercise, and
+        every client, the recorder and the snapshots already handle it; a parked body would
+        be a teleport clients see as a jump, in a place no client looks, still costing a
+        row and heartbeats every tick. Bodies driven by a session are the client's."""
         w = self.world
-        extent = max(np.abs(w.position).max(initial=0.0), np.abs(w.linear_velocity).max(
-            initial=0.0))
-        if extent <= WORLD_LIMIT and np.isfinite(w.orientation.sum()):
-            return  # the common case: one reduction per column, no per-row masks
-        bad = ~(np.abs(w.position) <= WORLD_LIMIT).all(axis=1)
+        boundary = self.loaded.boundary
+        if (boundary.holds(w.position) and np.abs(w.linear_velocity).max(initial=0.0)
+                <= WORLD_LIMIT and np.isfinite(w.orientation.sum())):
+            return  # the common case: a few reductions per column, no per-row masks
+        bad = boundary.outside(w.position)
         bad |= ~(np.abs(w.linear_velocity) <= WORLD_LIMIT).all(axis=1)
         bad |= ~np.isfinite(w.orientation).all(axis=1)
         if not bad.any():
@@ -619,7 +639,7 @@ class Server:
                 colliding_entity_id=self.table.entity_id(b),
                 event_id=EventId(self.identity.site, self.identity.application,
                                  self.events.next_sequence & 0xFFFF),
-                collision_type=1, velocity=Vector3Float(*velocity), mass=m,
+                collision_type=CollisionType.ELASTIC, velocity=Vector3Float(*velocity), mass=m,
                 location=Vector3Float(*location)))
 
     # ------------------------------------------------------------------ snapshots
@@ -644,7 +664,7 @@ class Server:
     def take_pending(self) -> Outbox:
         """The queued datagrams, with the events copied by unicast to every client that
         cannot receive multicast (the relay covers the session group too)."""
-        outbox, self.pending = self.pending, Outbox()
+        outbox, self.pending = self.pending, Outbox(timestamp=self._header().timestamp)
         if outbox.events:
             relayed = [s.address for s in self.sessions if not s.multicast]
             outbox.unicast.extend((address, list(outbox.events)) for address in relayed)
@@ -655,5 +675,5 @@ class Server:
         """Announce shutdown on the session group (an event: sequenced like the others)."""
         self.emit(StopFreezePdu(header=self._header(), originating_id=self.server_id,
                                 receiving_id=EntityId(0xFFFF, 0xFFFF, 0xFFFF),
-                                reason=STOP_REASON_TERMINATION, frozen_behavior=0,
+                                reason=StopFreezeReason.TERMINATION, frozen_behavior=0,
                                 request_id=self._next_request()))

@@ -11,7 +11,27 @@ import numpy as np
 
 from dve.sim import World, quat
 
+_X = np.array([1.0, 0.0, 0.0])
 _Z = np.array([0.0, 0.0, 1.0])
+
+
+def heading(orientation: tuple[float, float, float, float]) -> np.ndarray:
+    """The yaw of a head pose, as a quaternion about world z.
+
+    A head tracker drives a standing body: the avatar's capsule is what collides and what
+    every client draws, so it turns with the head's heading (where its forward +x axis
+    points on the ground) and stays upright; a nod or a tilt is the head's, not the body's.
+    """
+    q = np.asarray(orientation, float)
+    norm = np.linalg.norm(q)
+    if norm < 1e-9:
+        return quat.IDENTITY.copy()
+    q = q / norm
+    forward = quat.rotate(q, _X)
+    if np.hypot(forward[0], forward[1]) < 1e-6:
+        crown = quat.rotate(q, _Z)  # looking straight down (up), the crown points ahead (back)
+        forward = crown if forward[2] < 0 else -crown
+    return quat.from_axis_angle(_Z, float(np.arctan2(forward[1], forward[0])))
 
 
 class AvatarTable:

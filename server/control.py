@@ -161,6 +161,10 @@ class ControlHandler:
             raise AuthRejected("no_entity_numbers") from None
         if not repeated:
             self.used_cookies.add(pdu.cookie, now)
+            # one line per admitted session (Joins share the anonymous budget, so a flood
+            # cannot flood the log); ascii() keeps a hostile name on one line
+            self.log.log.info("client_joined", site=welcome.site, name=ascii(pdu.client_name),
+                              source=f"{address[0]}:{address[1]}")
         server.pending.reply(address, welcome)
 
     def _count_in(self, pdu: AnyPdu) -> None:

@@ -65,7 +65,12 @@ class ControlPort:
 
     @classmethod
     async def open(cls, port: int, host: str, recv_buffer: int, limit: int) -> ControlPort:
-        sock = open_unicast_socket(port, host, recv_buffer)
+        return await cls.on(open_unicast_socket(port, host, recv_buffer), limit)
+
+    @classmethod
+    async def on(cls, sock: socket.socket, limit: int) -> ControlPort:
+        """Serve on a UDP socket bound already (the server binds before it loads the
+        world); the port owns it from here, closed with it or on a failure."""
         loop = asyncio.get_running_loop()
         try:
             transport, queue = await loop.create_datagram_endpoint(lambda: _Queue(limit),

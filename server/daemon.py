@@ -49,6 +49,7 @@ from .disk_snapshot import (
     write_atomic,
 )
 from .entities import EntityLimitError
+from .listening import ListeningSockets, PortUnavailable
 from .logs import EventLog, RateLimitedLog, configure
 from .metrics import ServerMetrics
 from .reliability import SESSION_CHANNEL
@@ -96,14 +97,22 @@ class Daemon:
         self.settings = settings
         self.log = log
         self.reload_sources = reload_sources
-        loaded, world_hash = load_server_world(settings.world)
-        self.scope = SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT)
-        folder = Path(settings.snapshot_dir) if settings.snapshot_dir else None
-        first_sequence = 1
-        if settings.restore and folder is not None:
-            first_sequence = self._restore(loaded.world, folder)
-        self.series = SnapshotSeries(folder) if folder is not None else None
-        self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
+        # first: a port in use fails the start at once, not after the world loaded
+        self.sockets = ListeningSockets.bind(settings.iface, settings.control_port,
+                                             settings.snapshot_port, settings.metrics_port,
+                                             CONTROL_RECV_BUFFER)
+        try:
+            loaded, world_hash = load_server_world(settings.world)
+            self.scope = SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT)
+            folder = Path(settings.snapshot_dir) if settings.snapshot_dir else None
+            first_sequence = 1
+            if settings.restore and folder is not None:
+                first_sequence = self._restore(loaded.world, folder)
+            self.series = SnapshotSeries(folder) if folder is not None else None
+            self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
+        except BaseException:
+            self.sockets.close()
+            raise
         self.loop: TickLoop | None = None
         self._writing: asyncio.Future[Path] | None = None
 
@@ -182,14 +191,13 @@ class Daemon:
     async def serve(self) -> None:
         s = self.settings
         server = self.server
-        control = await ControlPort.open(s.control_port, s.iface, CONTROL_RECV_BUFFER,
-                                         CONTROL_QUEUE_LIMIT)
+        control = await ControlPort.on(self.sockets.control, CONTROL_QUEUE_LIMIT)
         sender = await MulticastSender.open(MulticastConfig(
             group=s.group_base, port=s.port, interface=s.iface, ttl=s.ttl, allow_ttl=s.ttl > 0))
         service = LateJoinService(server.late_join, server.metrics.reject)
-        tcp = await asyncio.start_server(service.handle, s.iface, s.snapshot_port)
-        stop_metrics = (await server.metrics.serve(s.iface, s.metrics_port) if s.metrics_port
-                        else None)
+        tcp = await asyncio.start_server(service.handle, sock=self.sockets.snapshots)
+        stop_metrics = (await server.metrics.serve(s.iface, s.metrics_port, self.sockets.metrics)
+                        if self.sockets.metrics is not None else None)
         handler = ControlHandler(server, RateLimitedLog(self.log), time.monotonic())
         self.loop = tick = TickLoop(server, control, sender, self.log, handler)
         tick.on_housekeeping.append(self._periodic_snapshot())
@@ -249,9 +257,20 @@ def run(config_file: str | None, flags: Mapping[str, Any],
     pidfile = Path(settings.pidfile) if settings.pidfile else None
     try:
         daemon = Daemon(settings, log, lambda: load_settings(config_file, os.environ, flags))
+    except PortUnavailable as exc:
+        log.error("cannot_start", error=str(exc))
+        return EXIT_FAILURE
+    except WorldFileError as exc:
+        print(f"dve server: world error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (EntityLimitError, SnapshotError, ConfigError) as exc:
+        log.error("cannot_start", error=str(exc))
+        return EXIT_CONFIG
+    try:
         if pidfile is not None:
             _write_pidfile(pidfile)
-    except (WorldFileError, EntityLimitError, SnapshotError, PidfileError, ConfigError) as exc:
+    except PidfileError as exc:
+        daemon.sockets.close()
         log.error("cannot_start", error=str(exc))
         return EXIT_CONFIG
     try:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dve.protocol.batch import EntityStateBatch
+from dve.protocol.enums import EntityKind
 from dve.protocol.header import TIMESTAMP_UNIT_S
 from dve.protocol.records import EntityId
 from dve.sim import BodyKind, Shape, World, capsule
@@ -32,8 +33,6 @@ from dve.sim.orientation import quat_to_euler
 
 from .id_pool import IdPool
 
-#: DIS entity kinds (SISO-REF-010): platform, lifeform, cultural feature.
-KIND_PLATFORM, KIND_LIFEFORM, KIND_CULTURAL = 1, 3, 9
 AVATAR_RADIUS = 0.3
 AVATAR_HALF_LENGTH = 0.6
 MAX_ENTITY_NUMBER = 65534
@@ -92,7 +91,8 @@ class EntityTable:
             candidates=DEFAULT_CANDIDATES if adaptive else (),
             **self._threshold_args(),
         )
-        self.entity_kind = np.where(kind == BodyKind.STATIC, KIND_CULTURAL, KIND_PLATFORM)
+        self.entity_kind = np.where(kind == BodyKind.STATIC, EntityKind.CULTURAL_FEATURE,
+                                    EntityKind.PLATFORM)
         self.marking = np.zeros(world.count, "S11")
         names = {v: k for k, v in world.names.items()}
         for body_id, name in names.items():
@@ -140,9 +140,9 @@ class EntityTable:
     def add_avatar(self, position: np.ndarray, name: str) -> int:
         """A kinematic capsule standing at ``position``; returns its world id."""
         return self.add_body(capsule(AVATAR_RADIUS, AVATAR_HALF_LENGTH), position,
-                             BodyKind.KINEMATIC, KIND_LIFEFORM, name)
+                             BodyKind.KINEMATIC, EntityKind.LIFE_FORM, name)
 
-    def add_body(self, shape: Shape, position: np.ndarray, kind: BodyKind, entity_kind: int,
+    def add_body(self, shape: Shape, position: np.ndarray, kind: BodyKind, entity_kind: EntityKind,
                  name: str, mass: float | None = None) -> int:
         """One body in the world and the publisher alike; returns its world id. Raises
         :class:`EntityLimitError` (and adds nothing) when no entity number is free."""

@@ -6,6 +6,7 @@ Everything is counted in bulk (``inc(n)`` once per tick or per datagram), never 
 from __future__ import annotations
 
 import collections
+import socket
 import time
 from collections.abc import Awaitable, Callable
 
@@ -66,10 +67,12 @@ class ServerMetrics:
         self._rate_mark = (time.monotonic(), collections.Counter[str]())
         self.rates: dict[str, float] = {}
 
-    async def serve(self, host: str, port: int) -> Callable[[], Awaitable[None]]:
-        """Expose /metrics over HTTP on the running loop (no threads); returns its stop."""
+    async def serve(self, host: str, port: int, sock: socket.socket | None = None
+                    ) -> Callable[[], Awaitable[None]]:
+        """Expose /metrics over HTTP on the running loop (no threads), on ``host:port`` or
+        the bound ``sock``; returns its stop."""
         endpoint = MetricsEndpoint(self.registry, lambda: self.reject("metrics_connection_evicted"))
-        await endpoint.start(host, port)
+        await endpoint.start(host, port, sock)
         return endpoint.stop
 
     # ------------------------------------------------------------------ counting

@@ -16,6 +16,7 @@ on the loop, with bounds on everything a peer controls:
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from collections.abc import Awaitable, Callable
 
@@ -69,9 +70,13 @@ class MetricsEndpoint:
         response.force_close()
         return response
 
-    async def start(self, host: str, port: int) -> None:
+    async def start(self, host: str, port: int, sock: socket.socket | None = None) -> None:
+        """Listen on ``host:port``, or on ``sock`` (a listening socket bound already)."""
         loop = asyncio.get_running_loop()
-        self._listener = await loop.create_server(self._server, host, port)
+        if sock is not None:
+            self._listener = await loop.create_server(self._server, sock=sock)
+        else:
+            self._listener = await loop.create_server(self._server, host, port)
 
     async def stop(self) -> None:
         if self._listener is not None:

@@ -7,6 +7,7 @@ clients when sending; rows are never visited one by one.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -71,6 +72,8 @@ class Publisher:
         self.manager = InterestManager(config, building, self.subscribers)
         self._profile: AwarenessProfile | None = None
         self.last: TickResult | None = None
+        #: The positions and orientations ``last`` was computed from (see :meth:`groups`).
+        self._seen: tuple[np.ndarray, np.ndarray] | None = None
         self._endpoints: dict[int, tuple[str, int]] = {}  # group -> (address, port)
 
     def _endpoint(self, group: int) -> tuple[str, int]:
@@ -85,6 +88,7 @@ class Publisher:
         if not np.array_equal(rows, self.subscribers):
             self.subscribers = rows
             self.manager = InterestManager(self.config, self.building, rows)
+            self._seen = None
 
     def _profile_for(self, n: int) -> AwarenessProfile:
         if self._profile is None or self._profile.n != n:
@@ -94,14 +98,26 @@ class Publisher:
     def groups(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
         """The group each of ``rows`` publishes to. The whole world goes through interest
         management every tick: it is stateful (incremental groups, crowded cells split by
-        counts), so it must see every entity, not only those that publish."""
+        counts), so it must see every entity, not only those that publish. When no entity
+        moved or turned since the last tick, the last tick's answer stands (an update with
+        the same input changes no state and finds no group to join or leave)."""
         w = table.world
-        self.last = self.manager.update(w.position, w.orientation, self._profile_for(w.count))
+        seen = self._seen
+        if (seen is not None and self.last is not None and np.array_equal(seen[0], w.position)
+                and np.array_equal(seen[1], w.orientation)):
+            self.last = dataclasses.replace(self.last,
+                                            changes=self.manager.membership.unchanged())
+        else:
+            self.last = self.manager.update(w.position, w.orientation,
+                                            self._profile_for(w.count))
+            self._seen = (w.position.copy(), w.orientation.copy())
         return self.last.publish_group[rows]
 
     def groups_now(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
         """The group each of ``rows`` publishes to, without a whole-world pass: for the
         few rows published ahead of :meth:`groups` (see ``Server.advance``)."""
+        if not len(rows):  # the usual case: no intent applied this tick
+            return np.zeros(0, np.int64)
         return self.manager.groups_at(table.world.position[rows])
 
     def multicast(self, table: EntityTable, decision: PublishDecision,

@@ -1,9 +1,10 @@
 """Event sequencing and recovery (the seed's DWTP daemons, §10.2.5).
 
-Every event PDU travels in one datagram behind an EventSequence PDU carrying its channel and
-sequence number (docs/SESSION_PROTOCOL.md). The channel keeps the last ``window`` datagrams,
-so a Nack can be answered with the very bytes that were multicast, or with Gone for what
-has fallen out of the window.
+Every event PDU travels in one datagram followed by an EventSequence PDU carrying its channel
+and sequence number (:mod:`dve.protocol.event_datagram`, docs/SESSION_PROTOCOL.md): the
+standard PDU first, so Wireshark and one-PDU-per-datagram DIS receivers see it. The channel
+keeps the last ``window`` datagrams, so a Nack can be answered with the very bytes that were
+multicast, or with Gone for what has fallen out of the window.
 
 A Nack is tiny and its answer is not, so answers are budgeted in bytes (the caller's token
 buckets): overlapping ranges are merged first (each kept event is resent at most once per
@@ -19,6 +20,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from dve.protocol.codec import AnyPdu
+from dve.protocol.event_datagram import event_datagram
 from dve.protocol.extension import EventSequencePdu, GonePdu
 from dve.protocol.header import PduHeader
 
@@ -84,9 +86,10 @@ class EventChannel:
         """Number an event PDU and return the datagram that carries it."""
         sequence = self.next_sequence
         self.next_sequence += 1
-        header = EventSequencePdu(header=PduHeader(exercise_id=self.exercise),
-                                  channel=self.channel, sequence=sequence)
-        datagram = header.encode() + pdu.encode()
+        tag = EventSequencePdu(header=PduHeader(exercise_id=self.exercise,
+                                                timestamp=pdu.header.timestamp),
+                               channel=self.channel, sequence=sequence)
+        datagram = event_datagram(pdu.encode(), tag)
         self._kept.append(datagram)
         self._offset.append(self._emitted)
         self._emitted += len(datagram)

@@ -6,6 +6,10 @@ inside one tick that publishes once, so the expensive part per wall-clock tick s
 publication. If the server is further behind than that, the missing wall time is let go
 (counted): simulated time then runs slower than the wall clock but never jumps, and dt
 never grows.
+
+Each stage of a tick (drain, advance, publish, send) is timed with ``perf_counter``; when the
+tick rate stays below 90 % of its target for 5 s the log says so, naming the stage that took
+the time (:mod:`.tick_watch`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from .app import Outbox, Server
 from .control import ControlHandler
 from .control_port import ControlPort
 from .logs import EventLog
+from .tick_watch import TickWatch
 
 MAX_CATCHUP = 4
 HOUSEKEEPING_S = 1.0
@@ -72,6 +77,7 @@ class TickLoop:
         self._last_housekeeping = time.monotonic()
         self._socket_dropped = self._socket_errors = 0
         self.on_housekeeping: list[Callable[[float], None]] = []
+        self.watch = TickWatch(server.settings.tick_hz)
         if server.group_keys is not None:  # rotation to the second is close enough
             self.on_housekeeping.append(server.group_keys.advance)
 
@@ -143,9 +149,20 @@ class TickLoop:
             schedule = plan(now, deadline, period)
             started = time.perf_counter()
             self.drain(now)
-            await self.send(server.advance(schedule.steps, wall=now))  # intents answered
-            await self.send(server.publish(wall=now))
-            spent = time.perf_counter() - started
+            drained = time.perf_counter()
+            advanced = server.advance(schedule.steps, wall=now)
+            advance_end = time.perf_counter()
+            await self.send(advanced)  # intents answered
+            sent_early = time.perf_counter()
+            published = server.publish(wall=now)
+            publish_end = time.perf_counter()
+            await self.send(published)
+            ended = time.perf_counter()
+            spent = ended - started
+            self._watch_tick(ended, {
+                "drain": drained - started, "advance": advance_end - drained,
+                "publish": publish_end - sent_early,
+                "send": (sent_early - advance_end) + (ended - publish_end)})
             metrics.tick(spent)
             if schedule.steps > 1:
                 metrics.catchup_steps.inc(schedule.steps - 1)
@@ -158,6 +175,12 @@ class TickLoop:
             if now - self._last_housekeeping >= HOUSEKEEPING_S:
                 self._last_housekeeping = now
                 self.housekeeping(now)
+
+    def _watch_tick(self, ended: float, stages: dict[str, float]) -> None:
+        """Warn (at most every ``REPEAT_S``) when the tick rate stays below its target."""
+        behind = self.watch.record(ended, stages)
+        if behind is not None:
+            self.log.warning("tick_falling_behind", **behind.fields())
 
     def housekeeping(self, now: float) -> None:
         """Once a second: time-outs, rates, periodic jobs."""

@@ -25,6 +25,7 @@ from dve.client.session import Session as ClientSession
 from dve.client.session import join_bytes
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode, decode_datagram
+from dve.protocol.enums import TransferRole
 from dve.protocol.extension import (
     HapticStatePdu,
     JoinChallengePdu,
@@ -85,7 +86,7 @@ class Harness:
     def take(self, address: tuple[str, int]) -> list[AnyPdu]:
         """Replies to ``address`` queued so far (events are kept in :attr:`events`)."""
         outbox = self.server.take_pending()
-        self.events += [decode_datagram(e)[1] for e in outbox.events]
+        self.events += [decode_datagram(e)[0] for e in outbox.events]  # event, then its tag
         return [p for to, datagrams in outbox.unicast if to == address
                 for d in datagrams for p in decode_datagram(d)]
 
@@ -337,7 +338,8 @@ def test_nothing_is_dispatched_after_leave_and_leave_releases_everything() -> No
     welcome = h.join(client, HOME, 0.0)
     crate = h.server.table.entity_id(h.server.world.names["crate-haptic"])
     me = EntityId(welcome.site, welcome.application, 0)
-    request = TransferOwnershipPdu(originating_id=me, receiving_id=me, transfer_type=1,
+    request = TransferOwnershipPdu(originating_id=me, receiving_id=me,
+                                   transfer_type=TransferRole.REQUEST,
                                    transfer_entity_id=crate).encode()
     leave = LeavePdu(session_token=welcome.session_token).encode()
     replies = h.send(client.seal([request, leave, request]), HOME, 0.1)

@@ -27,6 +27,7 @@ from dve.client.replayer import Replayer, ReplayOptions
 from dve.protocol.auth import sign
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.codec import decode_datagram
+from dve.protocol.event_datagram import event_datagram
 from dve.protocol.extension import EventSequencePdu, StatusReportPdu, StatusRequestPdu
 from dve.protocol.group_auth import GroupKey, GroupSealer, GroupVerifier, strip_trailer
 from dve.protocol.pdus import RemoveEntityPdu, SignalPdu, StopFreezePdu
@@ -100,7 +101,7 @@ def _forged_state(key: int, where: tuple[float, float, float]) -> bytes:
 
 
 def _event(sequence: int, pdu: object) -> bytes:
-    return EventSequencePdu(channel=0, sequence=sequence).encode() + pdu.encode()
+    return event_datagram(pdu.encode(), EventSequencePdu(channel=0, sequence=sequence))
 
 
 def _position(client: Client, key: int) -> np.ndarray | None:
@@ -305,7 +306,7 @@ async def test_with_a_secret_every_multicast_datagram_is_sealed_within_1400_byte
                 while time.monotonic() < until and len(got) < 2000:
                     with contextlib.suppress(TimeoutError):
                         got.append(await asyncio.wait_for(tap.recv(), 1.0))
-            check = GroupVerifier(watcher.session.trust.verifier.ring)
+                check = GroupVerifier(watcher.session.trust.verifier.ring)  # while joined
             bodies = [check.open(data, "all groups") for data, _ in got]  # one counter
             assert all(len(data) <= 1400 for data, _ in got)
             assert max(len(data) for data, _ in got) > 1300  # full bundles: 9 PDUs + trailer

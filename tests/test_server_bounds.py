@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dve.protocol.enums import TransferRole
 from dve.protocol.extension import HapticStatePdu, TrackerSensor, TrackerStatePdu
 from dve.protocol.pdus import TransferOwnershipPdu
 from dve.server.app import HAND_SENSORS, InvalidSensor, Server, load_server_world
@@ -97,13 +98,15 @@ def test_owned_objects_are_bounded_per_session(world_source) -> None:
     server, session = _server(world_source, max_owned_per_session=3)
     dynamic = [int(b) for b in server.world.id[server.world.kind == BodyKind.DYNAMIC]]
     acks = [server.transfer(session, TransferOwnershipPdu(
-        transfer_type=1, request_id=i, transfer_entity_id=server.table.entity_id(body)))
+        transfer_type=TransferRole.REQUEST, request_id=i,
+        transfer_entity_id=server.table.entity_id(body)))
         for i, body in enumerate(dynamic[:5])]
     assert [a.response_flag for a in acks] == [1, 1, 1, 2, 2]
     assert len(session.owned) == 3
     assert server.metrics.totals["rejects_ownership_owned_limit"] == 2
     again = server.transfer(session, TransferOwnershipPdu(  # what it owns stays granted
-        transfer_type=1, request_id=9, transfer_entity_id=server.table.entity_id(dynamic[0])))
+        transfer_type=TransferRole.REQUEST, request_id=9,
+        transfer_entity_id=server.table.entity_id(dynamic[0])))
     assert again.response_flag == 1
 
 

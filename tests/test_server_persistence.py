@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from dve.protocol.enums import TransferRole, TransferType
 from dve.protocol.pdus import AcknowledgePdu, StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId, Vector3Double, Vector3Float
 from dve.server.app import WORLD_LIMIT, load_server_world
@@ -16,7 +17,7 @@ pytestmark = pytest.mark.netns
 PLACE = (4.5, 6.5, 0.25)  # free floor in the hall
 
 
-def _request(crate: EntityId, transfer_type: int) -> TransferOwnershipPdu:
+def _request(crate: EntityId, transfer_type: TransferType) -> TransferOwnershipPdu:
     return TransferOwnershipPdu(receiving_id=EntityId(1, 1, 0), request_id=transfer_type,
                                 transfer_type=transfer_type, transfer_entity_id=crate)
 
@@ -34,13 +35,13 @@ async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
         async with TestClient.connect("mover") as mover:
             welcome = await mover.join(wants_avatar=False)
             # carry the crate to a new place (the owner's Entity State moves it), let go
-            await mover.send(_request(crate, 1))
+            await mover.send(_request(crate, TransferRole.REQUEST))
             assert (await mover.reply(AcknowledgePdu)).response_flag == 1
             await mover.wait_for(lambda: tuple(crate) in mover.states, what="crate state")
             state = mover.states[tuple(crate)]
             await mover.send(state.replace(location=Vector3Double(*PLACE),
                                            linear_velocity=Vector3Float()))
-            await mover.send(_request(crate, 3))
+            await mover.send(_request(crate, TransferRole.RELEASE))
             assert (await mover.reply(AcknowledgePdu)).response_flag == 1
             await mover.wait_for(lambda: abs(mover.states[tuple(crate)].location.x - PLACE[0])
                                  < 0.05, what="the crate at its new place")

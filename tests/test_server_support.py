@@ -128,17 +128,18 @@ class EventLog:
 
 
 def parse_event(data: bytes) -> tuple[int, AnyPdu] | None:
-    """(sequence, event PDU) of a session-group datagram, None if it is not one."""
+    """(sequence, event PDU) of a session-group datagram, None if it is not one: the event
+    PDU first and its EventSequence after it, the only layout the server sends."""
     try:
         parts = unbundle(data)
         if len(parts) != 2:
             return None
-        head, event = decode(parts[0]), decode(parts[1])
+        event, tag = decode(parts[0]), decode(parts[1])
     except ProtocolError:
         return None
-    if not isinstance(head, EventSequencePdu):
+    if not isinstance(tag, EventSequencePdu):
         return None
-    return head.sequence, event
+    return tag.sequence, event
 
 
 class TestClient:

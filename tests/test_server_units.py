@@ -98,7 +98,7 @@ def test_far_behind_lets_time_go_instead_of_spiralling(lag, period) -> None:
 def test_channel_sequences_resends_and_gone() -> None:
     channel = EventChannel(0, window=4, exercise=3)
     sent = [channel.emit(RemoveEntityPdu(request_id=i)) for i in range(6)]
-    head, event = (decode(p) for p in unbundle(sent[5]))
+    event, head = (decode(p) for p in unbundle(sent[5]))  # the standard PDU first
     assert isinstance(head, EventSequencePdu) and head.sequence == 6
     assert head.header.exercise_id == 3 and event.request_id == 5
     answer = channel.answer(((4, 5),))
@@ -173,7 +173,7 @@ def test_join_leave_announce_and_keep_rows_aligned(world_source) -> None:
     server.tick()
     server.leave(session_a, "leave", 0.0)
     outbox = server.tick()
-    kinds = [type(decode_datagram(e)[1]) for e in outbox.events]
+    kinds = [type(decode_datagram(e)[0]) for e in outbox.events]
     assert kinds[-1] is RemoveEntityPdu
     assert server.table.publisher.count == server.world.count == len(server.table.marking)
     row = server.world.row(b.avatar.entity - 1)
@@ -194,9 +194,9 @@ def test_collisions_become_sequenced_collision_pdus(world_source) -> None:
     for _ in range(90):  # crates settle, balls roll down the ramp and hit things
         events += server.tick().events
     pdus = [decode_datagram(e) for e in events]
-    collisions = [p[1] for p in pdus if isinstance(p[1], CollisionPdu)]
+    collisions = [p[0] for p in pdus if isinstance(p[0], CollisionPdu)]
     assert collisions
-    assert [p[0].sequence for p in pdus] == list(range(1, len(pdus) + 1))
+    assert [p[1].sequence for p in pdus] == list(range(1, len(pdus) + 1))
     assert all(c.issuing_entity_id.site == 1 for c in collisions)
 
 
@@ -204,7 +204,7 @@ def test_avatar_creation_is_an_event(world_source) -> None:
     server = _server(world_source)
     server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
     (event,) = server.tick().events[:1]
-    assert isinstance(decode_datagram(event)[1], CreateEntityPdu)
+    assert isinstance(decode_datagram(event)[0], CreateEntityPdu)
 
 
 # --------------------------------------------------------------------------- devices
@@ -246,7 +246,7 @@ def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
     pdu = TrackerStatePdu(entity_id=welcome.avatar, sensors=sensors)
     assert server.tracker_state(session, pdu)
     assert not server.tracker_state(session, pdu.replace(entity_id=EntityId(1, 1, 1)))
-    creates = [decode_datagram(e)[1] for e in server.tick().events]
+    creates = [decode_datagram(e)[0] for e in server.tick().events]
     assert sum(isinstance(c, CreateEntityPdu) for c in creates) == 3  # avatar + two hands
     for _ in range(10):
         server.tracker_state(session, pdu)
@@ -255,7 +255,7 @@ def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
         position = server.world.position[server.world.row(body)]
         assert np.allclose(position, sensors[k].position, atol=1e-6)
     server.leave(session, "leave", 0.0)
-    removes = [decode_datagram(e)[1] for e in server.tick().events]
+    removes = [decode_datagram(e)[0] for e in server.tick().events]
     assert sum(isinstance(r, RemoveEntityPdu) for r in removes) == 3
 
 
@@ -263,7 +263,7 @@ def test_bodies_that_leave_the_world_are_removed_and_announced(world_source) -> 
     server = _server(world_source)
     crate = server.loaded.bodies["crate-03"]
     server.world.position[server.world.row(crate)] = (2.0e5, 0.0, 0.0)
-    removed = [decode_datagram(e)[1] for e in server.tick().events]
+    removed = [decode_datagram(e)[0] for e in server.tick().events]
     assert [r.receiving_id.entity for r in removed if isinstance(r, RemoveEntityPdu)] == [
         crate + 1]
     assert crate not in server.world and server.table.publisher.count == server.world.count
@@ -303,7 +303,7 @@ def test_chat_signal_is_announced_unchanged_only_from_the_own_avatar(world_sourc
     line = SignalPdu(entity_id=a.avatar, encoding_scheme=0x4000, data=b"hallo")
     assert server.chat(session, line)
     assert not server.chat(session, line.replace(entity_id=b.avatar))
-    events = [decode_datagram(e)[1] for e in server.tick().events]
+    events = [decode_datagram(e)[0] for e in server.tick().events]
     assert [e for e in events if isinstance(e, SignalPdu)] == [line]
 
 
