@@ -13,13 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dve.protocol.enums import SignalEncodingClass, encoding_scheme
 from dve.protocol.pdus import SignalPdu
 from dve.protocol.records import EntityId
 
 from .remote import Frame, entity_key
 
-#: Encoding class 1 (raw binary) in the top two bits, encoding type 0.
-TEXT_ENCODING = 0x4000
+#: Encoding class raw binary data (0x4000), no TDL messages counted in the low 14 bits.
+TEXT_ENCODING = encoding_scheme(SignalEncodingClass.RAW_BINARY_DATA)
 MAX_TEXT_BYTES = 1024
 
 

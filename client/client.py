@@ -25,6 +25,7 @@ from typing import Self
 import numpy as np
 
 from dve.protocol.codec import AnyPdu
+from dve.protocol.enums import TransferRole
 from dve.protocol.errors import GroupAuthError
 from dve.protocol.extension import (
     AvatarControlPdu,
@@ -58,7 +59,6 @@ from .snapshot import fetch_snapshot
 from .stats import ClientStats
 from .world import LocalWorld, match_world
 
-TRANSFER_REQUEST = 1
 Listener = Callable[[AnyPdu], None]
 
 
@@ -192,7 +192,8 @@ class Client:
 
     # ---------------------------------------------------------------- sending
     async def send(self, pdus: Sequence[AnyPdu]) -> None:
-        """Send PDUs to the server in one datagram, sealed with this session's trailer."""
+        """Send PDUs to the server in one datagram, sealed (and stamped with the wall clock)
+        with this session's trailer."""
         await self._send_raw(self.session.seal([p.encode() for p in pdus]))
 
     async def control_avatar(self, velocity: Sequence[float], yaw_rate: float = 0.0) -> None:
@@ -210,7 +211,7 @@ class Client:
         welcome = self._require_welcome()
         me = EntityId(welcome.site, welcome.application, 0)
         await self.send([TransferOwnershipPdu(originating_id=me, receiving_id=me,
-                                              transfer_type=TRANSFER_REQUEST,
+                                              transfer_type=TransferRole.REQUEST,
                                               transfer_entity_id=entity)])
 
     def _require_welcome(self) -> WelcomePdu:

@@ -28,6 +28,7 @@ from dve.server.status import StatusUnavailable, query_status
 from .client import Client
 from .config import ClientConfig
 from .demo_dashboard import DashboardState, progress_line, render_dashboard
+from .demo_joins import JoinPhase, JoinWatch, log_size
 from .demo_processes import ChildProcess, stop_children
 from .errors import ClientError
 
@@ -39,6 +40,9 @@ WORLD_CENTRE = (12.0, -0.5, 0.0)
 VIEW_RADIUS = 30.0
 #: Seconds the clients wait for the server's Welcome on a loaded machine.
 JOIN_TIMEOUT_S = 30.0
+#: Seconds the demo waits for every client to join: their own time-out plus the start of
+#: eight Python processes on a loaded two-core machine.
+CONNECT_TIMEOUT_S = JOIN_TIMEOUT_S + 30.0
 #: Seconds of silence before the server drops a client (its default is 12). The demo starts
 #: eight processes at once, which on a loaded two-core machine, in a fresh venv that still
 #: compiles its bytecode, can starve a client's event loop for longer than that.
@@ -57,7 +61,7 @@ class DemoOptions:
     out: Path
     duration: float | None = None
     bots: int = 3
-    http_port: int = 8080  # the browser viewer's; 0 picks a free one
+    http_port: int = 0  # the browser viewer's; 0 (the default) picks a free one
     refresh_s: float = 1.0
     live: bool = True  # a rich live dashboard (a terminal), else a progress line per refresh
 
@@ -143,6 +147,10 @@ class DemoSummary:
     recording: Path | None = None
     #: The session group's port, which a replay of the recording sends to.
     session_port: int = 0
+    #: How the user ran dve (``sys.argv[0]``: ``.venv/bin/dve``), for the next-step commands.
+    program: str = "dve"
+    #: The clients the server never admitted, by name.
+    never_connected: list[str] = field(default_factory=list)
 
     @property
     def failed(self) -> list[ChildProcess]:
@@ -161,6 +169,8 @@ class DemoSummary:
             f"dve demo ran {self.elapsed:.1f} s; logs in {self.out / 'logs'}",
             f"clients connected: {self.peak_clients} of {self.expected_clients} "
             f"(the server's peak count; the dashboard's observer is one of them)",
+            *([f"never connected: {', '.join(self.never_connected)}"]
+              if self.never_connected else []),
             f"PDUs flowing: {'yes' if flowing else 'no'}, server out {self.peak_pdus_out_per_s:.0f}"
             f"/s, in {self.peak_pdus_in_per_s:.0f}/s at peak; the observer received "
             f"{self.observed_pdus} PDUs about {self.peak_entities} entities",
@@ -168,9 +178,9 @@ class DemoSummary:
         if self.recording is not None and self.recording.exists():
             size = self.recording.stat().st_size
             out += [f"recording: {self.recording} ({size / 1024:.0f} KiB)",
-                    f"replay it: dve replay {self.recording}  (watch with dve client "
-                    f"--port {self.session_port}), or in the browser: dve view --replay "
-                    f"{self.recording}"]
+                    f"replay it: {self.program} replay {self.recording}  (watch with "
+                    f"{self.program} client --port {self.session_port}), or in the "
+                    f"browser: {self.program} view --replay {self.recording}"]
         for child in self.children:
             out.append(f"  {child.name:<10} {child.outcome()}")
         return out
@@ -180,7 +190,7 @@ class Demo:
     """One run: start the children, watch, stop everything whatever happens."""
 
     def __init__(self, options: DemoOptions, show: Callable[[str], None],
-                 environ: dict[str, str]) -> None:
+                 environ: dict[str, str], program: str = "dve") -> None:
         self.options = options
         self.show = show
         self.environ = {**environ, "PYTHONUNBUFFERED": "1"}
@@ -189,10 +199,11 @@ class Demo:
         self.summary = DemoSummary(options.out, children=[self.server, *self.clients],
                                    expected_clients=sum(c.joins for c in self.clients) + 1,
                                    recording=recording_path(options),
-                                   session_port=self.ports.multicast)
+                                   session_port=self.ports.multicast, program=program)
         self.state = DashboardState(options.duration, viewer_url=self.ports.viewer_url,
                                     centre=WORLD_CENTRE)
         self._stop = asyncio.Event()
+        self._server_log_start = 0
 
     def run(self) -> DemoSummary:
         started = time.monotonic()
@@ -214,6 +225,7 @@ class Demo:
         loop = asyncio.get_running_loop()
         for signum in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(signum, self._stop.set)
+        self._server_log_start = log_size(self.server.log_path)
         self.server.start(self.environ)
         self.show(f"server starting (log {self.server.log_path})")
         await self._wait_ready()
@@ -273,35 +285,42 @@ class Demo:
     async def _watch(self, observer: Client) -> None:
         """Refresh until the duration is over, a signal comes or the server ends.
 
-        The duration counts from the moment every client is connected (or the join
-        time-out has passed), so a slow start does not eat into the run.
+        The duration counts from the moment every client is connected, so a slow start
+        does not eat into the run; a client that never joins ends the run (the summary
+        names it, the exit code is 1).
         """
         from rich.live import Live
 
         started = time.monotonic()
+        joins = JoinWatch(self.server.log_path, self.clients, CONNECT_TIMEOUT_S, started,
+                          self._server_log_start)
         live = Live(auto_refresh=False) if self.options.live else None
         if live is not None:
             live.start()
         try:
             while not self._stop.is_set() and self.server.running:
                 now = time.monotonic()
-                if self.state.running_since is None and (
-                        self.summary.peak_clients >= self.summary.expected_clients
-                        or now - started > JOIN_TIMEOUT_S):
-                    self.state.running_since = now
-                    self.show(f"{self.summary.peak_clients} of "
-                              f"{self.summary.expected_clients} clients connected "
-                              f"after {now - started:.1f} s")
+                if self.state.running_since is None:
+                    phase = joins.check(now)
+                    if phase is JoinPhase.FAILED:
+                        self.show(f"never connected after {now - started:.1f} s: "
+                                  f"{', '.join(joins.missing)}; stopping")
+                        return
+                    if phase is JoinPhase.CONNECTED:
+                        self.state.running_since = now
+                        self.show(f"all {len(joins.clients)} clients connected after "
+                                  f"{now - started:.1f} s")
                 if self.state.running_since is not None:
                     self.state.elapsed = now - self.state.running_since
                     if (self.options.duration is not None
                             and self.state.elapsed >= self.options.duration):
                         return
                 stats = await self._status()
+                self.state.now = time.monotonic()
                 if stats is not None:
-                    self.state.stats = stats
+                    self.state.stats, self.state.stats_at = stats, self.state.now
                     self.summary.note(stats)
-                self.state.children = self.summary.children
+                self.state.children, self.state.joined = self.summary.children, joins.joined
                 self.state.frame = observer.frame()
                 if live is not None:
                     live.update(render_dashboard(self.state), refresh=True)
@@ -309,6 +328,7 @@ class Demo:
                     self.show(progress_line(self.state))
                 await _wait(self._stop, self.options.refresh_s)
         finally:
+            self.summary.never_connected = joins.missing
             if live is not None:
                 live.stop()
 
@@ -318,11 +338,11 @@ async def _wait(event: asyncio.Event, seconds: float) -> None:
         await asyncio.wait_for(event.wait(), seconds)
 
 
-def run_demo(options: DemoOptions, show: Callable[[str], None],
-             environ: dict[str, str]) -> DemoSummary:
+def run_demo(options: DemoOptions, show: Callable[[str], None], environ: dict[str, str],
+             program: str = "dve") -> DemoSummary:
     """Run the demo to its end (``duration``, Ctrl-C or SIGTERM); children are always stopped."""
     try:
         options.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DemoError(f"cannot create {options.out}: {exc.strerror}") from exc
-    return Demo(options, show, environ).run()
+    return Demo(options, show, environ, program).run()

@@ -1,12 +1,13 @@
 """The demo's terminal dashboard: the server's live stats (``dve status``), the processes,
-and the top-down map of ``dve client`` (:func:`dve.client.view.map_cells`) over the world.
+and the top-down map of ``dve client`` with its legend (:func:`dve.client.view.map_text`)
+over the world.
 
 Without a terminal the same numbers come as one progress line per refresh.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Sequence, Set
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,12 +18,15 @@ from rich.text import Text
 
 from .demo_processes import ChildProcess
 from .remote import Frame
-from .view import map_cells
+from .view import map_text
 
 #: Metres per map column: the default world (28 m by 19 m) fits the 48 x 20 map.
 MAP_SCALE = 0.75
 
-_STATS = (("tick rate", "tick_rate", "{:.1f} Hz"), ("tick p50", "tick_p50_ms", "{:.2f} ms"),
+#: Tick rate against its target: at least this share is green, at least the next yellow.
+RATE_GOOD, RATE_POOR = 0.9, 0.5
+
+_STATS = (("tick p50", "tick_p50_ms", "{:.2f} ms"),
           ("tick p99", "tick_p99_ms", "{:.2f} ms"), ("entities", "entities", "{:.0f}"),
           ("clients", "clients", "{:.0f}"), ("PDUs in", "pdus_in_per_s", "{:.0f}/s"),
           ("PDUs out", "pdus_out_per_s", "{:.0f}/s"),
@@ -42,6 +46,18 @@ class DashboardState:
     stats: dict[str, float] = field(default_factory=dict)
     frame: Frame | None = None
     children: Sequence[ChildProcess] = ()
+    #: The clock of the latest refresh, and of the latest status answer (None: none yet).
+    now: float = 0.0
+    stats_at: float | None = None
+    #: The clients the server admitted so far, by name.
+    joined: Set[str] = frozenset()
+
+    @property
+    def stale_s(self) -> float | None:
+        """Seconds since the shown stats were fresh, when the latest query got no answer."""
+        if self.stats_at is None or self.stats_at >= self.now:
+            return None
+        return self.now - self.stats_at
 
 
 def _header(state: DashboardState) -> Text:
@@ -54,28 +70,54 @@ def _header(state: DashboardState) -> Text:
     return Text(text, style="bold")
 
 
-def _stats_table(stats: dict[str, float]) -> Table:
-    table = Table("server", "", title="dve status", expand=False)
+def rate_style(rate: float, target: float) -> str:
+    """Green at or near the target tick rate, yellow when behind, red when far behind."""
+    share = rate / target if target > 0 else 1.0
+    return "green" if share >= RATE_GOOD else "yellow" if share >= RATE_POOR else "red"
+
+
+def _tick_rate(stats: dict[str, float], dim: str) -> Text:
+    if "tick_rate" not in stats:
+        return Text("…")
+    rate = stats["tick_rate"]
+    if "tick_hz" not in stats:
+        return Text(f"{rate:.1f} Hz", style=dim)
+    target = stats["tick_hz"]
+    return Text(f"{rate:.1f} of {target:g} Hz", style=f"{rate_style(rate, target)}{dim}")
+
+
+def _stats_table(state: DashboardState) -> Table:
+    """The server's figures; dimmed, with their age, when the server stopped answering."""
+    stale = state.stale_s
+    title = "dve status" if stale is None else f"dve status: stale, {stale:.0f} s old"
+    dim = "" if stale is None else " dim"
+    table = Table("server", "", title=title, expand=False,
+                  title_style="bold red" if stale is not None else None)
+    stats = state.stats
+    table.add_row("tick rate", _tick_rate(stats, dim))
     for label, key, form in _STATS:
-        table.add_row(label, form.format(stats[key]) if key in stats else "…")
+        table.add_row(label, Text(form.format(stats[key]), style=dim.strip())
+                      if key in stats else "…")
     return table
 
 
-def _process_table(children: Sequence[ChildProcess]) -> Table:
+def _process_table(children: Sequence[ChildProcess], joined: Set[str]) -> Table:
     table = Table("process", "pid", "state", title="processes", expand=False)
     for child in children:
-        style = "red" if child.failed else "green"
-        table.add_row(child.name, str(child.pid or "-"), Text(child.outcome(), style=style))
+        outcome, style = child.outcome(), "red" if child.failed else "green"
+        if child.joins and child.running and child.name not in joined:
+            outcome, style = "running, not connected yet", "yellow"
+        table.add_row(child.name, str(child.pid or "-"), Text(outcome, style=style))
     return table
 
 
 def render_dashboard(state: DashboardState) -> Group:
     tables = Table.grid(padding=(0, 2))
-    tables.add_row(_stats_table(state.stats), _process_table(state.children))
+    tables.add_row(_stats_table(state), _process_table(state.children, state.joined))
     parts: list[object] = [_header(state), tables]
     if state.frame is not None:
         centre = np.asarray(state.centre, float)
-        parts.append(Panel(Text("\n".join(map_cells(state.frame, centre, MAP_SCALE, None))),
+        parts.append(Panel(map_text(state.frame, centre, MAP_SCALE, None),
                            title=f"top-down, {MAP_SCALE:g} m per column, "
                                  f"{len(state.frame)} entities seen", expand=False))
     return Group(*parts)
@@ -87,8 +129,9 @@ def progress_line(state: DashboardState) -> str:
     running = sum(c.running for c in state.children)
     seen = len(state.frame) if state.frame is not None else 0
     phase = f"t={state.elapsed:.0f}s" if state.running_since is not None else "starting"
-    return (f"{phase} processes={running}/{len(state.children)} "
-            f"tick_rate={s.get('tick_rate', 0):.1f}Hz "
+    stale = "" if state.stale_s is None else f" stale={state.stale_s:.0f}s"
+    return (f"{phase}{stale} processes={running}/{len(state.children)} "
+            f"tick_rate={s.get('tick_rate', 0):.1f}/{s.get('tick_hz', 0):g}Hz "
             f"clients={s.get('clients', 0):.0f} entities={s.get('entities', 0):.0f} "
             f"seen={seen} tick_p99={s.get('tick_p99_ms', 0):.2f}ms "
             f"pdus_in/s={s.get('pdus_in_per_s', 0):.0f} "

@@ -62,6 +62,9 @@ class HapticSettings:
     #: m, the tool tip's radius: the server's tool body is a sphere of 5 cm
     #: (docs/SESSION_PROTOCOL.md), so the local forces start where its contacts do
     tip_radius: float = 0.05
+    #: SCHED_FIFO for the servo thread where permitted (opt-in: it runs ahead of every
+    #: ordinary process, a server on the same machine included)
+    realtime: bool = False
 
 
 class ToolSizedField:
@@ -149,7 +152,7 @@ class HapticLoop:
         self.renderer = HapticRenderer(scene.bodies if scene else [], profile)
         self.feedback: tuple[float, Vec3] | None = None  # (perf_counter time, force)
         self.latest: HapticSample | None = None
-        self.servo = ServoLoop(self.tick, settings.servo_rate)
+        self.servo = ServoLoop(self.tick, settings.servo_rate, realtime=settings.realtime)
 
     def start_in_this_thread(self) -> None:
         """Put the proxy on the tool and servo until the loop is told to stop (blocking)."""

@@ -22,7 +22,7 @@ from dve.sim.worldfile import LoadedWorld
 from .client import Client
 from .config import ClientConfig
 from .errors import ClientError
-from .haptic import HapticSettings, run_haptic
+from .haptic import HapticSample, HapticSettings, run_haptic
 from .haptic_devices import (
     HapticDevice,
     UdpBridgeDevice,
@@ -32,10 +32,17 @@ from .haptic_devices import (
     push_path,
 )
 from .haptic_keyboard import HELP, TerminalDevice
+from .status_lines import StatusLines, joined_line
+from .stopping import stop_on_signals
 from .terminal_input import terminal_input
 
 Vec3 = tuple[float, float, float]
 HOVER = 0.03  # m between the surface and the tool tip where a stroke starts
+
+
+class UnknownCrate(ClientError):
+    """``--crate`` names no crate of the server's world (a usage error: the names are known
+    only once the world is, after joining)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,7 @@ class HapticOptions:
     depth: float = 0.05
     duration: float | None = None
     settings: HapticSettings = field(default_factory=HapticSettings)
+    quiet: bool = False  # no status line every few seconds
 
 
 @dataclass(frozen=True)
@@ -67,7 +75,8 @@ def pick_crate(world: LoadedWorld, name: str | None = None) -> Crate:
              and w.shape_type[w.row(world.bodies[n])] == ShapeType.BOX]
     if name is not None:
         if name not in boxes:
-            raise ClientError(f"no crate {name!r} in the world ({len(boxes)} crates)")
+            known = ", ".join(boxes) if boxes else "it has none"
+            raise UnknownCrate(f"no crate {name!r} in the world: {known}")
         boxes = [name]
     if not boxes:
         raise ClientError("the world has no crate: give --at X,Y,Z and --path press|circle")
@@ -118,15 +127,32 @@ def make_device(options: HapticOptions, client: Client) -> HapticDevice:
 async def _main(options: HapticOptions, out: Callable[[str], None]) -> dict[str, float]:
     async with Client(options.config) as client:
         device = make_device(options, client)
+        out(joined_line(client, f"haptic tool: {options.settings.device} device, "
+                                f"{options.driver} driver"))
+        status = StatusLines(out, client.clock, options.quiet)
+        counts = {"published": 0, "contacts": 0}
+
+        def on_publish(sample: HapticSample, pdu: object) -> None:
+            counts["published"] += 1
+            counts["contacts"] += sample.contact
+            status.tick(lambda: f"haptic: {counts['published']} HapticState PDUs published, "
+                                f"{counts['contacts']} in contact")
+
         if isinstance(device, TerminalDevice):
             out(f"keys: {HELP}")
             with terminal_input(sys.stdin.fileno(), device.feed, out_fd=sys.stdout.fileno()):
                 stats = await run_haptic(client, device, options.settings,
-                                         duration=options.duration, stop=device.quit)
+                                         duration=options.duration, stop=device.quit,
+                                         on_publish=on_publish)
         else:
-            stats = await run_haptic(client, device, options.settings,
-                                     duration=options.duration)
+            with stop_on_signals() as stop:
+                stats = await run_haptic(client, device, options.settings,
+                                         duration=options.duration, stop=stop,
+                                         on_publish=on_publish)
         out(stats.servo.line())
+        if options.settings.realtime and not stats.servo.realtime:
+            out("--realtime: SCHED_FIFO was refused (it needs root or CAP_SYS_NICE); the servo "
+                "ran at normal priority")
         summary = {"servo_hz": stats.servo.rate, "p99_ms": stats.servo.error_p99 * 1e3,
                    "published": float(stats.published), "feedbacks": float(stats.feedbacks),
                    "contacts": float(stats.contacts), "peak_local_n": stats.peak_local_force}

@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from dve.protocol.batch import ESPDU_SIZE, decode_entity_states
-from dve.protocol.codec import decode, pdu_class
+from dve.protocol.codec import pdu_class
 from dve.protocol.errors import ProtocolError
 from dve.protocol.jsonio import pdu_name, pdu_to_json
+from dve.protocol.lenient import Leniency, Part, UnknownPdu, read_dis, unknown_name
+from dve.protocol.lenient_index import lenient_index
 from dve.protocol.pcap import write_pcap
 from dve.protocol.session_file import (
     entity_state_rows,
-    index_pdus,
     ipv4_str,
     packed_entity_keys,
 )
@@ -64,6 +65,8 @@ class SessionSummary:
     known_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     gaps: list[tuple[float, float]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    #: What reading other software's datagrams forgave (:mod:`dve.protocol.lenient`).
+    leniency: Leniency = field(default_factory=Leniency)
     world_hash: str = ""
     closed: bool = True
     #: entity key -> (t, x, y) samples for the map
@@ -88,6 +91,8 @@ class SessionSummary:
         out.append(f"gaps > {GAP_S:g} s: " + (", ".join(f"{a:.2f}..{b:.2f} s"
                                                     for a, b in self.gaps) or "none"))
         out += [f"warning   {w}" for w in self.warnings]
+        out += [f"warning   {name} {count} (read leniently)"
+                for name, count in sorted(self.leniency.counts.items())]
         return out
 
 
@@ -99,7 +104,7 @@ def _name_of(pdu_type: int, family: int) -> str:
     try:
         return pdu_name(pdu_class(pdu_type, family))
     except ProtocolError:
-        return f"unknown({pdu_type}/{family})"
+        return unknown_name(pdu_type)
 
 
 def summarise(path: str | Path, port: int | None = None, tracks: bool = False,
@@ -132,7 +137,7 @@ def summarise(path: str | Path, port: int | None = None, tracks: bool = False,
         summary.bytes += int(chunk.length.sum(dtype=np.int64))
         summary.unicast += int((chunk.flags & 1).sum())
         np.add.at(summary.bytes_per_s, second, chunk.length.astype(np.float64))
-        pdus = index_pdus(chunk)
+        pdus = lenient_index(chunk, summary.leniency)
         summary.not_dis += int((~pdus.valid).sum())
         summary.pdus += len(pdus.record) + int((~pdus.valid).sum())
         np.add.at(summary.pdus_per_s, second[pdus.record], 1.0)
@@ -217,42 +222,54 @@ def plot(summary: SessionSummary, path: str | Path) -> None:
 # ------------------------------------------------------------------------------ export
 
 
-def _pdus(source: SessionSource, out: Callable[[str], None]
-          ) -> Iterator[tuple[float, tuple[str, int], tuple[str, int], bytes]]:
-    """(epoch time, source, destination, PDU bytes) of every PDU; a datagram that is not
-    a DIS bundle comes out whole."""
+def _pdus(source: SessionSource, leniency: Leniency, out: Callable[[str], None]
+          ) -> Iterator[tuple[float, tuple[str, int], tuple[str, int], Part | bytes]]:
+    """(epoch time, source, destination, PDU) of every PDU, read leniently (each part's
+    bytes repaired where something was forgiven); a datagram that holds no readable PDU
+    is not DIS and comes out whole, as bytes."""
     start = source.header.start_time
     for chunk in source.each(out):
-        pdus = index_pdus(chunk)
-        starts, lengths = chunk.starts, chunk.length.astype(np.int64)
-        payload = chunk.payload
-        pdu_at = {}
-        for record, begin, size in zip(pdus.record.tolist(), pdus.start.tolist(),
-                                       pdus.length.tolist(), strict=True):
-            pdu_at.setdefault(record, []).append((begin, size))
         for i in range(len(chunk)):
             when = start + int(chunk.time_ns[i]) / 1e9
             src = (ipv4_str(chunk.src_addr[i]), int(chunk.src_port[i]))
             dst = (ipv4_str(chunk.dst_addr[i]), int(chunk.dst_port[i]))
-            parts = pdu_at.get(i) or [(int(starts[i]), int(lengths[i]))]
-            for begin, size in parts:
-                yield when, src, dst, payload[begin:begin + size].tobytes()
+            datagram = chunk.datagram(i)
+            read = read_dis(datagram, leniency)
+            for part in read.parts if read is not None else (datagram,):
+                yield when, src, dst, part
+
+
+def _opened(path: str | Path, port: int | None, out: Callable[[str], None]) -> SessionSource:
+    """The source, its scan's warnings (damage, no final index) told as inspect and replay
+    tell them."""
+    source = open_source(path, port)
+    for warning in source.warnings:
+        out(warning)
+    return source
+
+
+def _report(leniency: Leniency, out: Callable[[str], None]) -> None:
+    for name, count in sorted(leniency.counts.items()):
+        out(f"{count} {name} (read leniently)")
 
 
 def export_pcap(path: str | Path, target: str | Path, port: int | None = None,
                 out: Callable[[str], None] = print) -> int:
     """A classic pcap, one PDU per UDP datagram to port 3000 (source and group kept)."""
-    source = open_source(path, port)
+    source = _opened(path, port, out)
+    leniency = Leniency()
     count = 0
     try:
         with open(target, "wb") as handle:
             handle.write(write_pcap([]))  # the global header alone
-            for when, src, dst, pdu in _pdus(source, out):
+            for when, src, dst, pdu in _pdus(source, leniency, out):
+                data = pdu.data if isinstance(pdu, Part) else pdu
                 # one call per PDU, so each keeps its own source and group; skip the header
-                handle.write(write_pcap([(when, pdu)], src=src, dst=(dst[0], 3000))[24:])
+                handle.write(write_pcap([(when, data)], src=src, dst=(dst[0], 3000))[24:])
                 count += 1
     except OSError as exc:
         raise InspectError(f"cannot write {target}: {exc.strerror}") from exc
+    _report(leniency, out)
     return count
 
 
@@ -260,22 +277,34 @@ def export_jsonl(path: str | Path, target: str | Path, port: int | None = None,
                  out: Callable[[str], None] = print) -> int:
     """One JSON object per PDU: time, source, destination and every field (or the raw
     bytes and the reason, for PDUs the codec cannot read)."""
-    source = open_source(path, port)
+    source = _opened(path, port, out)
     start = source.header.start_time
+    leniency = Leniency()
     count = 0
     try:
         with open(target, "w") as handle:
-            for when, src, dst, pdu in _pdus(source, out):
+            for when, src, dst, pdu in _pdus(source, leniency, out):
                 line = {"t": round(when - start, 9), "time": when, "src": f"{src[0]}:{src[1]}",
                         "dst": f"{dst[0]}:{dst[1]}"}
-                try:
-                    line.update(pdu_to_json(decode(pdu)))
-                except ProtocolError as exc:
-                    line.update(raw=pdu.hex(), error=f"{type(exc).__name__}: {exc}")
+                line.update(_json_of(pdu))
                 handle.write(json.dumps(line) + "\n")
                 count += 1
     except OSError as exc:
         raise InspectError(f"cannot write {target}: {exc.strerror}") from exc
+    _report(leniency, out)
     return count
+
+
+def _json_of(pdu: Part | bytes) -> dict[str, object]:
+    """Every field; an unknown type's header and body; the raw bytes and the reason for
+    a PDU the codec rejects, or a datagram that is not DIS."""
+    if not isinstance(pdu, Part):
+        return {"raw": pdu.hex(), "error": "not DIS: no readable PDU"}
+    item = pdu.item
+    if isinstance(item, ProtocolError):
+        return {"raw": pdu.data.hex(), "error": f"{type(item).__name__}: {item}"}
+    if isinstance(item, UnknownPdu):
+        return {"pdu": item.name, "header": item.header._asdict(), "body": item.body.hex()}
+    return pdu_to_json(item)
 
 

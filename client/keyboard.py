@@ -29,24 +29,26 @@ KEYS: dict[bytes, tuple[float, float] | None] = {
 }
 
 
-class Keyboard:
-    """A behaviour whose velocity is the last direction key pressed."""
+def terminal_is_ours() -> bool:
+    """stdin is a terminal and this process is in its foreground: a client started with
+    ``&`` must not touch the terminal (the kernel would stop it with SIGTTOU/SIGTTIN)."""
+    fd = sys.stdin.fileno()
+    try:
+        return os.isatty(fd) and os.tcgetpgrp(fd) == os.getpgrp()
+    except OSError:
+        return False
 
-    def __init__(self, speed: float = DEFAULT_SPEED) -> None:
-        self.speed = speed
-        self.direction = np.zeros(3)
+
+class QuitKeys:
+    """q sets ``quit``: the only key of an observer or a bot's client (and the keyboard's
+    way out)."""
+
+    def __init__(self) -> None:
         self.quit = asyncio.Event()
 
     def press(self, data: bytes) -> None:
-        """Apply the keys in ``data`` (escape sequences for arrows included)."""
-        for key, direction in KEYS.items():
-            if key in data:
-                self.direction = np.zeros(3) if direction is None else np.array([*direction, 0.0])
         if b"q" in data or b"\x03" in data:
             self.quit.set()
-
-    def steer(self, now: float, me: np.ndarray | None, frame: Frame) -> tuple[np.ndarray, float]:
-        return self.speed * self.direction, 0.0
 
     @contextlib.contextmanager
     def attached(self) -> Iterator[None]:
@@ -61,3 +63,22 @@ class Keyboard:
         finally:
             loop.remove_reader(fd)
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+class Keyboard(QuitKeys):
+    """A behaviour whose velocity is the last direction key pressed."""
+
+    def __init__(self, speed: float = DEFAULT_SPEED) -> None:
+        super().__init__()
+        self.speed = speed
+        self.direction = np.zeros(3)
+
+    def press(self, data: bytes) -> None:
+        """Apply the keys in ``data`` (escape sequences for arrows included)."""
+        for key, direction in KEYS.items():
+            if key in data:
+                self.direction = np.zeros(3) if direction is None else np.array([*direction, 0.0])
+        super().press(data)
+
+    def steer(self, now: float, me: np.ndarray | None, frame: Frame) -> tuple[np.ndarray, float]:
+        return self.speed * self.direction, 0.0

@@ -22,12 +22,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 
 from dve.protocol.transport import new_event_loop
 
 from .loadtest_faults import LossyRelay, apply_netem, clear_netem
+from .loadtest_markdown import terminal_rows
 from .loadtest_plots import write_plots
 from .loadtest_report import (
     LATENCY_TARGET_MS,
@@ -48,6 +48,7 @@ from .loadtest_report import (
     worker_figures,
     write_files,
 )
+from .loadtest_sampling import Sampling, plan_sampling
 from .loadtest_server import ServerAddress, ServerWatch, spawn_server, wait_until_answers
 from .loadtest_worker import WorkerPlan
 from .loadtest_world import write_world
@@ -111,6 +112,7 @@ def plan_workers(options: LoadTestOptions, host: str, control_port: int, session
     """Bots dealt round-robin over the processes, joins spread evenly over the ramp; the
     first ``trackers`` bots track hands, the last ``haptics`` bots hold a haptic tool."""
     n, p = options.clients, min(options.processes, options.clients)
+    sampling = sampling_of(options)
     offsets = [options.ramp * i / n for i in range(n)]
     trackers = list(range(options.trackers))
     haptics = list(range(n - options.haptics, n))
@@ -119,8 +121,15 @@ def plan_workers(options: LoadTestOptions, host: str, control_port: int, session
                        trackers=[i for i in trackers if i % p == w],
                        haptics=[i for i in haptics if i % p == w], frame_hz=options.frame_hz,
                        server_host=host, control_port=control_port, session_group=session_group,
-                       session_port=session_port, seed=options.seed, world_hash=world_hash)
+                       session_port=session_port, seed=options.seed, world_hash=world_hash,
+                       intent_hz=sampling.intent_hz, dr_sample_s=sampling.dr_interval_s)
             for w in range(p)]
+
+
+def sampling_of(options: LoadTestOptions) -> Sampling:
+    """The intent rate and DR interval that give this run enough samples."""
+    return plan_sampling(options.clients, options.duration, options.ramp, options.processes,
+                         options.frame_hz, options.entities, options.behaviour)
 
 
 @dataclass
@@ -225,8 +234,7 @@ class LoadTest:
             if message["type"] == "tick":
                 self.run.latest[message["worker"]] = message
                 self.run.latencies += [(t, x) for x in message["latencies_ms"]]
-                if message.get("dr"):
-                    self.run.dr.append(message["dr"])
+                self.run.dr += message.get("dr") or []
             elif message["type"] == "final":
                 self.run.finals[message["worker"]] = message["clients"]
 
@@ -333,14 +341,17 @@ class LoadTest:
         config = {k: (str(v) if isinstance(v, Path | ServerAddress) else v)
                   for k, v in asdict(o).items() if k != "requirements"}
         config["requirements"] = [str(r) for r in o.requirements]
+        config["sampling"] = asdict(sampling_of(o))
         return {"config": config, "faults": self.faults, "summary": summary,
                 "targets": target_rows(targets, summary), "series": self.run.series,
                 "clients": records}
 
 
 def _finish(options: LoadTestOptions, report: dict[str, Any]) -> dict[str, Any]:
+    """The plots, then report.json and report.md, which name (and embed) them."""
+    plots = write_plots(options.out, report, 1000.0 / options.tick_hz, LATENCY_TARGET_MS)
+    report["plots"] = [path.name for path in plots]
     write_files(options.out, report)
-    write_plots(options.out, report["series"], 1000.0 / options.tick_hz, LATENCY_TARGET_MS)
     return report
 
 
@@ -416,6 +427,6 @@ def check_requirements(report: dict[str, Any], requirements: tuple[Requirement, 
 
 
 def summary_table(report: dict[str, Any]) -> list[tuple[str, str]]:
-    """(figure, value) pairs for the end-of-run table on the terminal."""
-    return [(name, f"{value:.4g}" if isinstance(value, float) and np.isfinite(value)
-             else str(value)) for name, value in report["summary"].items()]
+    """(figure, value) pairs for the end-of-run table on the terminal: units, every missed
+    target marked MISSED, the targets' verdict and the sample warnings last."""
+    return terminal_rows(report)

@@ -28,7 +28,9 @@ import numpy as np
 from dve.protocol.batch import ESPDU_DTYPE, ESPDU_SIZE, decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.enums import EntityKind
 from dve.protocol.errors import ProtocolError
+from dve.protocol.event_datagram import tagged_events
 from dve.protocol.extension import (
     EventSequencePdu,
     ForceFeedbackPdu,
@@ -43,6 +45,7 @@ from .client import Client
 from .config import ClientConfig
 from .errors import ClientError
 from .loadtest_latency import IntentMatcher, world_velocity
+from .loadtest_sampling import IntentPacer
 from .remote import Frame, entity_keys
 from .session import NotJoined
 from .snapshot import fetch_snapshot
@@ -69,7 +72,6 @@ _TYPE_AT = ESPDU_DTYPE.fields["pdu_type"][1]
 _LENGTH_AT = ESPDU_DTYPE.fields["length"][1]
 _LENGTH_HIGH, _LENGTH_LOW = bytes([ESPDU_SIZE >> 8]), bytes([ESPDU_SIZE & 0xFF])
 _ENTITY_ID_AT = ESPDU_DTYPE.fields["entity_id"][1]
-_LIFEFORM = 3
 _EMPTY_FRAME = Frame(0.0, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)),
                      np.zeros(0, "S11"), np.zeros(0, np.int64), np.zeros(0))
 
@@ -106,6 +108,7 @@ class BotRole:
     haptic: bool = False  # also sends HapticState (a tool beside the avatar) every frame
     probe: bool = False  # keeps the full world view and samples the DR error
     seed: int = 0
+    intent_hz: float = 0.0  # measured intents a second beyond the behaviour's own turns
 
 
 def is_state_bundle(data: bytes, count: int) -> bool:
@@ -147,6 +150,8 @@ class LoadBot(Client):
         self.role = role
         self.rng = random.Random(role.seed)
         self.behaviour: Behaviour | None = None
+        self.pacer = IntentPacer(0.0, self.rng, 0.0)
+        self.frames = 0  # stepped since joined: did the load generator keep its frame rate?
         self.intents = IntentMatcher()
         self.own_id: tuple[int, int, int] | None = None
         self.own: tuple[float, np.ndarray, np.ndarray] | None = None  # time, position, vel
@@ -180,6 +185,7 @@ class LoadBot(Client):
         here = self.focus.copy()
         self.own = (self.clock(), here, np.zeros(3))
         self.behaviour = make_behaviour(self.role.behaviour, self.rng, here)
+        self.pacer = IntentPacer(self.role.intent_hz, self.rng, self.clock())
         if not self.role.probe:
             self.remote.reset()  # the snapshot's 10,000 rows are not kept by every bot
 
@@ -218,12 +224,12 @@ class LoadBot(Client):
     def _note_sequence(self, data: bytes) -> None:
         """Sequence numbers heard on multicast (before any recovery), for the loss figure."""
         try:
-            first = unbundle(data)[0]
-            pdu = decode(first)
-        except (ProtocolError, IndexError):
+            parts = unbundle(data)
+            pdus = [decode(parts[tag]) for tag in tagged_events(parts).values()]
+        except ProtocolError:
             return  # the base class counts the bad datagram
-        if isinstance(pdu, EventSequencePdu) and pdu.channel == 0:
-            self.event_sequences.add(pdu.sequence)
+        self.event_sequences.update(pdu.sequence for pdu in pdus
+                                    if isinstance(pdu, EventSequencePdu) and pdu.channel == 0)
 
     def _count_feedback(self, pdu: AnyPdu) -> None:
         if isinstance(pdu, ForceFeedbackPdu):
@@ -251,9 +257,10 @@ class LoadBot(Client):
         """One frame: steer, send the wish if it changed (or is due a refresh), hands, tool."""
         if not self.session.joined or self.behaviour is None or self.failure is not None:
             return
+        self.frames += 1
         me = self.position(now)
         velocity, yaw_rate = self.behaviour.steer(now, me, _EMPTY_FRAME)
-        velocity = np.asarray(velocity, np.float64)
+        velocity = self.pacer.pace(now, np.asarray(velocity, np.float64))
         # the clock starts at this bot's send, not at the frame's start: a frame of
         # hundreds of bots (the loop serving their sockets meanwhile) takes tens of ms
         new = self.intents.sent(self.clock(), velocity)
@@ -296,7 +303,7 @@ class LoadBot(Client):
         shown = frame.position[fresh][shown_rows]
         truth = snapshot.states.location[truth_rows]
         sample = {f"all_{k}": v for k, v in extrapolation_error(shown, truth).items()}
-        avatars = snapshot.states.entity_type[truth_rows, 0] == _LIFEFORM
+        avatars = snapshot.states.entity_type[truth_rows, 0] == EntityKind.LIFE_FORM
         sample.update({f"avatar_{k}": v for k, v in
                        extrapolation_error(shown[avatars], truth[avatars]).items()})
         sample["entities"] = float(len(common))

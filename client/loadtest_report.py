@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from .loadtest_markdown import markdown
+
 #: Default targets of the report's table (the issue's figure: 30 Hz, loopback).
 LATENCY_TARGET_MS = 50.0
 LOSS_TARGET_PCT = 0.1
@@ -306,30 +308,6 @@ def next_step(clients: int, step: int, factor: float) -> int:
 
 
 # ---------------------------------------------------------------------- files
-def markdown(report: Mapping[str, Any]) -> str:
-    """report.md: the table against the targets, then every other figure."""
-    summary = report["summary"]
-    lines = [f"# dve load test: {report['config']['clients']} clients, "
-             f"{report['config']['entities']} entities, {report['config']['tick_hz']:g} Hz", "",
-             f"Faults: {report['faults']['method']}. Duration {report['config']['duration']:g} s"
-             f" after a {report['config']['ramp']:g} s ramp.", "",
-             "| figure | measured | target | ok |", "|---|---:|---:|:--:|"]
-    for target in report["targets"]:
-        value = summary.get(target["name"])
-        shown = f"{value:.4g}" if _is_number(value) else "n/a"
-        lines.append(f"| {target['name']} | {shown} | {target['op']} {target['value']:g} | "
-                     f"{'yes' if target['ok'] else '**no**'} |")
-    lines += ["", "| figure | value |", "|---|---:|"]
-    for name, value in summary.items():
-        lines.append(f"| {name} | {value:.4g} |" if _is_number(value) else f"| {name} | n/a |")
-    if report.get("knee"):
-        k = report["knee"]
-        lines += ["", f"Knee: {k['clients']} clients held (steps: "
-                  + ", ".join(f"{s['clients']}{'' if s['held'] else ' x'}" for s in k["steps"])
-                  + ")."]
-    return "\n".join(lines) + "\n"
-
-
 def target_rows(requirements: Sequence[Requirement], summary: Mapping[str, Any]
                 ) -> list[dict[str, Any]]:
     return [{"name": r.name, "op": r.op, "value": r.value,
@@ -337,7 +315,7 @@ def target_rows(requirements: Sequence[Requirement], summary: Mapping[str, Any]
 
 
 def write_files(out: Path, report: Mapping[str, Any]) -> list[Path]:
-    """report.json and report.md in ``out``; returns the paths."""
+    """report.json and report.md (:mod:`.loadtest_markdown`) in ``out``; returns the paths."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "report.json", out / "report.md"]
     paths[0].write_text(json.dumps(report, indent=2, default=_json_default))

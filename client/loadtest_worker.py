@@ -3,8 +3,10 @@
 Run by :mod:`.loadtest` as ``python -m dve.client.loadtest_worker PLAN.json``. Talks JSON
 lines on stdout: ``ready`` once imported, then (after the parent writes ``go`` on stdin,
 the common start of every worker's ramp) one ``tick`` a second with the running totals
-and the latencies measured since the last tick, and one ``final`` with a record per bot.
-Everything is bounded by the plan's stop time; bots leave before the process exits.
+and the latencies and probe DR samples measured since the last tick, and one ``final``
+with a record per bot. Its log lines (its own and the bots' client library's) go to
+stderr, which the parent keeps as ``workers/worker-N.log``. Everything is bounded by the
+plan's stop time; bots leave before the process exits.
 """
 
 from __future__ import annotations
@@ -20,9 +22,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dve.server.logs import EventLog, RateLimitedLog
+
 from .config import ClientConfig
 from .errors import ClientError
 from .loadtest_bot import BotRole, LoadBot, run_frames
+from .loadtest_sampling import DR_TIME_SHARE
+from .logs import client_logger, log_to_stderr
 from .world import LocalWorld
 
 TICK_S = 1.0
@@ -50,6 +56,7 @@ class WorkerPlan:
     join_timeout: float = 20.0
     snapshot_timeout: float = 20.0
     dr_sample_s: float = 2.0
+    intent_hz: float = 0.0  # measured intents per bot a second (:mod:`.loadtest_sampling`)
     seed: int = 6
     #: SHA-256 of the spawned server's generated world (it has no rooms): spares every
     #: bot matching the Welcome's world; None (a server we did not start): the first
@@ -115,6 +122,10 @@ class Worker:
             self.known_world = (plan.world_hash,
                                 LocalWorld(None, None, "the load test's world: no rooms"))
         self._latency_marks: dict[int, int] = {}
+        self._dr: list[dict[str, float]] = []  # the probe's samples since the last tick
+        self._dr_taken = 0
+        self.log = EventLog(client_logger())
+        self.limited = RateLimitedLog(self.log)
 
     def _config(self, index: int) -> ClientConfig:
         p = self.plan
@@ -127,18 +138,21 @@ class Worker:
         await asyncio.sleep(max(0.0, at - time.monotonic()))
         p = self.plan
         role = BotRole(p.behaviour, index in p.trackers, index in p.haptics,
-                       probe=index == p.clients[0], seed=p.seed * 100_003 + index)
+                       probe=index == p.clients[0], seed=p.seed * 100_003 + index,
+                       intent_hz=p.intent_hz)
         bot = self.bots[index] = LoadBot(self._config(index), role)
         try:
             await bot.start_timed(self.known_world)
         except Exception as exc:  # one bot failing is a figure, not a crash
             self.errors[index] = f"{type(exc).__name__}: {exc}"
+            self.log.warning("bot_join_failed", worker=p.worker, client=index,
+                             error=self.errors[index])
             return
         if self.known_world is None and bot.world is not None:
             self.known_world = (bot._world_hash, bot.world)
         self.joined.append(bot)
 
-    def _tick(self, t: float, dr: dict[str, float] | None) -> dict[str, Any]:
+    def _tick(self, t: float) -> dict[str, Any]:
         drops = socket_drops()
         latencies: list[float] = []
         rx = tx = datagrams = lost = 0
@@ -154,28 +168,52 @@ class Worker:
         return {"type": "tick", "worker": self.plan.worker, "t": round(t, 3),
                 "connected": sum(b.session.joined for b in self.joined),
                 "failed": len(self.errors), "latencies_ms": [round(x * 1e3, 3) for x in latencies],
-                "rx_bytes": rx, "tx_bytes": tx, "rx_datagrams": datagrams, "lost": lost, "dr": dr}
+                "rx_bytes": rx, "tx_bytes": tx, "rx_datagrams": datagrams, "lost": lost,
+                "dr": self._take_dr()}
+
+    def _take_dr(self) -> list[dict[str, float]]:
+        taken, self._dr = self._dr, []
+        self._dr_taken += len(taken)
+        return taken
 
     async def _report(self, go: float, stop: float) -> None:
-        next_sample = go + self.plan.dr_sample_s
         while (now := time.monotonic()) < stop:
             await asyncio.sleep(min(TICK_S, max(0.0, stop - now)))
-            dr = None
+            self.emit(json.dumps(self._tick(time.monotonic() - go)))
+
+    async def _sample_dr(self, stop: float) -> None:
+        """The probe's dead-reckoning error every ``dr_sample_s`` (a snapshot each), kept
+        for the next tick; a failed fetch is logged (rate-limited) and skipped. A sample
+        that took long (a busy machine) spaces the next out, so the samples never take
+        more than :data:`DR_TIME_SHARE` of the time: the bots' joins and frames come first."""
+        next_at = time.monotonic()
+        while (now := time.monotonic()) < stop:
             probe = next((b for b in self.joined if b.role.probe), None)
-            if probe is not None and time.monotonic() >= next_sample:
-                next_sample = time.monotonic() + self.plan.dr_sample_s
-                with contextlib.suppress(ClientError, OSError, TimeoutError):
-                    dr = await probe.sample_dr_error()
-            self.emit(json.dumps(self._tick(time.monotonic() - go, dr)))
+            if probe is not None:
+                try:
+                    sample = await probe.sample_dr_error()
+                except (ClientError, OSError, TimeoutError) as exc:
+                    self.limited.warning("dr_sample_failed", now, worker=self.plan.worker,
+                                         error=f"{type(exc).__name__}: {exc}")
+                else:
+                    if sample is not None:
+                        self._dr.append(sample)
+            done = time.monotonic()
+            next_at = max(next_at + self.plan.dr_sample_s,
+                          done + (done - now) * (1.0 / DR_TIME_SHARE - 1.0))
+            await asyncio.sleep(max(0.0, min(next_at, stop) - time.monotonic()))
 
     async def run(self, go: float) -> None:
         p = self.plan
         stop = go + p.stop_offset
         joins = [asyncio.create_task(self._join(i, go + at))
                  for i, at in zip(p.clients, p.start_offsets, strict=True)]
+        self.log.info("worker_started", worker=p.worker, clients=len(p.clients),
+                      intent_hz=round(p.intent_hz, 2), dr_sample_s=round(p.dr_sample_s, 2))
         frames = asyncio.create_task(run_frames(self.joined, p.frame_hz, stop))
+        sampling = asyncio.create_task(self._sample_dr(stop))
         await self._report(go, stop)
-        await frames
+        await asyncio.gather(frames, sampling)
         for index, task in zip(p.clients, joins, strict=True):
             if not task.done():
                 self.errors[index] = "still joining when the run ended"
@@ -188,6 +226,14 @@ class Worker:
         if closing:
             await asyncio.wait(closing, timeout=CLOSE_TIMEOUT_S)
         self.emit(json.dumps({"type": "final", "worker": p.worker, "clients": records}))
+        joined_s = sum(now - b.started_at for b in self.joined)
+        self.log.info("worker_done", worker=p.worker, joined=len(self.joined),
+                      failed=len(self.errors),
+                      intents=sum(b.intents.registered for b in self.joined),
+                      latencies=sum(len(b.intents.latencies) for b in self.joined),
+                      dr_samples=self._dr_taken,
+                      frame_hz=round(sum(b.frames for b in self.joined) / joined_s, 2)
+                      if joined_s > 0 else None)
 
 
 #: The load generator yields the CPU to the server it measures (same machine): a tick
@@ -200,6 +246,7 @@ def main(argv: list[str]) -> int:
     from dve.protocol.transport import new_event_loop
 
     plan = WorkerPlan.read(argv[1])
+    log_to_stderr("info")  # stderr is the worker's log file (workers/worker-N.log)
     os.nice(WORKER_NICENESS)
     _, hard = resource.getrlimit(resource.RLIMIT_NOFILE)  # a socket per group: ~27 a bot
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))

@@ -2,8 +2,9 @@
 
 Entity State PDUs (the bulk of the traffic) are collected per datagram and decoded in one
 batch-codec call; everything else goes through the scalar codec. An EventSequence PDU
-tags the event PDU that follows it in the same datagram. A malformed datagram is dropped
-whole and counted by the protocol error's reason, never raised to the caller.
+tags the event PDU before it in the same datagram (or after it, in the old layout that
+replays of older recordings carry: :mod:`dve.protocol.event_datagram`). A malformed datagram
+is dropped whole and counted by the protocol error's reason, never raised to the caller.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_state
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
 from dve.protocol.errors import ProtocolError
+from dve.protocol.event_datagram import tagged_events
 from dve.protocol.extension import EventSequencePdu
 from dve.protocol.header import PduType
 from dve.protocol.pdus import EntityStatePdu
@@ -46,21 +48,18 @@ class Parsed:
     pdus: int = 0
 
 
-class OrphanSequence(ProtocolError):
-    """An EventSequence PDU with no event PDU after it in its datagram."""
-
-    reason = "orphan_sequence"
-
-
 def parse_datagram(datagram: bytes | memoryview) -> Parsed:
     """Split and decode one datagram; any bad part raises its :class:`ProtocolError`."""
     parts = unbundle(datagram)
     parsed = Parsed(pdus=len(parts))
     fixed: list[memoryview] = []
     variable: list[EntityStatePdu] = []
-    tag: EventSequencePdu | None = None
-    for part in parts:
-        if part[2] == _ENTITY_STATE and tag is None:
+    events = tagged_events(parts)
+    tags = set(events.values())
+    for i, part in enumerate(parts):
+        if i in tags:
+            continue
+        if part[2] == _ENTITY_STATE and i not in events:
             if len(part) == ESPDU_SIZE:
                 fixed.append(part)
             else:
@@ -69,17 +68,12 @@ def parse_datagram(datagram: bytes | memoryview) -> Parsed:
                 variable.append(pdu)
             continue
         pdu = decode(part)
-        if isinstance(pdu, EventSequencePdu):
-            if tag is not None:
-                raise OrphanSequence(f"EventSequence {tag.sequence} followed by another one")
-            tag = pdu
-        elif tag is not None:
+        if i in events:
+            tag = decode(parts[events[i]])
+            assert isinstance(tag, EventSequencePdu)
             parsed.events.append(SequencedEvent(tag.channel, tag.sequence, pdu))
-            tag = None
         else:
             parsed.others.append(pdu)
-    if tag is not None:
-        raise OrphanSequence(f"EventSequence {tag.sequence} ends its datagram")
     batches = []
     if fixed:
         batches.append(decode_entity_states(b"".join(fixed)))

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import mmap
 import os
 import signal
 import socket
@@ -542,8 +541,9 @@ def repair(path: Path) -> tuple[int, list[str]]:
             size = os.fstat(handle.fileno()).st_size
             if size == 0:
                 raise RecordingError(f"{path} is empty")
-            with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data:
-                fixed, found = repaired(data)
+            # Whole bytes, not an mmap: a scan error's traceback holds views into the
+            # data, and an mmap cannot close while they live (BufferError).
+            fixed, found = repaired(handle.read())
     except SessionFileError as exc:
         raise RecordingError(f"{path}: {exc}") from exc
     except OSError as exc:

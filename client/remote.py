@@ -16,6 +16,7 @@ import numpy as np
 
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.codec import AnyPdu
+from dve.protocol.enums import TransferRole
 from dve.protocol.pdus import CreateEntityPdu, EntityStatePdu, RemoveEntityPdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId
 from dve.sim.dead_reckoning import DRState
@@ -24,9 +25,6 @@ from dve.sim.orientation import euler_to_quat
 
 #: Owner column value for entities the server owns.
 SERVER_OWNED = -1
-#: Transfer Ownership transfer types (docs/SESSION_PROTOCOL.md, "Ownership").
-TRANSFER_GRANTED = 2
-TRANSFER_RELEASE = 3
 
 
 def entity_keys(ids: np.ndarray) -> np.ndarray:
@@ -188,13 +186,11 @@ class RemoteEntities:
             self.remove([entity_key(pdu.receiving_id)])
         elif isinstance(pdu, TransferOwnershipPdu):
             target = entity_key(pdu.transfer_entity_id)
-            if pdu.transfer_type == TRANSFER_GRANTED:
-                # a grant back to the simulator (its own site/application) is a release
+            if pdu.transfer_type == TransferRole.ANNOUNCE:
+                # a push back to the simulator (its own site/application) is a release
                 by_server = tuple(pdu.receiving_id[:2]) == tuple(pdu.transfer_entity_id[:2])
                 owner = SERVER_OWNED if by_server else entity_key(pdu.receiving_id)
                 self.facts.set_owner(np.array([target]), owner)
-            elif pdu.transfer_type == TRANSFER_RELEASE:
-                self.facts.set_owner(np.array([target]), SERVER_OWNED)
 
     def set_owners(self, owners: np.ndarray) -> None:
         """Owners from a snapshot: rows of (site, app, entity, owner_site, owner_app)."""

@@ -43,6 +43,7 @@ import numpy as np
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode
+from dve.protocol.enums import StopFreezeReason
 from dve.protocol.errors import CaptureError, ProtocolError
 from dve.protocol.extension import (
     EXTENSION_FAMILY,
@@ -60,7 +61,9 @@ from dve.protocol.extension import (
 )
 from dve.protocol.frames import frame
 from dve.protocol.group_auth import TRAILER_SIZE
-from dve.protocol.header import TIMESTAMP_UNIT_S
+from dve.protocol.header import TIMESTAMP_UNIT_S, PduHeader, dis_timestamp
+from dve.protocol.lenient import Leniency
+from dve.protocol.lenient_index import lenient_index
 from dve.protocol.pcap import is_capture, read_udp_payloads
 from dve.protocol.pdus import StopFreezePdu
 from dve.protocol.records import EntityId
@@ -114,8 +117,8 @@ _UNITS_PER_HOUR = 2**31
 SESSION_TIMEOUT_S = 12.0
 SESSION_PDUS_PER_S = 600.0
 SESSION_BYTES_PER_S = 512_000.0
-#: Stop/Freeze reason for "the replay jumped": 1 = recess (clients rejoin either way).
-STOP_REASON_RESTART = 1
+#: Stop/Freeze reason for "the replay jumped": a recess (clients rejoin either way).
+STOP_REASON_RESTART = StopFreezeReason.RECESS
 _ADDRESS = re.compile(r"^\d{1,3}(\.\d{1,3}){3}:\d{1,5}$")
 
 
@@ -327,6 +330,9 @@ class ReplayStats:
     late_joins: int = 0
     wall_seconds: float = 0.0
     warnings: list[str] = field(default_factory=list)
+    #: What reading other software's datagrams forgave (:mod:`dve.protocol.lenient`);
+    #: the datagrams still go out byte for byte as recorded.
+    leniency: Leniency = field(default_factory=Leniency)
 
     @property
     def pdus_per_second(self) -> float:
@@ -629,6 +635,7 @@ class Replayer:
             order = np.argsort(t, kind="stable")
             chunk, t = chunk.take(order), t[order]
         chunk, pdus = without_group_trailers(chunk, index_pdus(chunk))
+        pdus = lenient_index(chunk, self.stats.leniency, pdus)
         t = chunk.time_ns.astype(np.int64)
         if self.options.exercise is not None:
             chunk.payload[pdus.start + 1] = self.options.exercise
@@ -971,7 +978,8 @@ class ReplayServer:
     def announce_restart(self) -> None:
         """After a jump back: Stop/Freeze on the session group, so clients rejoin and fetch
         the world as it is at the new position."""
-        stop = StopFreezePdu(originating_id=EntityId(1, 1, 0),
+        stop = StopFreezePdu(header=PduHeader(timestamp=dis_timestamp(time.time() % 3600.0)),
+                             originating_id=EntityId(1, 1, 0),
                              receiving_id=EntityId(0xFFFF, 0xFFFF, 0xFFFF),
                              reason=STOP_REASON_RESTART, frozen_behavior=0, request_id=0)
         header = self.replayer.header

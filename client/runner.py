@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import IO
@@ -22,9 +21,10 @@ from .bots import Behaviour, make_bot
 from .chat import ChatLog
 from .client import Client
 from .config import ClientConfig
-from .keyboard import Keyboard
+from .keyboard import Keyboard, QuitKeys, terminal_is_ours
 from .log import SeenLog
-from .view import render, stats_line
+from .stopping import stop_on_signals
+from .view import map_columns, render, stats_line
 
 
 @dataclass
@@ -57,6 +57,8 @@ class ClientRun:
             self.driver = make_bot(options.bot)
         elif options.keyboard:
             self.driver = Keyboard()
+        # q quits every client on a terminal: the keyboard's driver, or just that key
+        self.keys = self.driver if isinstance(self.driver, Keyboard) else QuitKeys()
         self.log: SeenLog | None = None
 
     def _on_pdu(self, pdu: AnyPdu) -> None:
@@ -81,12 +83,13 @@ class ClientRun:
                     self.log.note(self.client.clock(), f"joined {self.client.welcome.world_url}")
                 for text in self.options.say:
                     await self.client.say(text)
-                if isinstance(self.driver, Keyboard) and sys.stdin.isatty():
-                    stack.enter_context(self.driver.attached())
-                await self._frames()
+                if terminal_is_ours():
+                    stack.enter_context(self.keys.attached())
+                stop = stack.enter_context(stop_on_signals())  # Ctrl-C ends as --duration
+                await self._frames(stop)
             return self.client.summary()
 
-    async def _frames(self) -> None:
+    async def _frames(self, stop: asyncio.Event) -> None:
         options = self.options
         client = self.client
         period = 1.0 / options.frame_rate
@@ -103,7 +106,7 @@ class ClientRun:
             while options.duration is None or client.clock() - started < options.duration:
                 if client.failure is not None:
                     raise client.failure
-                if isinstance(self.driver, Keyboard) and self.driver.quit.is_set():
+                if self.keys.quit.is_set() or stop.is_set():
                     return
                 now = client.clock()
                 frame = client.frame(now)
@@ -114,7 +117,8 @@ class ClientRun:
                 if live is not None:
                     centre = me if me is not None else client.focus
                     live.update(render(frame, centre, options.map_scale, client.avatar_key,
-                                       client.summary(), self.chat.lines), refresh=True)
+                                       client.summary(), self.chat.lines,
+                                       map_columns(live.console.width)), refresh=True)
                 elif now >= next_stats:
                     self.out(stats_line(client.summary()))
                     next_stats = now + options.stats_interval

@@ -7,10 +7,14 @@ absolute (``start + k · period``), so errors do not accumulate; a tick that fal
 a period behind is skipped (counted) instead of being run in a burst, because a burst of
 force updates is what makes a haptic device kick.
 
-Where the process may (root, or CAP_SYS_NICE), the servo thread asks for SCHED_FIFO so the
-kernel runs it ahead of ordinary threads. In CPython the servo also needs the GIL on time:
-the interpreter's switch interval (5 ms by default) is lowered while the loop runs, so
-another Python thread hands the GIL over within a fraction of a period.
+Real-time priority is opt-in (``realtime=True``, ``dve haptic --realtime``): where the
+process may (root, or CAP_SYS_NICE), the servo thread then asks for SCHED_FIFO so the kernel
+runs it ahead of ordinary threads. It is off by default because a FIFO thread that spins
+0.4 ms of every 1 ms period (about 45 % of a core) runs ahead of every ordinary process: on a
+2-core machine a server beside it fell from 60 to 7-25 ticks a second. In CPython the
+servo also needs the GIL on time: the interpreter's switch interval (5 ms by default) is
+lowered while the loop runs, so another Python thread hands the GIL over within a fraction
+of a period.
 
 Statistics are kept in a fixed ring of period errors, so the loop never allocates.
 """
@@ -60,7 +64,7 @@ class ServoLoop:
 
     def __init__(self, tick: Callable[[float], None], rate: float = DEFAULT_RATE,
                  spin: float = DEFAULT_SPIN, clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep, realtime: bool = True) -> None:
+                 sleep: Callable[[float], None] = time.sleep, realtime: bool = False) -> None:
         if not rate > 0:
             raise ValueError(f"servo rate {rate} must be positive")
         self.tick = tick

@@ -3,7 +3,9 @@
 Sans-I/O: this object builds the datagrams and digests the answers; :mod:`.client` moves
 them over the control socket. Every client→server datagram after Welcome ends with an
 AuthTrailer whose counter rises strictly (the server drops replays), with an HMAC when a
-shared secret is configured (docs/SESSION_PROTOCOL.md, "Authentication").
+shared secret is configured (docs/SESSION_PROTOCOL.md, "Authentication"). Every PDU it
+sends carries the wall clock (an injected ``clock``, ``time.time`` by default) as an
+absolute DIS timestamp ("Timestamps" there).
 
 Joining takes one or two round trips: the server answers a Join without its cookie with a
 JoinChallenge, and the client repeats the Join (same nonce) with the cookie copied in
@@ -14,7 +16,8 @@ JoinChallenge, and the client repeats the Join (same nonce) with the cookie copi
 from __future__ import annotations
 
 import secrets
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 from dve.protocol.auth import sign
 from dve.protocol.extension import (
@@ -25,6 +28,7 @@ from dve.protocol.extension import (
     LeavePdu,
     WelcomePdu,
 )
+from dve.protocol.header import PduHeader, dis_timestamp, with_timestamp
 from dve.protocol.snapshot_request import snapshot_request
 
 from .errors import ClientError
@@ -42,15 +46,16 @@ def join_bytes(join: JoinPdu, secret: bytes | None) -> bytes:
     """A Join as sent: with a shared secret even the Join proves it (an AuthTrailer with the
     empty token, counter 0 and a mac over the whole Join, its cookie included)."""
     encoded = join.encode()
-    return encoded if secret is None else sign(encoded, b"", 0, secret)
+    return encoded if secret is None else sign(encoded, b"", 0, secret, join.header.timestamp)
 
 
 class Session:
     """Session state: the Join's nonce, the Welcome, the trailer counter, round-trip time."""
 
     def __init__(self, name: str, wants_avatar: bool, multicast: bool,
-                 secret: bytes | None = None) -> None:
+                 secret: bytes | None = None, clock: Callable[[], float] = time.time) -> None:
         self.name = name
+        self.clock = clock
         self.wants_avatar = wants_avatar
         self.multicast = multicast
         self.secret = secret
@@ -73,7 +78,8 @@ class Session:
         until a challenge asks for :meth:`answer_challenge`'s instead."""
         self.nonce = secrets.randbits(_NONCE_BITS)
         self.welcome = None
-        self._join = JoinPdu(client_name=self.name, nonce=self.nonce,
+        self._join = JoinPdu(header=PduHeader(timestamp=self.timestamp()),
+                             client_name=self.name, nonce=self.nonce,
                              wants_avatar=self.wants_avatar, multicast=self.multicast,
                              previous_token=self.previous_token)
         return join_bytes(self._join, self.secret)
@@ -110,12 +116,18 @@ class Session:
         return self.welcome.session_token
 
     # ---------------------------------------------------------------- sending
+    def timestamp(self) -> int:
+        """Now as an absolute DIS timestamp (UTC past the hour, low bit 1)."""
+        return dis_timestamp(self.clock() % 3600.0, absolute=True)
+
     def seal(self, pdus: Sequence[bytes]) -> bytes:
-        """One datagram: the encoded PDUs followed by this session's AuthTrailer."""
-        payload = b"".join(pdus)
+        """One datagram: the encoded PDUs, stamped now, followed by this session's
+        AuthTrailer."""
+        stamp = self.timestamp()
+        payload = b"".join(with_timestamp(pdu, stamp) for pdu in pdus)
         token = self.token
         self.counter += 1
-        return sign(payload, token, self.counter, self.secret)
+        return sign(payload, token, self.counter, self.secret, stamp)
 
     def heartbeat_datagram(self, now: float) -> bytes:
         self.heartbeat_sequence += 1

@@ -174,8 +174,10 @@ async def run_tracker(
     settings: FilterSettings | None = None,
     anchor: bool = True,
     on_publish: Callable[[float, TrackerStatePdu], None] | None = None,
+    stop: asyncio.Event | None = None,
 ) -> TrackerStats:
-    """Publish the source's filtered poses at ``rate`` until ``duration`` passes."""
+    """Publish the source's filtered poses at ``rate`` until ``duration`` passes or ``stop``
+    is set (Ctrl-C)."""
     settings = settings or FilterSettings()
     start = client.clock()
     first = source.sample(0.0)
@@ -184,7 +186,8 @@ async def run_tracker(
     stats = TrackerStats(started=client.clock())
     period = 1.0 / rate
     deadline = client.clock()
-    while duration is None or client.clock() - start < duration:
+    while (duration is None or client.clock() - start < duration) and not (
+            stop is not None and stop.is_set()):
         if client.failure is not None:
             raise client.failure
         now = client.clock()

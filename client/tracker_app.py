@@ -19,6 +19,8 @@ from .client import Client
 from .config import ClientConfig
 from .deepmimic import DEFAULT_JOINTS, load_deepmimic
 from .errors import ClientError
+from .status_lines import StatusLines, joined_line
+from .stopping import stop_on_signals
 from .tracker import FilterSettings, Source, run_tracker
 from .tracker_sources import BvhSource, LineSource, SyntheticSource
 
@@ -42,16 +44,25 @@ class TrackerOptions:
     rate: float = 120.0
     duration: float | None = None
     filters: FilterSettings = field(default_factory=FilterSettings)
+    quiet: bool = False  # no status line every few seconds
 
 
-def make_source(options: TrackerOptions) -> Source:
-    """The source object; line sources come back unfed (the caller attaches a reader)."""
-    kind, argument = options.source, options.argument
+def check_source(kind: str, argument: str | None) -> None:
+    """Raise :class:`SourceSpecError` for a source spec that cannot work (a usage error,
+    found before joining)."""
     if kind not in SOURCES:
         raise SourceSpecError(f"unknown source {kind!r}: one of {', '.join(SOURCES)}")
     if kind in ("bvh", "deepmimic", "udp") and not argument:
         what = {"bvh": "FILE", "deepmimic": "CLIP", "udp": "PORT"}[kind]
         raise SourceSpecError(f"--source {kind} needs {what}")
+    if kind == "udp":
+        _port(argument)
+
+
+def make_source(options: TrackerOptions) -> Source:
+    """The source object; line sources come back unfed (the caller attaches a reader)."""
+    kind, argument = options.source, options.argument
+    check_source(kind, argument)
     if kind == "synthetic":
         return SyntheticSource()
     if kind == "bvh":
@@ -88,6 +99,14 @@ async def feed_stdin(source: LineSource, clock: Callable[[], float]) -> None:
 async def _main(options: TrackerOptions, out: Callable[[str], None]) -> dict[str, float]:
     source = make_source(options)
     async with Client(options.config) as client:
+        out(joined_line(client, f"tracker, {options.source} source at {options.rate:g} Hz"))
+        status = StatusLines(out, client.clock, options.quiet)
+        published = [0]
+
+        def on_publish(now: float, pdu: object) -> None:
+            published[0] += 1
+            status.tick(lambda: f"tracker: {published[0]} TrackerState PDUs published")
+
         feeder = None
         if isinstance(source, LineSource):
             if options.source == "udp":
@@ -97,9 +116,11 @@ async def _main(options: TrackerOptions, out: Callable[[str], None]) -> dict[str
             else:
                 feeder = asyncio.create_task(feed_stdin(source, client.clock))
         try:
-            stats = await run_tracker(client, source, rate=options.rate,
-                                      duration=options.duration, settings=options.filters,
-                                      anchor=not isinstance(source, LineSource))
+            with stop_on_signals() as stop:
+                stats = await run_tracker(client, source, rate=options.rate,
+                                          duration=options.duration, settings=options.filters,
+                                          anchor=not isinstance(source, LineSource),
+                                          on_publish=on_publish, stop=stop)
         finally:
             if feeder is not None:
                 feeder.cancel()

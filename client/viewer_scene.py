@@ -18,16 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from dve.protocol.enums import EntityKind
 from dve.server.app import HAND_RADIUS
-from dve.server.entities import (
-    AVATAR_HALF_LENGTH,
-    AVATAR_RADIUS,
-    KIND_CULTURAL,
-    KIND_LIFEFORM,
-    KIND_PLATFORM,
-)
+from dve.server.entities import AVATAR_HALF_LENGTH, AVATAR_RADIUS
 from dve.server.haptics import TOOL_RADIUS
-from dve.sim import shapes
+from dve.sim import quat, shapes
 from dve.sim.shapes import Shape, ShapeType
 from dve.sim.world import BodyKind
 
@@ -74,9 +69,9 @@ def _category(shape_type: int, kind: int) -> str:
 def session_category(marking: bytes, kind: int) -> str | None:
     """What a body outside the world file is, from its kind and the name the server gave it;
     None when it is none of the server's session bodies."""
-    if kind == KIND_LIFEFORM:
+    if kind == EntityKind.LIFE_FORM:
         return "hand" if HAND_MARK in marking[1:] else "avatar"
-    if kind == KIND_PLATFORM and marking == TOOL_MARKING:
+    if kind == EntityKind.PLATFORM and marking == TOOL_MARKING:
         return "tool"
     return None
 
@@ -90,13 +85,17 @@ class RosterEntry:
     owner: int
     category: str
     shape: dict[str, Any]
+    #: The world file's name of the body (the 11-character marking cuts it), if known.
+    name: str = ""
 
     def as_json(self) -> dict[str, Any]:
         ident = key_to_id(self.key)
         owner = ("server" if self.owner == SERVER_OWNED
                  else ":".join(map(str, key_to_id(self.owner)[:2])))
-        return {"id": ":".join(map(str, ident)), "marking": marking_text(self.marking),
-                "category": self.category, "shape": self.shape, "owner": owner}
+        marking = marking_text(self.marking)
+        return {"id": ":".join(map(str, ident)), "marking": marking,
+                "name": self.name or marking, "category": self.category,
+                "shape": self.shape, "owner": owner}
 
 
 class WorldScene:
@@ -113,7 +112,11 @@ class WorldScene:
         self.kind = np.zeros(count, np.int8)
         self.mesh_index = np.full(count, -1, np.int32)
         self.meshes: list[Any] = []
+        self.names = [""] * count
         if world is not None and count:
+            for name, body in world.names.items():
+                if 0 <= body < count:
+                    self.names[body] = name
             ids = world.id
             self.shape_type[ids] = world.shape_type
             self.dims[ids] = world.shape_dims
@@ -122,15 +125,35 @@ class WorldScene:
             self.meshes = list(world.meshes)
 
     def extent(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Bounds of the world's finite bodies (planes are infinite), for framing the camera."""
+        """Bounds of the world's finite bodies, whole (a wall's ends, the ramp's far edge,
+        not only their centres; planes are infinite), for framing the camera. Rooms are
+        left out: the open yard is an interest-management area, not something to see."""
         loaded = self.local.loaded if self.local is not None else None
         if loaded is None:
             return None
         world = loaded.world
-        finite = world.shape_type != ShapeType.PLANE
-        if not finite.any():
+        finite = np.flatnonzero(world.shape_type != ShapeType.PLANE)
+        if not len(finite):
             return None
-        return world.position[finite].min(axis=0), world.position[finite].max(axis=0)
+        boxes = [self._body_box(world, row) for row in finite]
+        return (np.min([lo for lo, _ in boxes], axis=0),
+                np.max([hi for _, hi in boxes], axis=0))
+
+    def _body_box(self, world: Any, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """A world body's axis-aligned box, turned as the body is."""
+        kind, dims = ShapeType(int(world.shape_type[row])), world.shape_dims[row]
+        rotation = quat.to_matrix(world.orientation[row])
+        position = world.position[row]
+        if kind == ShapeType.MESH:
+            points = self.meshes[int(world.mesh_index[row])].mesh.vertices @ rotation.T
+            return position + points.min(axis=0), position + points.max(axis=0)
+        if kind == ShapeType.SPHERE:
+            half = np.full(3, dims[0])
+        elif kind == ShapeType.CAPSULE:
+            half = np.abs(rotation) @ np.array([0.0, 0.0, dims[1]]) + dims[0]
+        else:
+            half = np.abs(rotation) @ np.asarray(dims[:3], float)
+        return position - half, position + half
 
     def centre(self) -> np.ndarray:
         """Where an observer looks by default: the middle of the world's bodies."""
@@ -147,12 +170,12 @@ class WorldScene:
             return RosterEntry(key, marking, owner,
                                _category(int(self.shape_type[body]), int(self.kind[body])),
                                _shape(int(self.shape_type[body]), self.dims[body],
-                                      int(self.mesh_index[body])))
+                                      int(self.mesh_index[body])), self.names[body])
         category = session_category(marking, kind)
         if category is not None:
             return RosterEntry(key, marking, owner, category, _SESSION_SHAPES[category])
-        return RosterEntry(key, marking, owner, "static" if kind == KIND_CULTURAL else "dynamic",
-                           _UNKNOWN_SHAPE)
+        static = kind == EntityKind.CULTURAL_FEATURE
+        return RosterEntry(key, marking, owner, "static" if static else "dynamic", _UNKNOWN_SHAPE)
 
     def sim_shape(self, shape: dict[str, Any]) -> Shape:
         """The sim shape a roster shape describes (for distance queries)."""

@@ -32,7 +32,8 @@ def pdu_decode(source: str, as_json: bool) -> None:
     """Print each PDU of SOURCE: a pcap/pcapng capture, a raw PDU file, or - for hex on stdin.
 
     Malformed datagrams are reported and counted, never fatal; a summary of counts per
-    PDU type and per rejection reason ends the output.
+    PDU type and per rejection reason ends the output. Exit 1 when SOURCE held datagrams
+    and none of them decoded.
     """
     from dve.protocol import pdutool
 
@@ -52,6 +53,8 @@ def pdu_decode(source: str, as_json: bool) -> None:
     else:
         for line in summary.lines():
             click.echo(line)
+    if datagrams and not summary.pdus:  # a script must see that nothing decoded
+        raise click.ClickException(f"{source}: none of its {len(datagrams)} datagrams decoded")
 
 
 @pdu.command("encode")

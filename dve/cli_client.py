@@ -124,7 +124,8 @@ def client_command(name: str, avatar: bool, bot: str | None, quiet: bool, log_pa
                    **session: Any) -> None:
     """Join a dve server as an observer or with an avatar, and show the world live.
 
-    With an avatar and no --bot, arrows/WASD steer it, space stops, q quits.
+    With an avatar and no --bot, arrows/WASD steer it and space stops. On a terminal q
+    quits (a bot's client and an observer too); Ctrl-C ends it as --duration does.
     """
     from dve.client.bots import make_bot
     from dve.client.errors import ClientError
@@ -174,23 +175,33 @@ def client_command(name: str, avatar: bool, bot: str | None, quiet: bool, log_pa
               default=1e-6, show_default=True, help="Kalman position variance, m².")
 @click.option("--hold", type=click.FloatRange(min=0.0), default=0.25, show_default=True,
               help="Seconds a silent sensor holds its pose before it is reported lost.")
+@click.option("--quiet", is_flag=True, help="No status line every few seconds.")
 def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
                     joints: str | None, bvh_scale: float, z_up: bool, sensors: int,
                     no_kalman: bool, latency: float, process_noise: float,
-                    measurement_noise: float, hold: float, duration: float | None,
-                    **session: Any) -> None:
+                    measurement_noise: float, hold: float, quiet: bool,
+                    duration: float | None, **session: Any) -> None:
     """Publish TrackerState (head and hands) that drives this client's avatar.
 
     Line protocol for udp/stdin, one report per line (VRPN layout, world coordinates):
     `T sensor x y z qx qy qz qw [time]`, `B button 0|1`, `A channel value`.
     """
     from dve.client.tracker import FilterSettings
-    from dve.client.tracker_app import TrackerOptions, run_tracker_app
+    from dve.client.tracker_app import (
+        SourceSpecError,
+        TrackerOptions,
+        check_source,
+        run_tracker_app,
+    )
 
+    try:
+        check_source(source, source_arg)
+    except SourceSpecError as exc:
+        raise click.UsageError(str(exc)) from exc
     options = TrackerOptions(
         config=_config(name, True, 50.0, session), source=source, argument=source_arg,
         joints=joints.split(",") if joints else None, bvh_scale=bvh_scale, y_up=not z_up,
-        sensors=sensors, rate=rate, duration=duration,
+        sensors=sensors, rate=rate, duration=duration, quiet=quiet,
         filters=FilterSettings(kalman=not no_kalman, latency=latency,
                                process_noise=process_noise,
                                measurement_noise=measurement_noise, hold=hold))
@@ -224,21 +235,33 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
               show_default=True, help="HapticState PDUs per second.")
 @click.option("--blend", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="Weight of the server's ForceFeedback while it is fresh.")
+@click.option("--realtime", is_flag=True,
+              help="Run the servo thread at real-time priority (SCHED_FIFO; needs root or "
+                   "CAP_SYS_NICE). Steadier 1 kHz, but it spins about 45 % of a core ahead "
+                   "of every ordinary process: a server on the same machine slows down.")
+@click.option("--quiet", is_flag=True, help="No status line every few seconds.")
 def haptic_command(device_name: str, driver: str, udp_port: int, tool_path: str,
                    crate: str | None, at: str | None, depth: float, rate: float,
-                   publish_rate: float, blend: float, name: str, duration: float | None,
-                   **session: Any) -> None:
+                   publish_rate: float, blend: float, realtime: bool, name: str, quiet: bool,
+                   duration: float | None, **session: Any) -> None:
     """Render forces locally at 1 kHz and publish the tool as HapticState.
 
     With no options a virtual device pushes a crate of the local server's world to and fro
     (the default world's light cardboard box at the haptic station).
     """
     from dve.client.haptic import HapticSettings
-    from dve.client.haptic_app import HapticOptions, run_haptic_app
+    from dve.client.haptic_app import HapticOptions, UnknownCrate, run_haptic_app
 
     options = HapticOptions(
         config=_config(name, True, 50.0, session), driver=driver, udp_port=udp_port,
-        path=tool_path, at=_vec(at), crate=crate, depth=depth, duration=duration,
+        path=tool_path, at=_vec(at), crate=crate, depth=depth, duration=duration, quiet=quiet,
         settings=HapticSettings(device=device_name, servo_rate=rate, publish_rate=publish_rate,
-                                blend=blend))
-    _run(lambda: run_haptic_app(options, out=click.echo))
+                                blend=blend, realtime=realtime))
+
+    def work() -> dict[str, float]:
+        try:
+            return run_haptic_app(options, out=click.echo)
+        except UnknownCrate as exc:
+            raise click.BadParameter(str(exc), param_hint="--crate") from exc
+
+    _run(work)

@@ -34,7 +34,7 @@ import click
 @click.option("--frame-hz", type=click.FloatRange(min=0, min_open=True), default=10.0,
               show_default=True, help="Frames per second of every bot (steer, send).")
 @click.option("--loss", "loss_pct", type=click.FloatRange(0, 100), default=0.0,
-              help="Packet loss in %% (netem in a private namespace, else a relay).")
+              help="Packet loss in % (netem in a private namespace, else a relay).")
 @click.option("--delay", "delay_ms", type=click.FloatRange(min=0), default=0.0,
               help="One-way delay in ms (netem in a private namespace, else a relay).")
 @click.option("--server", "server", metavar="HOST:PORT",
@@ -56,7 +56,7 @@ import click
               default=Path("loadtest-report"), show_default=True,
               help="Folder for report.json, report.md and the plots.")
 @click.option("--find-knee", is_flag=True,
-              help="Step the clients up until tick p99 > budget or loss > 0.1 %%.")
+              help="Step the clients up until tick p99 > budget or loss > 0.1 %.")
 @click.option("--knee-step", type=click.IntRange(min=1),
               help="Clients added per knee step at least (default: --clients).")
 @click.option("--knee-max", type=click.IntRange(min=1), default=5000, show_default=True)

@@ -202,6 +202,8 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
                    f"{stats.wall_seconds:.2f} s at {speed_text} ({stats.pdus_per_second:,.0f} "
                    f"PDUs/s; {stats.late_joins} late joins, {stats.damaged_chunks} damaged "
                    f"chunks skipped, {stats.loops} loops)")
+        for name, count in sorted(stats.leniency.counts.items()):
+            click.echo(f"warning: {count} {name} (read leniently, sent as recorded)")
 
 
 @click.command("inspect")
@@ -238,8 +240,12 @@ def export_command(session: str, pcap_path: str | None, jsonl_path: str | None,
     if not pcap_path and not jsonl_path:
         raise click.UsageError("export needs --pcap OUT and/or --jsonl OUT")
 
-    def warn(line: str) -> None:
-        click.echo(f"warning: {line}", err=True)
+    told: set[str] = set()
+
+    def warn(line: str) -> None:  # once, when both --pcap and --jsonl read the file
+        if line not in told:
+            told.add(line)
+            click.echo(f"warning: {line}", err=True)
 
     if pcap_path:
         count = _runtime(lambda: export_pcap(session, pcap_path, capture_port, warn))

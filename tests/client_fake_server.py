@@ -24,6 +24,7 @@ from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
 from dve.protocol.bundle import bundle_fixed, unbundle
 from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.event_datagram import event_datagram
 from dve.protocol.extension import (
     AuthTrailerPdu,
     AvatarControlPdu,
@@ -106,7 +107,7 @@ class FakeServer:
         self.world = FakeWorld()
         self.clients: dict[bytes, FakeClient] = {}
         self.by_nonce: dict[int, WelcomePdu] = {}
-        self.history: dict[int, bytes] = {}  # sequence -> EventSequence + event bytes
+        self.history: dict[int, bytes] = {}  # sequence -> event + EventSequence bytes
         self.sequence = 0
         self.first_available = 1
         self.rejects: Counter[str] = Counter()
@@ -169,7 +170,7 @@ class FakeServer:
     async def announce(self, pdu: AnyPdu, lose: bool = False) -> int:
         """Sequence an event and multicast it on the session group (unless ``lose``)."""
         self.sequence += 1
-        datagram = EventSequencePdu(channel=0, sequence=self.sequence).encode() + pdu.encode()
+        datagram = event_datagram(pdu.encode(), EventSequencePdu(channel=0, sequence=self.sequence))
         self.history[self.sequence] = datagram
         if not lose:
             await self.sender.send([datagram])

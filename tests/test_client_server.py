@@ -197,20 +197,22 @@ def test_cli_tracker_bvh_stdin_and_haptic(server: subprocess.Popen, netns: NetNa
     done = netns.run([sys.executable, "-m", "dve", "tracker", "--source", "bvh", str(bvh),
                       *common], timeout=START_S + 20)
     assert done.returncode == 0, done.stderr
-    fields = dict(item.split("=") for item in done.stdout.split())
+    assert done.stdout.startswith("joined 127.0.0.1:3001 as avatar ")
+    fields = dict(item.split("=") for item in done.stdout.splitlines()[-1].split())
     assert float(fields["published"]) > 20 and float(fields["lost_reports"]) == 0
     lines = "".join(f"T 0 {2 + 0.01 * k} -6 0.9 0 0 0 1\n" for k in range(50)) + "T 0 x\n"
     done = netns.run([sys.executable, "-m", "dve", "tracker", "--source", "stdin", *common],
                      input=lines, timeout=START_S + 20)
     assert done.returncode == 0, done.stderr
-    fields = dict(item.split("=") for item in done.stdout.split())
+    fields = dict(item.split("=") for item in done.stdout.splitlines()[-1].split())
     assert float(fields["rejected_lines"]) == 1 and float(fields["published"]) > 20
     # the hands never report and the head's last line is long past: all are lost by the end
     assert float(fields["lost_reports"]) > 0
     # dve haptic with no options: the virtual tool pushes the light crate of the default world
     done = netns.run([sys.executable, "-m", "dve", "haptic", *common], timeout=START_S + 20)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.startswith("servo ")
+    assert done.stdout.startswith("joined 127.0.0.1:3001 as avatar ")
+    assert done.stdout.splitlines()[-2].startswith("servo ")
     fields = dict(item.split("=") for item in done.stdout.splitlines()[-1].split())
     assert float(fields["published"]) > 20 and float(fields["contacts"]) > 0
     assert float(fields["peak_local_n"]) == pytest.approx(3.3)  # Touch's peak force

@@ -23,6 +23,7 @@ from dve.client.stats import RateMeter, extrapolation_error
 from dve.protocol.auth import compute_mac
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.codec import decode_datagram
+from dve.protocol.enums import TransferRole
 from dve.protocol.extension import (
     AuthTrailerPdu,
     EventSequencePdu,
@@ -97,14 +98,20 @@ def test_filled_gap_stops_nacks_and_gone_needs_resync() -> None:
 
 
 # ---------------------------------------------------------------- datagrams
-def test_datagram_sorts_states_events_and_others() -> None:
+@pytest.mark.parametrize("old_layout", [False, True])
+def test_datagram_sorts_states_events_and_others(old_layout: bool) -> None:
+    """The event PDU and its tag in either order: the server's (event first) or the one
+    replays of older recordings carry (tag first, and then first in the datagram)."""
     block = encode_entity_states(states(3))
     variable = EntityStatePdu(entity_id=EntityId(1, 1, 9), location=Vector3Double(5, 6, 7),
                               variable_parameters=(VariableParameter(1, bytes(15)),))
-    event = EventSequencePdu(channel=0, sequence=7).encode() + RemoveEntityPdu(
-        receiving_id=EntityId(1, 1, 2)).encode()
+    tag = EventSequencePdu(channel=0, sequence=7).encode()
+    remove = RemoveEntityPdu(receiving_id=EntityId(1, 1, 2)).encode()
     hb = HeartbeatPdu(session_token=b"t" * 16, sequence=1, sent_time=0.5).encode()
-    parsed = parse_datagram(block + variable.encode() + event + hb)
+    states_part = block + variable.encode()
+    datagram = (tag + remove + states_part + hb if old_layout
+                else states_part + remove + tag + hb)
+    parsed = parse_datagram(datagram)
     assert parsed.states is not None and len(parsed.states) == 4
     assert parsed.states.entity_id[:, 2].tolist() == [1, 2, 3, 9]
     assert parsed.states.location[3].tolist() == [5, 6, 7]
@@ -118,6 +125,8 @@ def test_datagram_sorts_states_events_and_others() -> None:
     b"\x07\x01\x01\x01" + bytes(8),  # length field 0
     encode_entity_states(states(1))[:-4],  # truncated
     EventSequencePdu(channel=0, sequence=1).encode(),  # tag with no event
+    RemoveEntityPdu().encode() + EventSequencePdu(channel=0, sequence=1).encode() * 2,
+    EventSequencePdu(channel=0, sequence=1).encode() * 2 + RemoveEntityPdu().encode(),
     b"",
 ])
 def test_malformed_datagrams_are_counted_not_raised(bad: bytes) -> None:
@@ -137,12 +146,14 @@ def test_remote_table_events_owners_and_timeout() -> None:
     assert np.allclose(frame.position[row], [1.5, 0, 0])  # x0 + v * 0.5
     remote.apply_event(RemoveEntityPdu(receiving_id=EntityId(1, 1, 2)))
     assert remote.frame(0.5).find(entity_key((1, 1, 2))) == -1
-    remote.apply_event(TransferOwnershipPdu(receiving_id=EntityId(1, 5, 0), transfer_type=2,
+    remote.apply_event(TransferOwnershipPdu(receiving_id=EntityId(1, 5, 0),
+                                            transfer_type=TransferRole.ANNOUNCE,
                                             transfer_entity_id=EntityId(1, 1, 3)))
     frame = remote.frame(0.5)
     assert frame.owner[frame.find(entity_key((1, 1, 3)))] == entity_key((1, 5, 0))
     assert frame.owner[frame.find(entity_key((1, 1, 1)))] == SERVER_OWNED
-    remote.apply_event(TransferOwnershipPdu(receiving_id=EntityId(1, 1, 0), transfer_type=2,
+    remote.apply_event(TransferOwnershipPdu(receiving_id=EntityId(1, 1, 0),
+                                            transfer_type=TransferRole.ANNOUNCE,
                                             transfer_entity_id=EntityId(1, 1, 3)))
     frame = remote.frame(0.5)
     assert frame.owner[frame.find(entity_key((1, 1, 3)))] == SERVER_OWNED  # back to the server

@@ -4,8 +4,11 @@ relay; and the report arithmetic (histogram quantiles, loss, knee, requirements)
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +18,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.cli import cli
-from dve.client.loadtest import LoadTestOptions, plan_workers
+from dve.client.loadtest import LoadTestOptions, plan_workers, sampling_of, summary_table
 from dve.client.loadtest_bot import BehaviourSpecError, make_behaviour
 from dve.client.loadtest_faults import netem_argv, private_netns_name, rewrite_welcome
+from dve.client.loadtest_figures import FIGURES, figure, show
 from dve.client.loadtest_latency import IntentMatcher, world_velocity
+from dve.client.loadtest_markdown import markdown
+from dve.client.loadtest_plots import client_count_varied
 from dve.client.loadtest_report import (
     Requirement,
     RequirementError,
@@ -29,9 +35,10 @@ from dve.client.loadtest_report import (
     histogram_quantile,
     knee,
     known_figures,
-    markdown,
     next_step,
+    target_rows,
 )
+from dve.client.loadtest_sampling import DR_SAMPLES_WANTED, LATENCY_SAMPLES_WANTED, IntentPacer
 from dve.client.loadtest_server import parse_metrics
 from dve.client.loadtest_worker import socket_drops
 from dve.client.loadtest_world import WorldSpecError, world_document
@@ -43,7 +50,7 @@ from dve.sim.orientation import world_to_body_matrix
 
 from netns import NetNamespace
 
-PLOTS = ("tick.png", "latency.png", "bandwidth.png", "ramp.png")
+PLOTS = ("tick.png", "latency.png", "bandwidth.png")  # ramp.png: when the clients varied
 
 
 # ---------------------------------------------------------------------- end to end
@@ -63,23 +70,34 @@ def test_ci_load_test_fills_every_figure(netns: NetNamespace, tmp_path: Path) ->
     assert s["clients_joined"] == 20 and s["join_failures"] == 0
     assert 0 < s["join_p50_s"] <= s["join_max_s"] < 20
     assert 0 < s["latency_p50_ms"] <= s["latency_p99_ms"] < 2000
-    assert s["latency_samples"] >= 5
+    assert s["latency_samples"] >= 200  # paced intents: ~1,000 planned (was ~30)
     assert s["loss_pct"] <= 1.0
     assert s["tick_rate_error_pct"] <= 5.0
     assert 0 < s["tick_p50_ms"] <= s["tick_p99_ms"]
     assert s["down_bytes_per_s_per_client"] > s["up_bytes_per_s_per_client"] > 0
     assert s["server_cpu_pct"] > 0 and s["server_rss_mb"] > 0
     assert s["workers_cpu_pct"] > 0 and s["workers_rss_mb"] > 0
-    assert s["dr_samples"] >= 1 and 0 <= s["dr_error_mean_m"] <= s["dr_error_max_m"] < 5
+    assert s["dr_samples"] >= 20  # ~200 planned (was ~6)
+    assert 0 <= s["dr_error_mean_m"] <= s["dr_error_max_m"] < 5
     assert s["entities"] == 500
     assert report["faults"]["method"] == "none"
     assert len(report["clients"]) == 20
     assert all(r["rx_datagrams"] > 0 for r in report["clients"])
     assert sum(r["tracker"] for r in report["clients"]) == 2
-    for name in PLOTS:
+    assert set(PLOTS) <= set(report["plots"])
+    assert ("ramp.png" in report["plots"]) == client_count_varied(report["series"])
+    for name in report["plots"]:
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     table = (out / "report.md").read_text()
-    assert "| tick_p99_ms |" in table and "| latency_p99_ms |" in table
+    assert "| tick time p99 | " in table and " ms | ≤ 33.3 ms | " in table
+    assert "| latency p99 | " in table and "| `latency_p99_ms` |" in table
+    assert all(f"]({name})" in table for name in report["plots"])
+    # the server's and the workers' log lines are kept
+    log = (out / "server.log").read_text()
+    assert " started " in log and log.count("client_joined") == 20 and " stopped " in log
+    for worker in (0, 1):
+        lines = (out / "workers" / f"worker-{worker}.log").read_text()
+        assert "worker_started" in lines and "worker_done" in lines and "joined=10" in lines
 
 
 @pytest.mark.netns
@@ -212,16 +230,208 @@ def test_held_needs_budget_loss_joins_and_optionally_latency() -> None:
     assert not held(ok, 33.3, latency_limit_ms=50.0)
 
 
-def test_markdown_table_marks_failed_targets() -> None:
-    report = {"config": {"clients": 5, "entities": 10, "tick_hz": 30.0, "duration": 1.0,
-                         "ramp": 0.0},
-              "faults": {"method": "none"}, "summary": {"tick_p99_ms": 40.0, "loss_pct": None},
-              "targets": [{"name": "tick_p99_ms", "op": "<=", "value": 33.3, "ok": False}],
-              "knee": {"clients": 5, "steps": [{"clients": 5, "held": True},
-                                               {"clients": 10, "held": False}]}}
-    text = markdown(report)
-    assert "| tick_p99_ms | 40 | <= 33.3 | **no** |" in text
-    assert "| loss_pct | n/a |" in text and "Knee: 5 clients held (steps: 5, 10 x)" in text
+def _report(**summary) -> dict:
+    """A report as ``run_loadtest`` writes it (every figure, two targets)."""
+    figures = {name: 1.0 for name in sorted(known_figures())}
+    figures.update({"tick_p99_ms": 40.0, "server_bytes_out_per_s": 1.2345e6,
+                    "dr_error_mean_m": 1.5e-7, "latency_samples": 2000.0, "dr_samples": 150.0,
+                    "loss_pct": None, **summary})
+    targets = [Requirement("tick_p99_ms", "<=", 33.3), Requirement("latency_p99_ms", "<=", 50.0)]
+    return {"config": {"clients": 5, "entities": 1000, "tick_hz": 30.0, "duration": 10.0,
+                       "ramp": 2.0, "behaviour": "wander", "frame_hz": 10.0, "processes": 2,
+                       "trackers": 1, "haptics": 0, "prop_kind": "static", "server": None,
+                       "seed": 6, "requirements": ["tick_p99_ms<=33.3"],
+                       "sampling": {"intent_hz": 7.5, "dr_interval_s": 0.1}},
+            "faults": {"method": "netem", "loss_pct": 1.0, "delay_ms": 0.0},
+            "summary": figures, "targets": target_rows(targets, figures),
+            "plots": ["tick.png", "latency.png"], "series": []}
+
+
+def _rows(text: str, heading: str) -> list[list[str]]:
+    """The cells of the table under ``## heading`` in report.md."""
+    section = text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    return [[c.strip() for c in line.strip("|").split("|")]
+            for line in section.splitlines() if line.startswith("| ")][1:]
+
+
+def test_report_md_has_parameters_targets_and_figures_with_units_and_plots() -> None:
+    text = markdown(_report())
+    assert text.startswith("# dve load test: 5 clients, 1,000 entities, 30 Hz, 2 s ramp + "
+                           "10 s measured, wander\n")
+    parameters = dict(_rows(text, "Parameters"))
+    assert parameters["clients"] == "5 bots over 2 worker processes (1 tracking hands)"
+    assert parameters["faults"] == "loss 1 %, delay 0 ms, through netem"
+    assert parameters["sampling"].startswith("7.5 extra intents per bot per second")
+    assert parameters["--require"] == "`tick_p99_ms<=33.3`"
+    assert _rows(text, "Targets") == [["tick time p99", "40 ms", "≤ 33.3 ms", "**MISSED**"],
+                                      ["latency p99", "1 ms", "≤ 50 ms", "met"]]
+    figures = {row[3]: row for row in _rows(text, "Figures")}
+    assert set(figures) == {f"`{name}`" for name in known_figures()}
+    assert figures["`server_bytes_out_per_s`"][:2] == ["server bytes out", "1,234,500 B/s"]
+    assert figures["`dr_error_mean_m`"][1] == "0.00000015 m"
+    assert figures["`loss_pct`"][1] == "n/a"
+    for label, _value, meaning, _name in figures.values():
+        assert "_" not in label and meaning  # a person's label and a meaning, not a key
+    assert "![server tick time over the run](tick.png)" in text and "](latency.png)" in text
+    assert "ramp.png" not in text
+    assert "## Warnings" not in text and "Knee" not in text
+    assert not re.search(r"\d[eE][-+]?\d", text)  # no scientific notation anywhere
+
+
+def test_report_warns_of_figures_resting_on_too_few_samples() -> None:
+    text = markdown(_report(latency_samples=122.0, dr_samples=None))
+    warnings = text.split("## Warnings\n", 1)[1].split("\n## ", 1)[0]
+    assert "latency p50 and p99 rest on 122 samples, fewer than the 1,000" in warnings
+    assert "the DR error figures rest on 0 samples, fewer than the 100" in warnings
+    rows = summary_table(_report(latency_samples=999.0))
+    assert ("warning", "too few samples: latency p50 and p99 rest on 999 samples, fewer "
+            "than the 1,000 they need: treat them as rough, or run longer (--duration)") in rows
+    assert not [r for r in summary_table(_report()) if r[0] == "warning"]
+
+
+def test_terminal_summary_marks_every_missed_target() -> None:
+    report = _report()
+    report["targets"] += target_rows([Requirement("tick_p99_ms", "<=", 16.7),
+                                      Requirement("clients_joined", ">=", 5)], report["summary"])
+    rows = dict(summary_table(report))
+    assert rows["tick time p99"] == "40 ms   MISSED (target ≤ 33.3 ms, ≤ 16.7 ms)"
+    assert rows["latency p99"] == "1 ms" and rows["server memory"] == "1 MiB"
+    assert rows["targets"] == ("3 of 4 MISSED: tick time p99 ≤ 33.3 ms, tick time p99 "
+                               "≤ 16.7 ms, clients joined ≥ 5")
+    met = _report(tick_p99_ms=20.0)
+    assert dict(summary_table(met))["targets"] == "all 2 met"
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1e12, 1e12, allow_nan=False), st.sampled_from(sorted(FIGURES)))
+def test_figures_are_written_out_to_four_digits(value: float, name: str) -> None:
+    text = show(name, value)
+    assert "e" not in text.split(" ")[0].lower()
+    shown = float(text.split(" ")[0].replace(",", ""))
+    if figure(name).unit == "":  # counts are shown whole
+        assert shown == round(value)
+    elif abs(value) >= 1e-9:
+        assert shown == pytest.approx(value, rel=6e-4, abs=0.5 if abs(value) >= 1e3 else 0)
+    assert show(name, None) == "n/a" and show(name, math.nan) == "n/a"
+
+
+def test_the_knee_is_listed_with_its_steps() -> None:
+    report = {**_report(), "knee": {"clients": 5, "steps": [{"clients": 5, "held": True},
+                                                            {"clients": 10, "held": False}]}}
+    assert "## Knee\n\nKnee: 5 clients held (steps: 5, 10 x)." in markdown(report)
+
+
+@pytest.fixture
+def saved_figures(monkeypatch) -> dict:
+    """What each plot showed when it was saved: its title and, per line, whether the
+    legend names it."""
+    from matplotlib.figure import Figure
+
+    seen: dict = {}
+    save = Figure.savefig
+
+    def spy(fig, path, *args, **kwargs):
+        for ax in fig.axes:
+            legend = ax.get_legend()
+            if legend is not None:
+                named = {t.get_text() for t in legend.get_texts()}
+                lines = [line.get_label() for a in fig.axes for line in a.get_lines()]
+                seen[Path(path).name] = (ax.get_title(), named, lines)
+        return save(fig, path, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    return seen
+
+
+def _series(connected: list[int]) -> list[dict]:
+    return [{"t": float(i + 1), "connected": float(c), "tick_p50_ms": 5.0, "tick_p99_ms": 9.0,
+             "latency_p50_ms": 20.0, "latency_p99_ms": 30.0,
+             "down_bytes_per_s_per_client": 2e4, "up_bytes_per_s_per_client": 900.0}
+            for i, c in enumerate(connected)]
+
+
+def test_plots_have_titles_and_legends_and_ramp_png_only_when_clients_varied(
+        tmp_path: Path, saved_figures: dict) -> None:
+    from dve.client.loadtest_plots import write_plots
+
+    report = {**_report(), "series": _series([5, 5, 5, 5])}
+    (tmp_path / "ramp.png").write_bytes(b"an earlier run's")
+    paths = write_plots(tmp_path, report, 33.3, 50.0)
+    assert [p.name for p in paths] == ["tick.png", "latency.png", "bandwidth.png"]
+    assert not (tmp_path / "ramp.png").exists()  # all clients from the start: no ramp
+    for name, (title, named, lines) in saved_figures.items():
+        assert "5 clients, 1,000 entities, 30 Hz" in title, name
+        assert set(lines) <= named, name  # every line in the legend
+        assert "clients connected" in named
+    ramped = write_plots(tmp_path, {**report, "series": _series([1, 2, 4, 5, 5])}, 33.3, 50.0)
+    assert ramped[-1].name == "ramp.png" and ramped[-1].read_bytes()[:4] == b"\x89PNG"
+    steps = [{"clients": c, "held": c < 20, "tick_p99_ms": c * 2.0, "latency_p99_ms": 30.0}
+             for c in (10, 20)]
+    knee_report = {**report, "knee": {"clients": 10, "steps": steps}}
+    assert write_plots(tmp_path, knee_report, 33.3, 50.0)[-1].name == "ramp.png"
+    title, named, lines = saved_figures["ramp.png"]
+    assert "knee step" in title and set(lines) <= named and "step not held" in named
+    assert not client_count_varied(_series([0, 3, 5])) and client_count_varied(
+        _series([1, 3, 5]))
+
+
+def test_a_missed_target_shows_but_exits_0_unless_required(monkeypatch, tmp_path) -> None:
+    import dve.client.loadtest as loadtest
+
+    monkeypatch.setattr(loadtest, "run_loadtest", lambda options, show=None: _report())
+    out = CliRunner().invoke(cli, ["loadtest", "--quiet", "--out", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    assert "tick time p99                  40 ms   MISSED (target ≤ 33.3 ms)" in out.output
+    required = CliRunner().invoke(cli, ["loadtest", "--quiet", "--out", str(tmp_path),
+                                        "--require", "tick_p99_ms<=33.3"])
+    assert required.exit_code == 1 and "MISSED" in required.output
+
+
+def test_sampling_plans_enough_samples_for_a_default_run() -> None:
+    default = LoadTestOptions(clients=20)  # dve loadtest's defaults
+    s = sampling_of(default)
+    intents = s.intent_hz * default.clients * default.duration
+    assert intents >= LATENCY_SAMPLES_WANTED * 1.2 and s.intent_hz <= default.frame_hz
+    assert (default.ramp + default.duration) / s.dr_interval_s >= DR_SAMPLES_WANTED * 1.2
+    many = LoadTestOptions(clients=1000, entities=10_000, processes=2, ramp=100.0)
+    assert sampling_of(many).intent_hz == 0.0  # their own turns give samples enough
+    assert 0 < sampling_of(replace(many, behaviour="crowd")).intent_hz < 0.3
+    assert sampling_of(many).dr_interval_s >= 10_000 / 20_000  # a big world: not too often
+    plans = plan_workers(default, "127.0.0.1", 4001, "239.255.0.1", 4000)
+    assert plans[0].intent_hz == s.intent_hz and plans[0].dr_sample_s == s.dr_interval_s
+
+
+def test_intent_pacer_makes_a_new_wish_each_period_and_no_burst() -> None:
+    import random
+
+    pacer = IntentPacer(5.0, random.Random(3), 0.0)
+    walk = np.array([1.5, 0.0, 0.0])
+    wishes = [pacer.pace(f / 10, walk) for f in range(100)]  # 10 s of 10 Hz frames
+    changes = sum(not np.array_equal(a, b) for a, b in itertools.pairwise(wishes))
+    assert 48 <= changes <= 50
+    window = [tuple(w) for w in wishes[::2][5:13]]
+    assert len(set(window)) == 8  # eight paces in a row, all different
+    assert all(0.96 * 1.5 <= w[0] <= 1.5 for w in wishes)  # hardly slower
+    assert np.abs(np.diff([w[0] for w in wishes])).max() > 1e-3 * 5  # well over tolerance
+    before = pacer.pace(9.95, walk)
+    burst = [pacer.pace(t, walk) for t in (30.0, 30.001, 30.002)]  # frames after a stall
+    assert not np.array_equal(before, burst[0])  # one new wish, not one per owed period
+    assert all(np.array_equal(burst[0], b) for b in burst)
+    assert not np.array_equal(burst[0], pacer.pace(30.1, walk))  # half a period on
+    assert np.array_equal(IntentPacer(0.0, random.Random(3), 0.0).pace(9.0, walk), walk)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(0.0, 0.5), min_size=10, max_size=200), st.floats(0.5, 10.0))
+def test_paced_wishes_are_never_closer_than_half_a_period(gaps, hz) -> None:
+    import random
+
+    pacer = IntentPacer(hz, random.Random(1), 0.0)
+    times = np.cumsum(gaps)
+    wishes = [pacer.pace(t, np.array([1.5, 0.0, 0.0]))[0] for t in times]
+    changed = [t for t, a, b in zip(times[1:], wishes, wishes[1:], strict=False) if a != b]
+    assert all(b - a >= 0.5 / hz - 1e-9 for a, b in itertools.pairwise(changed))
+    assert len(changed) <= times[-1] * hz + 1
 
 
 # ---------------------------------------------------------------------- bots and plans
@@ -393,3 +603,36 @@ def test_a_step_the_load_generator_cannot_run_counts_as_not_held(monkeypatch, tm
                                 factor=2.0)
     assert report["knee"]["clients"] == 200
     assert [s["held"] for s in report["knee"]["steps"]] == [True, True, False]
+
+
+@pytest.mark.parametrize(("takes_s", "samples"), [(0.0, {10, 11}), (0.15, {4})])
+def test_dr_samples_come_at_their_interval_and_take_at_most_half_the_time(
+        monkeypatch, takes_s: float, samples: set[int]) -> None:
+    """A probe whose snapshots come back at once is sampled every interval (0.1 s); one
+    whose snapshots take 150 ms (a busy machine) waits as long again before the next, not
+    back to back. The clock is a fake one that sleeps move."""
+    import asyncio
+    from types import SimpleNamespace
+
+    import dve.client.loadtest_worker as loadtest_worker
+
+    now = [0.0]
+    real_sleep = asyncio.sleep
+
+    async def sleep(seconds: float) -> None:
+        now[0] += max(0.0, seconds)
+        await real_sleep(0)
+
+    monkeypatch.setattr(loadtest_worker, "time", SimpleNamespace(monotonic=lambda: now[0]))
+    monkeypatch.setattr(asyncio, "sleep", sleep)
+
+    async def sample_dr_error() -> dict:
+        await asyncio.sleep(takes_s)
+        return {"all_error_mean": 0.0}
+
+    worker = loadtest_worker.Worker(loadtest_worker.WorkerPlan(
+        worker=0, clients=[0], start_offsets=[0.0], stop_offset=1.0, dr_sample_s=0.1))
+    worker.joined.append(SimpleNamespace(role=SimpleNamespace(probe=True),
+                                         sample_dr_error=sample_dr_error))
+    asyncio.run(worker._sample_dr(1.0))
+    assert len(worker._take_dr()) in samples

@@ -64,7 +64,7 @@ def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -
         for line in demo_run.stdout:
             lines.append(line)
             url = url or re.search(r"the viewer is at (http://\S+)", line)
-            if url and re.match(r"\d+ of \d+ clients connected after", line):
+            if url and re.match(r"all \d+ clients connected after", line):
                 # every client (the viewer too) has joined: its page must be served now
                 page = netns_outside.run([python, "-c", FETCH, url[1]], timeout=90).stdout
         demo_run.wait(timeout=DEMO_S + 150)
@@ -82,7 +82,7 @@ def test_readme_install_then_demo(netns_outside: NetNamespace, tmp_path: Path) -
     assert "Traceback" not in shown
     assert (out / "logs" / "server.log").read_text().count(" error ") == 0
 
-    replay = re.search(r"^replay it: (dve replay \S+)", shown, re.MULTILINE)
+    replay = re.search(r"^replay it: (\S*dve replay \S+)", shown, re.MULTILINE)
     assert replay, shown[-4000:]
     argv = [str(checkout / ".venv" / "bin" / "dve"), *shlex.split(replay[1])[1:]]
     replayed = netns_outside.run([*argv, "--speed", "5", "--quiet"], cwd=checkout,

@@ -503,7 +503,7 @@ def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
     _synthetic(path, seconds=1.0, entities=4, hz=20.0, extra=foreign)
     summary = summarise(path, tracks=True)
     assert summary.records == 21 and summary.pdus == 20 * 4 + 1
-    assert summary.by_type["EntityState"] == 80 and summary.by_type["unknown(200/99)"] == 1
+    assert summary.by_type["EntityState"] == 80 and summary.by_type["unknown type 200"] == 1
     assert summary.entities == 4 and summary.start_entities == 4 and not summary.gaps
     assert summary.known_per_s.tolist() == [4.0]
     assert len(summary.tracks) == 4 and "duration 0.950 s" in "\n".join(summary.lines())
@@ -512,8 +512,10 @@ def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
     assert export_jsonl(path, tmp_path / "s.jsonl") == 81
     lines = [json.loads(line) for line in (tmp_path / "s.jsonl").read_text().splitlines()]
     assert lines[0]["pdu"] == "EntityState" and lines[0]["dst"] == "239.255.1.7:3000"
-    odd = [line for line in lines if "error" in line]
-    assert len(odd) == 1 and odd[0]["raw"].endswith(b"WXYZ".hex())
+    assert not [line for line in lines if "error" in line]  # an unknown type is no error
+    odd = [line for line in lines if line["pdu"] != "EntityState"]
+    assert len(odd) == 1 and odd[0]["pdu"] == "unknown type 200"
+    assert odd[0]["header"]["protocol_family"] == 99 and odd[0]["body"] == b"WXYZ".hex()
 
 
 async def test_captures_on_any_port_and_pcapng_replay(tmp_path: Path) -> None:

@@ -28,6 +28,7 @@ from dve.protocol.session_file import (
     UnsupportedVersion,
     decode_header,
     encode_header,
+    event_records,
     index_pdus,
     load_records,
     repaired,
@@ -210,16 +211,21 @@ def test_pdu_walk_finds_bundled_pdus_and_leaves_foreign_datagrams_alone() -> Non
     assert pdus.start.tolist() == [0, 144, 288, len(bundled) + 27]
 
 
-def test_state_follows_states_events_and_removals() -> None:
+@pytest.mark.parametrize("old_layout", [False, True])
+def test_state_follows_states_events_and_removals(old_layout: bool) -> None:
+    """Events in the server's layout (standard PDU first) and in the one recordings made
+    before it hold (EventSequence first) are followed alike."""
     state = SessionState(_header().start_state)
     encoder = SessionEncoder()
     encoder.start(_header())
     encoder.add(1, 1, 1, 1, 1, _states(2, x=100.0))  # entities 1 and 2 move
     remove = RemoveEntityPdu(header=PduHeader(), originating_id=EntityId(1, 1, 0),
-                             receiving_id=EntityId(1, 1, 3), request_id=1)
-    event = EventSequencePdu(channel=0, sequence=4).encode() + remove.encode()
-    encoder.add(2, 1, 1, 1, 1, event)
-    state.update(load_records(encoder.flush(), 0))
+                             receiving_id=EntityId(1, 1, 3), request_id=1).encode()
+    tag = EventSequencePdu(channel=0, sequence=4).encode()
+    encoder.add(2, 1, 1, 1, 1, tag + remove if old_layout else remove + tag)
+    chunk = load_records(encoder.flush(), 0)
+    assert event_records(chunk).tolist() == [1]
+    state.update(chunk)
     keys, rows = state.entity_rows()
     assert (keys & 0xFFFF).tolist() == [1, 2, 4]
     locations = rows[:, 48:56].copy().view(">f8").ravel()

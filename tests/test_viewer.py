@@ -39,6 +39,7 @@ from dve.client.viewer_scene import WorldScene
 from dve.client.viewer_slot import LatestFrameSlot, SlotClosed
 from dve.client.world import file_hash, match_world
 from dve.protocol.batch import EntityStateBatch
+from dve.protocol.enums import EntityKind
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.pdus import CollisionPdu
 from dve.protocol.records import EntityId, EventId, Vector3Float
@@ -46,6 +47,7 @@ from dve.sim.worldfile import load_default_world
 
 from netns import NetNamespace
 
+CULTURAL = EntityKind.CULTURAL_FEATURE
 PLAN = GroupPlan(25.0, "239.255.1.0/24", 256, 3000)
 THRESHOLD = 1.0  # m: the server's (DIS default) dead-reckoning position threshold
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -282,9 +284,9 @@ def test_scene_shapes_from_the_world_file_and_the_servers_names() -> None:
     assert crate.category == "crate" and crate.shape == {"type": "box",
                                                          "half_extents": [0.25, 0.25, 0.25]}
     assert scene.entry(entity_key((1, 1, bodies["ball-00"] + 1)), b"", -1, 1).category == "ball"
-    ground = scene.entry(entity_key((1, 1, bodies["ground"] + 1)), b"", -1, 9)
+    ground = scene.entry(entity_key((1, 1, bodies["ground"] + 1)), b"", -1, CULTURAL)
     assert ground.category == "ground"
-    ramp = scene.entry(entity_key((1, 1, bodies["ramp"] + 1)), b"ramp", -1, 9)
+    ramp = scene.entry(entity_key((1, 1, bodies["ramp"] + 1)), b"ramp", -1, CULTURAL)
     assert ramp.category == "static" and ramp.shape["type"] == "mesh"
     beyond = entity_key((1, 1, 500))
     assert scene.entry(beyond, b"ann", -1, 3).shape["type"] == "capsule"
@@ -294,7 +296,9 @@ def test_scene_shapes_from_the_world_file_and_the_servers_names() -> None:
     # a world the viewer was not given: small boxes of their kind, never avatars
     blind = WorldScene(None, 25.0)
     assert blind.entry(entity_key((1, 1, 5)), b"crate-00", -1, 1).category == "dynamic"
-    assert blind.entry(entity_key((1, 1, 3)), b"wall", -1, 9).category == "static"
+    assert blind.entry(entity_key((1, 1, 3)), b"wall", -1, CULTURAL).category == "static"
+    # kind 9 is Sensor/Emitter (SISO-REF-010 UID 7), no static geometry
+    assert blind.entry(entity_key((1, 1, 3)), b"wall", -1, 9).category == "dynamic"
     assert blind.entry(entity_key((1, 1, 70)), b"ann", -1, 3).category == "avatar"
     described = scene.description()
     assert [r["name"] for r in described["rooms"]] == ["yard", "hall", "kitchen", "study"]

@@ -22,7 +22,7 @@ const BALL_COLOURS = [0xe4572e, 0x29c4a9, 0xf3c623, 0x4f8fe6, 0xb86bd8];
 const $ = (id) => document.getElementById(id);
 const state = {
   world: null, roster: [], rosterVersion: -1, objects: [], rows: new Map(), pending: null,
-  pendingRoster: null, hands: [],
+  pendingRoster: null, hands: [], framed: null,
   frames: 0, dropped: 0, lastSequence: -1, stats: new Float32Array(7), follow: null,
   lastFocus: null, connected: false, play: null, cellsKey: '', lastDom: 0, time: 0,
 };
@@ -125,7 +125,8 @@ function dispose(group) {
 function showWorld(world) {
   state.world = world;
   dispose(worldGroup);
-  $('world-name').textContent = world.name ? `world “${world.name}” · ${world.note}` : world.note;
+  // the note names the world already ("world default matches the server's")
+  $('world-name').textContent = world.note || (world.name ? `world “${world.name}”` : '');
   let lo = null, hi = null;
   for (const room of world.rooms) {
     const [x0, y0] = room.min, [x1, y1] = room.max;
@@ -155,14 +156,26 @@ function showWorld(world) {
     worldGroup.add(frame);
   }
   const bounds = world.extent || (lo ? [lo.toArray(), hi.toArray()] : null);
-  if (bounds) {
-    const [a, b] = bounds;
-    const cx = (a[0] + b[0]) / 2, cy = (a[1] + b[1]) / 2;
-    const span = Math.max(b[0] - a[0], b[1] - a[1], 10);
-    controls.target.set(cx, cy, 0);
-    camera.position.set(cx - span * 0.12, cy - span * 0.62, span * 0.78);
-  }
+  if (bounds) frameBounds(bounds);
   state.cellsKey = '';
+}
+
+// The camera looks from the south-west and above; it stands back until the sphere around the
+// world's bounds fits inside the narrower of the two fields of view.
+const VIEW_DIRECTION = new THREE.Vector3(-0.12, -0.62, 0.78).normalize();
+function frameBounds([a, b]) {
+  const box = new THREE.Box3(new THREE.Vector3(...a), new THREE.Vector3(...b));
+  const centre = box.getCenter(new THREE.Vector3());
+  const radius = Math.max(box.getSize(new THREE.Vector3()).length() / 2, 5);
+  const vertical = THREE.MathUtils.degToRad(camera.fov) / 2;
+  const horizontal = Math.atan(Math.tan(vertical) * camera.aspect);
+  const distance = radius / Math.sin(Math.min(vertical, horizontal));
+  controls.target.copy(centre);
+  camera.position.copy(centre).addScaledVector(VIEW_DIRECTION, distance);
+  camera.far = Math.max(1000, 4 * distance);
+  camera.updateProjectionMatrix();
+  controls.update();
+  state.framed = [a, b];
 }
 
 // ------------------------------------------------------------------ entities
@@ -199,12 +212,16 @@ function makeAvatar(entity) {
   const hue = hashHue(entity.marking || entity.id);
   const body = material(new THREE.Color().setHSL(hue, 0.6, 0.55));
   group.add(new THREE.Mesh(geometryFor(entity.shape), body));
-  const top = entity.shape.half_length + entity.shape.radius;
+  // the head turns about the neck, on top of the upright body (see splitAvatarPose)
+  const neck = new THREE.Group();
+  neck.position.z = entity.shape.half_length + entity.shape.radius;
   const head = new THREE.Mesh(new THREE.SphereGeometry(0.2, 20, 14), material(0xf1c7a0));
-  head.position.z = top + 0.16;
+  head.position.z = 0.16;
   const visor = new THREE.Mesh(new THREE.BoxGeometry(0.08, 0.26, 0.09), material(0x1b2530, { roughness: 0.2 }));
-  visor.position.set(0.17, 0, top + 0.2); // facing local +x
-  group.add(head, visor);
+  visor.position.set(0.17, 0, 0.2); // facing local +x
+  neck.add(head, visor);
+  group.add(neck);
+  group.userData.head = neck;
   return group;
 }
 
@@ -240,7 +257,7 @@ function makeEntity(entity) {
   }
   const named = ['avatar', 'tool'].includes(entity.category);
   if (entity.marking && entity.category !== 'static' && entity.category !== 'ground') {
-    const tag = label(entity.marking, named ? '#ffffff' : '#d6dde6', named ? 0.34 : 0.22);
+    const tag = label(entity.name || entity.marking, named ? '#ffffff' : '#d6dde6', named ? 0.34 : 0.22);
     const height = entity.shape.half_length !== undefined
       ? entity.shape.half_length + entity.shape.radius + 0.75
       : (entity.shape.radius ?? (entity.shape.half_extents ? entity.shape.half_extents[2] : 0.3)) + 0.3;
@@ -296,7 +313,7 @@ function renderList() {
   const filter = $('filter').value.trim().toLowerCase();
   const items = [];
   state.roster.forEach((entity) => {
-    const text = `${entity.marking} ${entity.id} ${entity.category}`.toLowerCase();
+    const text = `${entity.name} ${entity.marking} ${entity.id} ${entity.category}`.toLowerCase();
     if (filter && !text.includes(filter)) return;
     const li = document.createElement('li');
     li.dataset.id = entity.id;
@@ -310,7 +327,10 @@ function renderList() {
     swatch.style.background = `#${colour.getHexString()}`;
     const name = document.createElement('span');
     name.className = 'name';
-    name.textContent = entity.marking || `(${entity.category})`;
+    // the world file's full name (the 11-character marking cuts it); CSS adds an ellipsis
+    // only where the panel is too narrow, and the full name shows on hover
+    name.textContent = entity.name || entity.marking || `(${entity.category})`;
+    li.title = `${name.textContent} (${entity.id} · ${entity.category})`;
     const id = document.createElement('span');
     id.className = 'id';
     id.textContent = `${entity.id} · ${entity.category}`;
@@ -415,6 +435,25 @@ function readFrame(buffer) {
 
 const _q = new THREE.Quaternion();
 const _v = new THREE.Vector3();
+const _pose = new THREE.Quaternion();
+const _forward = new THREE.Vector3();
+const UP = new THREE.Vector3(0, 0, 1);
+
+// An avatar stands: its body takes only the heading of the pose it is sent (where its +x
+// points on the ground) and its head the rest, a nod or a tilt. dve's server sends upright
+// avatars already (it drives the body by the head sensor's heading); this keeps a pose from
+// elsewhere (another DIS source, a recording from an older server) from laying one down.
+function splitAvatarPose(pose, body, head) {
+  _forward.set(1, 0, 0).applyQuaternion(pose);
+  if (Math.hypot(_forward.x, _forward.y) < 1e-6) {
+    // looking straight down (up): the crown points ahead (back)
+    const down = _forward.z < 0;
+    _forward.set(0, 0, 1).applyQuaternion(pose);
+    if (!down) _forward.negate();
+  }
+  body.setFromAxisAngle(UP, Math.atan2(_forward.y, _forward.x));
+  head.copy(body).invert().multiply(pose);
+}
 function applyFrame(frame) {
   if (state.lastSequence >= 0 && frame.sequence > state.lastSequence + 1) {
     state.dropped += frame.sequence - state.lastSequence - 1;
@@ -434,7 +473,10 @@ function applyFrame(frame) {
   for (let i = 0; i < pos.rows; i++) {
     const object = state.objects[i];
     object.position.set(pos.data[3 * i], pos.data[3 * i + 1], pos.data[3 * i + 2]);
-    object.quaternion.set(rot.data[4 * i], rot.data[4 * i + 1], rot.data[4 * i + 2], rot.data[4 * i + 3]);
+    const head = object.userData.head;
+    const pose = head ? _pose : object.quaternion;
+    pose.set(rot.data[4 * i], rot.data[4 * i + 1], rot.data[4 * i + 2], rot.data[4 * i + 3]);
+    if (head) splitAvatarPose(pose, object.quaternion, head.quaternion);
     if (object.userData.arrow) object.userData.arrow.visible = false;
   }
   const tool = b['tool'];
@@ -572,6 +614,17 @@ window.dveViewer = {
   get connected() { return state.connected; },
   get worldName() { return state.world ? state.world.name : null; },
   get time() { return state.time; },
+  // whether every corner of the world's bounds is on screen (the default camera frames them)
+  boundsInView() {
+    if (!state.framed) return false;
+    const [a, b] = state.framed;
+    camera.updateMatrixWorld();
+    for (const x of [a[0], b[0]]) for (const y of [a[1], b[1]]) for (const z of [a[2], b[2]]) {
+      const p = _v.set(x, y, z).project(camera);
+      if (Math.abs(p.x) > 1 || Math.abs(p.y) > 1) return false;
+    }
+    return true;
+  },
   get replay() {
     return state.play ? { position: state.play[0], duration: state.play[1],
       paused: Boolean(state.play[2]), speed: state.play[3] } : null;
@@ -579,10 +632,20 @@ window.dveViewer = {
   entityPositions() {
     const out = {};
     state.roster.forEach((entity, i) => {
-      const p = state.objects[i].position;
-      out[entity.id] = { marking: entity.marking, category: entity.category, position: [p.x, p.y, p.z] };
+      const object = state.objects[i], p = object.position;
+      const up = _v.set(0, 0, 1).applyQuaternion(object.quaternion);
+      out[entity.id] = { marking: entity.marking, name: entity.name, category: entity.category,
+        position: [p.x, p.y, p.z], up: [up.x, up.y, up.z] };
+      const head = object.userData.head;
+      if (head) out[entity.id].head = head.quaternion.toArray();
     });
     return out;
+  },
+  // the body's and the head's quaternion (x, y, z, w) for an avatar sent the pose `q`
+  splitAvatarPose(q) {
+    const body = new THREE.Quaternion(), head = new THREE.Quaternion();
+    splitAvatarPose(new THREE.Quaternion(...q), body, head);
+    return { body: body.toArray(), head: head.toArray() };
   },
   follow,
   seek: (seconds) => send({ type: 'seek', seconds }),
