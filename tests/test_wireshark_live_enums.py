@@ -13,12 +13,8 @@ wire as any DIS tool would.
 
 from __future__ import annotations
 
-import secrets
 import shutil
-import signal
-import socket
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -30,6 +26,7 @@ from dve.protocol.bundle import unbundle
 from dve.protocol.pcap import read_udp_payloads
 from dve.protocol.pdus import SignalPdu
 
+from live_capture import capturing
 from netns import NetNamespace
 from test_server_support import run_server
 from waiting import eventually
@@ -40,51 +37,9 @@ pytestmark = [
     pytest.mark.netns,
     pytest.mark.skipif(TSHARK is None or DUMPCAP is None, reason="tshark/dumpcap not installed"),
 ]
-CAPTURE_START_S = 10.0
-FLUSH_TIMEOUT_S = 10.0
-MARKER_PORT = 3999
 SESSION_PORT, CONTROL_PORT = 3000, 3001
 SIGNAL, ENTITY_STATE = 26, 1
 CULTURAL_FEATURE, SENSOR_EMITTER = 5, 9
-
-
-def _start_capture(netns: NetNamespace, target: Path) -> subprocess.Popen[str]:
-    """dumpcap on the namespace's ``lo`` (all UDP), once it says it captures."""
-    assert DUMPCAP is not None
-    process = netns.popen([DUMPCAP, "-i", "lo", "-P", "-f", "udp", "-w", str(target)],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    started = threading.Event()
-
-    def watch() -> None:
-        assert process.stderr is not None
-        for line in process.stderr:
-            if "Capturing on" in line:
-                started.set()
-
-    threading.Thread(target=watch, daemon=True).start()
-    if not started.wait(CAPTURE_START_S):
-        process.kill()
-        process.wait(5)
-        pytest.skip("dumpcap did not start capturing in the namespace")
-    return process
-
-
-def _stop_capture(process: subprocess.Popen[str], target: Path) -> None:
-    """Stop dumpcap once everything sent so far is in the file: dumpcap writes what the
-    kernel hands it in blocks, late, and drops what is pending when interrupted, so a
-    marker datagram goes out until the file holds it (bounded), then SIGINT."""
-    marker = b"dve-capture-flushed-" + secrets.token_hex(8).encode()
-    deadline = time.monotonic() + FLUSH_TIMEOUT_S
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        while time.monotonic() < deadline and marker not in target.read_bytes():
-            sock.sendto(marker, ("127.0.0.1", MARKER_PORT))
-            time.sleep(0.1)
-    process.send_signal(signal.SIGINT)  # dumpcap finishes the file on SIGINT
-    try:
-        process.wait(10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait(5)
 
 
 def _tshark_rows(capture: Path) -> list[dict[str, str]]:
@@ -104,19 +59,15 @@ def _tshark_rows(capture: Path) -> list[dict[str, str]]:
 async def test_walls_are_cultural_features_and_chat_has_timestamps(
         netns: NetNamespace, tmp_path: Path) -> None:
     capture = tmp_path / "live.pcap"
-    dumpcap = _start_capture(netns, capture)
     heard: list[SignalPdu] = []
-    try:
-        with run_server(netns, "--tick-hz", "30"):
-            config = ClientConfig(name="talker", wants_avatar=True, multicast="on")
-            async with Client(config) as talker:
-                talker.listeners.append(
-                    lambda pdu: heard.append(pdu) if isinstance(pdu, SignalPdu) else None)
-                said_at = time.time() % 3600.0
-                await talker.say("hello walls")
-                await eventually(lambda: heard, timeout=10.0, what="the chat line back")
-    finally:
-        _stop_capture(dumpcap, capture)
+    with capturing(netns, capture), run_server(netns, "--tick-hz", "30"):
+        config = ClientConfig(name="talker", wants_avatar=True, multicast="on")
+        async with Client(config) as talker:
+            talker.listeners.append(
+                lambda pdu: heard.append(pdu) if isinstance(pdu, SignalPdu) else None)
+            said_at = time.time() % 3600.0
+            await talker.say("hello walls")
+            await eventually(lambda: heard, timeout=10.0, what="the chat line back")
     rows = _tshark_rows(capture)
     walls = [row for row in rows if row["dis.pdu_type"] == str(ENTITY_STATE)
              and row["dis.entity_marking"].startswith("wall")]
