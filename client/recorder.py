@@ -328,6 +328,7 @@ class Recorder:
             if self.rotating:
                 self.state = SessionState(start)
             self.sink.write(self.sink.encoder.start(self.header))
+            self._keep_within_max_size()
             self._part_started = time.monotonic()
             await self._upkeep(welcome, started)
             pump.cancel()
@@ -339,6 +340,24 @@ class Recorder:
         if self._failure is not None:
             raise self._failure
         return self.stats
+
+    def _keep_within_max_size(self) -> None:
+        """Datagrams that came while the snapshot was fetched were buffered before the
+        size check could know the header's size: with ``--max-size`` the newest of them
+        that no longer fit are dropped (counted) and the recording stops at its bound."""
+        limit, sink = self.options.max_size, self.sink
+        if not limit or sink is None:
+            return
+        encoder = sink.encoder
+        dropped = 0
+        while encoder.pending and _bytes_needed(encoder, 0) > limit:
+            encoder.drop_newest()
+            dropped += 1
+        if dropped:
+            self.rejects.reject("over_size_limit", count=dropped)
+            self._full = True
+            self.stats.stopped = f"size limit {limit} bytes"
+            self.stopping.set()
 
     def _path(self, part: int) -> Path:
         return part_path(self.options.output, part) if self.rotating else self.options.output

@@ -29,9 +29,11 @@ class Rejects:
         self.log = log if log is not None else RateLimitedLog(EventLog(client_logger()))
         self.clock = clock
 
-    def reject(self, reason: str, **fields: Any) -> None:
-        """Count one reject and log it (at most once per reason per interval)."""
-        self.counts[reason] += 1
+    def reject(self, reason: str, count: int = 1, **fields: Any) -> None:
+        """Count ``count`` rejects and log them (at most once per reason per interval)."""
+        self.counts[reason] += count
+        if count != 1:
+            fields["count"] = count
         self.log.warning(f"rejected_{reason}", self.clock(), **fields)
 
     def unexpected(self, exc: BaseException, **fields: Any) -> str:

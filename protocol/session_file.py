@@ -569,6 +569,15 @@ class SessionEncoder:
     def pending(self) -> int:
         return len(self._payload)
 
+    def drop_newest(self) -> int:
+        """Forget the newest buffered record (a size bound the caller cannot keep);
+        the bytes it would have taken."""
+        payload = self._payload.pop()
+        for column in self._columns.values():
+            column.pop()
+        self.pending_bytes -= len(payload) + RECORD_BYTES
+        return len(payload) + RECORD_BYTES
+
     def flush(self) -> bytes:
         """The buffered records as one chunk (b"" when there are none)."""
         if not self._payload:

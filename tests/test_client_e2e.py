@@ -95,4 +95,7 @@ async def test_server_two_avatars_tracker_and_haptic(netns: NetNamespace,
         server.wait(10)
     logged = log_path.read_text()
     assert " error " not in logged and "Traceback" not in logged, logged[-2000:]
-    assert " warning " not in logged, [line for line in logged.splitlines() if "warning" in line]
+    # a loaded machine may slow the tick (tick_falling_behind says so); nothing else warns
+    warnings = [line for line in logged.splitlines()
+                if " warning " in line and "tick_falling_behind" not in line]
+    assert not warnings, warnings

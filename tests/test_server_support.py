@@ -244,8 +244,10 @@ class TestClient:
 
     async def join(self, wants_avatar: bool = True, multicast: bool = True,
                    timeout: float = 5.0, nonce: int | None = None,
-                   previous_token: bytes = b"") -> WelcomePdu:
-        """Join, answering the server's JoinChallenge with its cookie (same nonce)."""
+                   previous_token: bytes = b"", confirm: bool = True) -> WelcomePdu:
+        """Join, answering the server's JoinChallenge with its cookie (same nonce). With
+        ``confirm`` a first Heartbeat follows the Welcome at once, as a real client's does,
+        so the session is no longer pending (a pending one ends after 3 s)."""
         nonce = secrets.randbits(32) if nonce is None else nonce
         join = JoinPdu(client_name=self.name, nonce=nonce, wants_avatar=wants_avatar,
                        multicast=multicast, previous_token=previous_token)
@@ -262,6 +264,9 @@ class TestClient:
                 join = join.replace(cookie=reply.cookie)
                 continue
             self.welcome = reply
+            if confirm:
+                await self.send(HeartbeatPdu(session_token=reply.session_token, sequence=0,
+                                             sent_time=time.monotonic()))
             return reply
         raise TimeoutError("no Welcome")
 
