@@ -17,8 +17,7 @@ import numpy as np
 
 from dve.protocol.codec import AnyPdu
 from dve.protocol.pdus import CollisionPdu
-from dve.server.haptics import TOOL_RADIUS
-from dve.server.publishing import AURA
+from dve.protocol.session_bodies import AURA, TOOL_RADIUS
 
 from .client import Client
 from .viewer_events import CollisionFlashes, ToolContacts, collision_point, impact_momentum

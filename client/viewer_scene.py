@@ -19,9 +19,7 @@ from typing import Any
 import numpy as np
 
 from dve.protocol.enums import EntityKind
-from dve.server.app import HAND_RADIUS
-from dve.server.entities import AVATAR_HALF_LENGTH, AVATAR_RADIUS
-from dve.server.haptics import TOOL_RADIUS
+from dve.protocol.session_bodies import AVATAR_HALF_LENGTH, AVATAR_RADIUS, HAND_RADIUS, TOOL_RADIUS
 from dve.sim import quat, shapes
 from dve.sim.shapes import Shape, ShapeType
 from dve.sim.world import BodyKind

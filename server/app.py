@@ -48,6 +48,7 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId, EventId, Vector3Float
+from dve.protocol.session_bodies import HAND_RADIUS
 from dve.protocol.snapshot_request import SnapshotRequestError, parse_snapshot_request
 from dve.protocol.transport import Address
 from dve.sim import (
@@ -84,7 +85,6 @@ SPAWN_ORIGIN = np.array([2.0, -6.0, 0.9])
 SPAWN_SPACING = 1.5
 SPAWN_SLOTS = 16
 SPAWN_ROWS = 64
-HAND_RADIUS = 0.08
 #: Tracker sensors that drive hand bodies, and every sensor id a TrackerState may name
 #: (a PDU holds at most 64 sensors; ``dve tracker`` numbers them from 0).
 HAND_SENSORS = (1, 2)

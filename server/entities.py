@@ -21,6 +21,7 @@ from dve.protocol.batch import EntityStateBatch
 from dve.protocol.enums import EntityKind
 from dve.protocol.header import TIMESTAMP_UNIT_S
 from dve.protocol.records import EntityId
+from dve.protocol.session_bodies import AVATAR_HALF_LENGTH, AVATAR_RADIUS
 from dve.sim import BodyKind, Shape, World, capsule
 from dve.sim.dead_reckoning import DRState, dr_parameters
 from dve.sim.dr_publisher import (
@@ -33,8 +34,6 @@ from dve.sim.orientation import quat_to_euler
 
 from .id_pool import IdPool
 
-AVATAR_RADIUS = 0.3
-AVATAR_HALF_LENGTH = 0.6
 MAX_ENTITY_NUMBER = 65534
 #: A DIS receiver drops an entity unheard for this many heartbeats (IEEE 1278.1's
 #: HBT_TIMEOUT_MPLIER): 12 s at the 5 s heartbeat.

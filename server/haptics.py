@@ -23,13 +23,13 @@ import numpy as np
 from dve.protocol.enums import EntityKind
 from dve.protocol.extension import ForceFeedbackPdu
 from dve.protocol.records import EntityId
+from dve.protocol.session_bodies import TOOL_RADIUS
 from dve.sim import BodyKind, StepResult, World, sphere
 from dve.sim.coupling import Coupling, couple
 from dve.sim.coupling import table as coupling_table
 
 from .entities import EntityTable
 
-TOOL_RADIUS = 0.05
 TOOL_MASS = 0.5
 STIFFNESS = 400.0  # 1/s^2 per unit mass
 DAMPING = 40.0

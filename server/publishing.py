@@ -22,13 +22,14 @@ from dve.protocol.batch import ESPDU_SIZE, encode_entity_states
 from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle_fixed
 from dve.protocol.extension import GroupPlan
 from dve.protocol.group_auth import TRAILER_SIZE
+from dve.protocol.session_bodies import AURA
 from dve.sim.dr_publisher import PublishDecision, PublishReason
 
 from .entities import EntityTable
 
 #: Spatial model of every entity (visual, audio, text, haptic radii in metres): what a
-#: client perceives, used to filter what is relayed to clients without multicast.
-AURA = (2.0, 5.0, 5.0, 0.5)
+#: client perceives, used to filter what is relayed to clients without multicast
+#: (AURA, shared with the clients, is in :mod:`dve.protocol.session_bodies`).
 FOCUS = (48.0, 30.0, 20.0, 2.0)
 NIMBUS = (48.0, 30.0, 20.0, 2.0)
 #: Bundles leave room for the group trailer (with a secret, sealed at send time) within the

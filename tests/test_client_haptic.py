@@ -28,10 +28,11 @@ from dve.client.remote import entity_key
 from dve.client.servo import ServoLoop
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.extension import HapticStatePdu
+from dve.protocol.session_bodies import TOOL_RADIUS
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
 from dve.server.haptics import MAX_FORCE as COUPLING_MAX_FORCE
-from dve.server.haptics import PUSH_LINGER, TOOL_RADIUS
+from dve.server.haptics import PUSH_LINGER
 from dve.sim.haptics_device import Material
 from dve.sim.worldfile import load_default_world
 
