@@ -12,6 +12,19 @@ import click
 from dve.cli_client import _config, _run, _vec, session_options
 
 
+def _origin_names(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]
+                  ) -> tuple[str, ...]:
+    """Refuse a malformed ``--allow-origin`` as the usage error it is (exit 2)."""
+    from dve.client.viewer_origin import AllowedName, AllowedNameError
+
+    for value in values:
+        try:
+            AllowedName.parse(value)
+        except AllowedNameError as exc:
+            raise click.BadParameter(str(exc), ctx, param) from None
+    return values
+
+
 @click.command("view")
 @session_options
 @click.option("--name", default="viewer", show_default=True, help="Client name.")
@@ -28,6 +41,7 @@ from dve.cli_client import _config, _run, _vec, session_options
               help="Show a recording (.dvr or pcap) instead of a live server: the page gets "
                    "a timeline, play/pause and speed (the --server options are ignored).")
 @click.option("--allow-origin", "allow_origins", multiple=True, metavar="NAME[:PORT]",
+              callback=_origin_names,
               help="A host name pages may use besides 127.0.0.1, localhost and [::1] (an "
                    "SSH tunnel's or a proxy's; any port unless given). Requests whose Host "
                    "or Origin names anything else get 403. Repeatable.")

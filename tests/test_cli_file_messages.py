@@ -81,3 +81,8 @@ def test_pdu_decode_fails_when_nothing_decodes_and_not_when_something_does(
 def test_loadtest_help_shows_percent_signs_once() -> None:
     result = _run("loadtest", "--help")
     assert result.exit_code == 0 and "%%" not in result.output and "loss in %" in result.output
+
+
+def test_a_malformed_allow_origin_is_a_usage_error() -> None:
+    result = _run("view", "--allow-origin", "")
+    assert result.exit_code == 2 and "'' is not a host name" in result.output
