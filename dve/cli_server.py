@@ -44,7 +44,7 @@ def server_command(config_file: str | None, **options: object) -> None:
 
     Exit codes: 0 clean shutdown, 1 runtime failure, 2 configuration error.
     """
-    from dve.server.daemon import run
+    from dve.server.start import run
 
     flags = {name: value for name, value in options.items() if value is not None}
     sys.exit(run(config_file, flags))

@@ -28,16 +28,15 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from dve.protocol.transport import MulticastConfig, MulticastSender, new_event_loop
 from dve.sim import World
 from dve.sim.errors import WorldFileError
 
 from .app import WORLD_LIMIT, Server, load_server_world
-from .config import ConfigError, ServerSettings, load_settings, reloaded
+from .config import ConfigError, ServerSettings, reloaded
 from .control import ControlHandler
 from .control_port import ControlPort
 from .disk_snapshot import (
@@ -49,19 +48,16 @@ from .disk_snapshot import (
     write_atomic,
 )
 from .entities import EntityLimitError
-from .listening import ListeningSockets, PortUnavailable
-from .logs import EventLog, RateLimitedLog, configure
+from .listening import ListeningSockets
+from .logs import EventLog, RateLimitedLog
 from .metrics import ServerMetrics
 from .reliability import SESSION_CHANNEL
 from .snapshot import LateJoinService
+from .start import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK
 from .tick import TickLoop
 
-EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
 #: How long shutdown waits for a periodic snapshot still being written.
 SHUTDOWN_WRITE_WAIT_S = 1.0
-#: Kernel receive buffer for the control port: absorbs bursts while a tick computes
-#: (the kernel caps it at net.core.rmem_max).
-CONTROL_RECV_BUFFER = 4 << 20
 #: Datagrams held between ticks before the oldest is dropped (counted).
 CONTROL_QUEUE_LIMIT = 16384
 
@@ -92,15 +88,12 @@ def _write_pidfile(path: Path) -> None:
 class Daemon:
     """One server process: builds the server, opens sockets, runs until a signal."""
 
-    def __init__(self, settings: ServerSettings, log: EventLog, reload_sources: Callable[[],
-                 ServerSettings] | None = None) -> None:
+    def __init__(self, settings: ServerSettings, log: EventLog, sockets: ListeningSockets,
+                 reload_sources: Callable[[], ServerSettings] | None = None) -> None:
         self.settings = settings
         self.log = log
         self.reload_sources = reload_sources
-        # first: a port in use fails the start at once, not after the world loaded
-        self.sockets = ListeningSockets.bind(settings.iface, settings.control_port,
-                                             settings.snapshot_port, settings.metrics_port,
-                                             CONTROL_RECV_BUFFER)
+        self.sockets = sockets  # bound first, by dve.server.start
         try:
             loaded, world_hash = load_server_world(settings.world)
             self.scope = SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT)
@@ -244,22 +237,13 @@ class Daemon:
                           shutdown_ms=round((time.monotonic() - started) * 1e3, 1))
 
 
-def run(config_file: str | None, flags: Mapping[str, Any],
-        environ: Mapping[str, str] | None = None) -> int:
-    """Load settings, run the server in the foreground, return the exit code."""
-    environ = os.environ if environ is None else environ
-    try:
-        settings = load_settings(config_file, environ, flags)
-    except ConfigError as exc:
-        print(f"dve server: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    log = configure(settings.log_json, settings.log_level)
+def run_bound(settings: ServerSettings, log: EventLog, sockets: ListeningSockets,
+              reload_sources: Callable[[], ServerSettings]) -> int:
+    """Load the world, run the server on the ``sockets`` already bound, return the exit
+    code (:func:`dve.server.start.run` binds them before this module is even imported)."""
     pidfile = Path(settings.pidfile) if settings.pidfile else None
     try:
-        daemon = Daemon(settings, log, lambda: load_settings(config_file, os.environ, flags))
-    except PortUnavailable as exc:
-        log.error("cannot_start", error=str(exc))
-        return EXIT_FAILURE
+        daemon = Daemon(settings, log, sockets, reload_sources)
     except WorldFileError as exc:
         print(f"dve server: world error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

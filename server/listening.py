@@ -17,6 +17,9 @@ from dve.protocol.transport import check_interface, open_unicast_socket
 
 #: The listen backlog asyncio's own servers use.
 BACKLOG = 100
+#: Kernel receive buffer for the control port: absorbs bursts while a tick computes
+#: (the kernel caps it at net.core.rmem_max).
+CONTROL_RECV_BUFFER = 4 << 20
 
 
 class PortUnavailable(RuntimeError):
@@ -55,7 +58,7 @@ class ListeningSockets:
 
     @classmethod
     def bind(cls, host: str, control_port: int, snapshot_port: int, metrics_port: int,
-             control_recv_buffer: int) -> ListeningSockets:
+             control_recv_buffer: int = CONTROL_RECV_BUFFER) -> ListeningSockets:
         """Bind all of them (``metrics_port`` 0: no metrics); on a failure none stays open."""
         opened: list[socket.socket] = []
         try:
