@@ -19,7 +19,7 @@ COPY --chown=dve:dve server ./server
 COPY --chown=dve:dve client ./client
 COPY --chown=dve:dve docs ./docs
 
-RUN python3 -m venv .venv && .venv/bin/pip install -e .
+RUN python3 -m venv .venv && .venv/bin/pip install -e '.[all]'
 
 ENV PATH=/opt/dve/.venv/bin:$PATH \
     PYTHONUNBUFFERED=1

@@ -38,11 +38,13 @@ import numpy as np
 
 from dve.interest_mgmt.awareness import AwarenessProfile
 from dve.interest_mgmt.budget import RateLod, UpdateScheduler
-from dve.interest_mgmt.building import Building, grid_building
+from dve.interest_mgmt.building import Building
 from dve.interest_mgmt.csr import Csr
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.manager import InterestConfig, InterestManager
-from dve.interest_mgmt.oracle import AwarenessOracle
+
+from interest_oracle import AwarenessOracle
+from office_grid import grid_building
 
 RATE_HZ = 30.0
 ESPDU_BYTES = 144

@@ -20,8 +20,9 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
 from dve.sim.tracking_kinematic import KinematicKalmanFilter
-from dve.sim.tracking_lean import LeanTracker
-from dve.sim.tracking_smoothing import DoubleExponentialSmoother
+
+from tracking_lean import LeanTracker
+from tracking_smoothing import DoubleExponentialSmoother
 
 RATE = 90.0
 DT = 1.0 / RATE

@@ -160,9 +160,6 @@ class HapticLoop:
         self.renderer.reset(np.array([tool.position]))
         self.servo._run()
 
-    def take_feedback(self, pdu: ForceFeedbackPdu) -> None:
-        self.feedback = (time.perf_counter(), tuple(map(float, pdu.force)))
-
     def tick(self, now: float) -> None:
         tool = self.device.read(now)
         local = self.renderer.step_tool(0, *tool.position, *tool.velocity)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dve.extras import require
 from dve.protocol.batch import ESPDU_SIZE, decode_entity_states
 from dve.protocol.codec import pdu_class
 from dve.protocol.errors import ProtocolError
@@ -182,8 +183,7 @@ def _add_tracks(tracks: dict[int, list[np.ndarray]], keys: np.ndarray, rows: np.
 
 def plot(summary: SessionSummary, path: str | Path) -> None:
     """PDU rate and entity count over time, and a top-down map of every entity's track."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "plots")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -22,8 +22,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import psutil
-
+from dve.extras import require
 from dve.protocol.transport import new_event_loop
 
 from .loadtest_faults import LossyRelay, apply_netem, clear_netem
@@ -53,6 +52,8 @@ from .loadtest_server import ServerAddress, ServerWatch, spawn_server, wait_unti
 from .loadtest_worker import WorkerPlan
 from .loadtest_world import write_world
 from .world import file_hash
+
+psutil = require("psutil", "loadtest")
 
 READY_TIMEOUT_S = 60.0
 #: Past the planned end, how long workers get to report and leave before they are killed.

@@ -42,10 +42,6 @@ GRID_POOL = "239.255.1.0/24"
 ROOM_POOL = "239.255.2.0/24"
 
 
-class FaultSetupError(RuntimeError):
-    """Faults were asked for where they cannot be applied safely."""
-
-
 def private_netns_name(registry: str = "/run/netns") -> str | None:
     """The name of the ``ip netns`` namespace this *thread* is in, None outside one (the
     host's namespace is never listed there, so netem is only ever applied inside)."""

@@ -10,7 +10,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from dve.extras import require
+
 from .loadtest_markdown import describe_run
+
+#: Imported here, not in write_plots, so a missing extra stops the run before it starts.
+matplotlib = require("matplotlib", "loadtest")
 
 #: A ramp plot needs this many different client counts (a ramp of a second or less
 #: gives one or two: a line through them says nothing).
@@ -44,8 +49,6 @@ def write_plots(out: Path, report: Mapping[str, Any], tick_budget_ms: float,
                 latency_target_ms: float) -> list[Path]:
     """tick.png, latency.png, bandwidth.png, and ramp.png when the client count varied
     (a ramp.png of an earlier run in ``out`` is removed otherwise); returns their paths."""
-    import matplotlib
-
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

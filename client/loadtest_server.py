@@ -21,11 +21,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import psutil
 from prometheus_client.parser import text_string_to_metric_families
 
+from dve.extras import require
 from dve.protocol.transport import free_port
 from dve.server.status import StatusUnavailable, query_status
+
+psutil = require("psutil", "loadtest")
 
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0

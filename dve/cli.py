@@ -12,9 +12,21 @@ import time
 import click
 
 from dve import __version__
+from dve.extras import MissingExtraError
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Commands(click.Group):
+    """The ``dve`` group; a command whose extra is not installed ends in one line, exit 1."""
+
+    def invoke(self, ctx: click.Context) -> object:
+        try:
+            return super().invoke(ctx)
+        except MissingExtraError as exc:
+            click.echo(f"dve {ctx.invoked_subcommand}: {exc}", err=True)
+            ctx.exit(1)
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="dve")
 def cli() -> None:
     """dve: a distributed virtual environment speaking DIS 7 over UDP multicast."""

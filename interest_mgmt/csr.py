@@ -22,11 +22,6 @@ class Csr:
     def row(self, i: int) -> np.ndarray:
         return self.indices[self.offsets[i] : self.offsets[i + 1]]
 
-    def row_values(self, i: int) -> np.ndarray:
-        if self.values is None:
-            raise ValueError("this CSR carries no values")
-        return self.values[self.offsets[i] : self.offsets[i + 1]]
-
     def row_ids(self) -> np.ndarray:
         """The row of every entry (the inverse of ``offsets``)."""
         return np.repeat(np.arange(self.n_rows), np.diff(self.offsets))

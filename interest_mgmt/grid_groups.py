@@ -29,10 +29,6 @@ class GridGroups:
         self.margin = margin_cells
         self.membership = HysteresisMembership(n_subscribers, pool.size)
 
-    def publish_groups(self, positions: np.ndarray) -> np.ndarray:
-        """The group each entity publishes to (that of its own cell)."""
-        return self.pool.group_of_cells(self.grid.cells_of(positions))
-
 
     def update(self, positions: np.ndarray, active: np.ndarray | None = None) -> MembershipChanges:
         """Joins and leaves for subscribers at ``positions`` (one row each).

@@ -19,10 +19,14 @@ from array import array
 from typing import Protocol
 
 import numpy as np
-from scipy import ndimage
+
+from dve.extras import require
 
 from .errors import SimError
 from .geometry import closest_point_triangle
+
+#: scipy is the [haptics] extra: only the haptic client and the viewer voxelize meshes.
+ndimage = require("scipy.ndimage", "haptics")
 
 #: Pairs (grid node, triangle) handled per chunk of the band computation; bounds memory.
 _CHUNK_PAIRS = 400_000

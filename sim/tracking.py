@@ -2,9 +2,9 @@
 the adaptive measurement-noise rule.
 
 The filters themselves live in ``tracking_kinematic`` (batched linear Kalman filter for
-positions), ``tracking_lean`` (the same filter for one sensor without numpy overhead),
-``tracking_orientation`` (quaternion EKF with joint-limit pseudo-measurements) and
-``tracking_smoothing`` (double exponential smoothing, the cheap predictor peer).
+positions) and ``tracking_orientation`` (quaternion EKF with joint-limit pseudo-measurements).
+Their comparison peers, the same filter for one sensor in plain floats and double exponential
+smoothing, are in ``bench/`` (``tracking_lean.py``, ``tracking_smoothing.py``).
 """
 
 from __future__ import annotations

@@ -342,7 +342,3 @@ class World:
         rows = self.rows(ids)
         self.awake[rows] = True
         self.sleep_time[rows] = 0.0
-
-    def moved_statics(self) -> None:
-        """Tell the broad phase that static geometry was edited in place."""
-        self.static_version += 1

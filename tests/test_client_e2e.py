@@ -25,7 +25,7 @@ from dve.client.tracker_sources import SyntheticSource
 
 from netns import NetNamespace
 
-pytestmark = pytest.mark.netns
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
 RUN_S = 10.0
 THRESHOLD = 1.0  # m: the server's (DIS default) dead-reckoning position threshold
 

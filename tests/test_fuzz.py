@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 import msgpack
+import pytest
 
 from dve.protocol import errors
 from dve.protocol.bundle import bundle
@@ -86,6 +87,8 @@ from dve.protocol.records import (
     Vector3Double,
     Vector3Float,
 )
+
+pytestmark = pytest.mark.slow
 
 SEED = 20240611
 N_DATAGRAMS = 110_000

@@ -8,11 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.interest_mgmt.bsp import OUTSIDE, build_room_bsp, locate_brute_force
-from dve.interest_mgmt.building import building_from_world, grid_building
+from dve.interest_mgmt.building import building_from_world
 from dve.interest_mgmt.errors import GeometryError
-from dve.interest_mgmt.oracle import segments_clear
 from dve.interest_mgmt.pvs import compute_pvs, hop_reach, separable
 from dve.sim.worldfile import load_default_world
+
+from interest_oracle import segments_clear
+from office_grid import grid_building
 
 
 @st.composite

@@ -6,12 +6,14 @@ import numpy as np
 import pytest
 
 from dve.interest_mgmt.awareness import AwarenessProfile
-from dve.interest_mgmt.building import Building, building_from_world, grid_building
+from dve.interest_mgmt.building import Building, building_from_world
 from dve.interest_mgmt.errors import GridConfigError
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.manager import InterestConfig, InterestManager
-from dve.interest_mgmt.oracle import AwarenessOracle
 from dve.sim.worldfile import load_default_world
+
+from interest_oracle import AwarenessOracle
+from office_grid import grid_building
 
 
 def _scene(rng: np.random.Generator, n: int, lo: np.ndarray, hi: np.ndarray):

@@ -10,15 +10,17 @@ from hypothesis import strategies as st
 
 from dve.interest_mgmt.awareness import AwarenessProfile, Medium, ground_cone
 from dve.interest_mgmt.budget import RateLod, UpdateScheduler
-from dve.interest_mgmt.building import build_building, grid_building
+from dve.interest_mgmt.building import build_building
 from dve.interest_mgmt.cell_table import build_cell_table, expand, fit_grid
 from dve.interest_mgmt.csr import csr_from_sorted_rows
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.keysets import HysteresisMembership
 from dve.interest_mgmt.manager import InterestConfig, InterestManager
-from dve.interest_mgmt.oracle import AwarenessOracle, segments_clear
 from dve.interest_mgmt.pvs import compute_pvs
 from dve.interest_mgmt.sightlines import RoomPortals, trace_wedges
+
+from interest_oracle import AwarenessOracle, segments_clear
+from office_grid import grid_building
 
 
 @settings(max_examples=60, deadline=None)

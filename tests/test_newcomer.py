@@ -15,7 +15,11 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pytest
+
 from netns import NetNamespace
+
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL_TIMEOUT_S = 900

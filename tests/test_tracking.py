@@ -9,8 +9,9 @@ from filterpy.kalman import KalmanFilter
 
 from dve.sim.tracking import TrackingError, kinematic_transition
 from dve.sim.tracking_kinematic import KinematicKalmanFilter
-from dve.sim.tracking_lean import LeanTracker
-from dve.sim.tracking_smoothing import DoubleExponentialSmoother
+
+from tracking_lean import LeanTracker
+from tracking_smoothing import DoubleExponentialSmoother
 
 DT = 1.0 / 90.0
 NOISE = 1e-3

@@ -1,6 +1,7 @@
 """Exact, brute-force awareness: every subscriber against every entity, true line of sight.
 
-The reference the manager is tested and benchmarked against. It shares the awareness formula
+The reference the manager is tested and benchmarked against (so it lives with the benchmarks,
+not in the package). It shares the awareness formula
 (``awareness.pair_awareness``) and the audio rule (sound passes ``audio_hops`` doorways), but
 nothing of the matching: no grid, no BSP (rooms by scanning every box), no PVS (vision needs an
 unobstructed segment: it must run through air = rooms ∪ doorway boxes the whole way).
@@ -11,11 +12,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from .awareness import AwarenessProfile, Medium, apply_gates, forward_vectors, pair_awareness
-from .bsp import locate_brute_force
-from .building import Building
-from .csr import Csr, csr_from_sorted_rows
-from .pvs import hop_reach
+from dve.interest_mgmt.awareness import (
+    AwarenessProfile,
+    Medium,
+    apply_gates,
+    forward_vectors,
+    pair_awareness,
+)
+from dve.interest_mgmt.bsp import locate_brute_force
+from dve.interest_mgmt.building import Building
+from dve.interest_mgmt.csr import Csr, csr_from_sorted_rows
+from dve.interest_mgmt.pvs import hop_reach
 
 _CHUNK_PAIRS = 1 << 18
 

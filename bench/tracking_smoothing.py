@@ -1,5 +1,7 @@
 """Double exponential smoothing prediction (LaViola 2003): the cheap peer of Kalman prediction.
 
+A comparison peer, so it lives with the benchmarks rather than in the package.
+
 Two cascaded exponential averages estimate level and trend of each coordinate; extrapolating
 them ``tau`` samples ahead costs a handful of operations per sample for any number of sensors,
 against a Kalman filter's matrix algebra. Values are ``(S, d)`` arrays (positions, or any other
@@ -10,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .tracking import TrackingError, check_interval
+from dve.sim.tracking import TrackingError, check_interval
 
 
 class DoubleExponentialSmoother:

@@ -6,14 +6,15 @@ For one sensor a 6-state filter is a few dozen multiplications; numpy's per-call
 three axes share the same noise the three blocks are the same numbers (the covariance does not
 depend on the data), so the tracker keeps one block for all axes until per-axis noise makes them
 differ. It computes what :class:`~dve.sim.tracking_kinematic.KinematicKalmanFilter` computes
-with ``order=2`` for one sensor (the tests hold them to each other).
+with ``order=2`` for one sensor (the tests hold them to each other): a comparison peer, so it
+lives with the benchmarks rather than in the package.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from .tracking import TrackingError, check_forgetting, check_interval
+from dve.sim.tracking import TrackingError, check_forgetting, check_interval
 
 AXES = 3
 
