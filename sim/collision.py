@@ -88,15 +88,25 @@ def _on_device(backend: Any) -> bool:
 def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionConfig,
                      cache: CollisionCache, backend: Any = None
                      ) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
-    """Broad phase: row pairs of finite/plane shapes, and per-mesh (row, mesh row, tri)."""
+    """Broad phase: row pairs of finite/plane shapes, and per-mesh (row, mesh row, tri).
+
+    Only bodies that can move this step (awake dynamic, kinematic) query the grids; sleeping
+    dynamic bodies sit in the static grid with their margin-inflated boxes (as a mover would
+    see them), so a pair of two sleepers, which no step needs, is never formed and a world
+    where one island moves pays for that island's bodies only.
+    """
     kind = world.kind
     finite = snap.shape <= B
     lo, hi = shape_aabbs(snap.shape, snap.dims, snap.pos, snap.rot)
     motion = world.linear_velocity * dt
     lo_m = lo + np.minimum(motion, 0.0) - config.margin
     hi_m = hi + np.maximum(motion, 0.0) + config.margin
-    movers = np.nonzero(finite & (kind != BodyKind.STATIC))[0]
-    statics = np.nonzero(finite & (kind == BodyKind.STATIC))[0]
+    asleep = (kind == BodyKind.DYNAMIC) & ~world.awake
+    movers = np.nonzero(finite & (kind != BodyKind.STATIC) & ~asleep)[0]
+    statics = np.nonzero(finite & ((kind == BodyKind.STATIC) | asleep))[0]
+    sleepers = asleep[statics][:, None]
+    lo_s = np.where(sleepers, lo_m[statics], lo[statics])
+    hi_s = np.where(sleepers, hi_m[statics], hi[statics])
     if movers.shape[0] == kind.shape[0]:  # everything moves: no gathers
         lo_mv, hi_mv = lo_m, hi_m
     else:
@@ -108,9 +118,11 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
     cache.observe(i.shape[0], movers.shape[0])
     pa, pb = [movers[i]], [movers[j]]
     grid = cache.static_grid
+    # (comparing the boxes also catches a sleeper moved or reshaped without waking it)
     if grid is None or grid.version != world.static_version or grid.cell != cell \
-            or grid.rows.shape[0] != statics.shape[0] or not np.array_equal(grid.rows, statics):
-        grid = StaticGrid.build(world.static_version, cell, statics, lo[statics], hi[statics])
+            or grid.rows.shape[0] != statics.shape[0] or not np.array_equal(grid.rows, statics) \
+            or not np.array_equal(grid.lo, lo_s) or not np.array_equal(grid.hi, hi_s):
+        grid = StaticGrid.build(world.static_version, cell, statics, lo_s, hi_s)
         cache.static_grid = grid
     if statics.shape[0] and movers.shape[0]:
         query = partial(backend.static_pairs, grid) if _on_device(backend) else grid.query

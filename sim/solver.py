@@ -6,8 +6,8 @@ solved as one batch of array operations with exact Gauss-Seidel semantics, and t
 runs over solver iterations and colours only. Odd iterations visit the colours in reverse
 (symmetric Gauss-Seidel): a fixed order biases the impulses of a face's contact points
 towards the ones solved last, and a tall stack slowly walks sideways. The colouring is
-itself vectorized (Luby-style rounds of local minima of a fixed pseudo-random priority), so
-it is deterministic.
+itself vectorized (greedy first fit in rounds of local minima of a fixed pseudo-random
+priority), so it is deterministic.
 Accumulated impulses are clamped (non-negative normal, Coulomb cone for friction) and
 carried to the next step for warm starting.
 
@@ -158,25 +158,51 @@ class _Bodies:
 
 
 def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.ndarray]:
-    """Split contacts into batches in which no moving body appears twice."""
+    """Split contacts into batches in which no moving body appears twice.
+
+    Greedy first fit (Jones-Plassmann): each round takes the contacts that come first among
+    the uncoloured ones at each of their moving bodies (so they share none) and gives each
+    the lowest colour that none of its bodies' contacts has yet. Contacts between busier
+    bodies come first, ties in a fixed pseudo-random order (few rounds, deterministic).
+    Every colour is a sweep of every sub-step iteration, so fewer colours for the same
+    contacts is less work: a chain of balls on a ramp gets 3, its largest degree (its
+    ball-ball contacts take at most 3 colours, and each ball's ramp contact one its two
+    ball-ball contacts left free), where a new colour per round gave 5.
+    """
     m = a.shape[0]
     if m == 0:
         return []
-    prio = np.empty(m, dtype=np.int64)
-    prio[np.argsort((np.arange(m, dtype=np.uint64) * np.uint64(2654435761)) % np.uint64(2**32),
-                    kind="stable")] = np.arange(m)
-    ma, mb = moving[a], moving[b]
-    left = np.ones(m, dtype=bool)
-    batches = []
     n = moving.shape[0]
-    while np.any(left):
-        best = np.full(n, m, dtype=np.int64)
-        np.minimum.at(best, a[left & ma], prio[left & ma])
-        np.minimum.at(best, b[left & mb], prio[left & mb])
-        sel = left & (~ma | (best[a] == prio)) & (~mb | (best[b] == prio))
-        batches.append(np.nonzero(sel)[0])
-        left &= ~sel
-    return batches
+    # Static and sleeping bodies never conflict: they all map to a spare row n, whose
+    # colours are never taken and whose priority never wins.
+    a, b = np.where(moving[a], a, n), np.where(moving[b], b, n)
+    degree = np.bincount(np.concatenate((a, b)), minlength=n + 1)
+    degree[n] = 0
+    shuffle = (np.arange(m, dtype=np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)
+    prio = np.empty(m, dtype=np.int64)
+    prio[np.lexsort((shuffle, -(degree[a] + degree[b])))] = np.arange(m)
+    color = np.empty(m, dtype=np.int64)
+    taken = np.zeros((n + 1, 1), dtype=bool)  # taken[body, colour]: a contact of body has it
+    left = np.arange(m)
+    while left.shape[0]:
+        la, lb, lp = a[left], b[left], prio[left]
+        best = np.full(n + 1, m, dtype=np.int64)
+        np.minimum.at(best, la, lp)
+        np.minimum.at(best, lb, lp)
+        best[n] = m
+        first = (best[la] >= lp) & (best[lb] >= lp)  # (best <= lp at a moving body)
+        sel, sa, sb = left[first], la[first], lb[first]
+        used = taken[sa] | taken[sb]
+        if used.all(axis=1).any():  # some contact needs a colour no body has used yet
+            taken = np.concatenate((taken, np.zeros((n + 1, 1), dtype=bool)), axis=1)
+            used = np.concatenate((used, np.zeros((sel.shape[0], 1), dtype=bool)), axis=1)
+        lowest = np.argmin(used, axis=1)  # the lowest colour free at both bodies
+        color[sel] = lowest
+        taken[sa, lowest] = True
+        taken[sb, lowest] = True
+        taken[n] = False
+        left = left[~first]
+    return [np.flatnonzero(color == k) for k in range(int(color.max()) + 1)]
 
 
 class _Jacobians:
@@ -201,6 +227,9 @@ class _Jacobians:
              + np.einsum("mkj,mkj->mk", self.cb, self.ib))
         self.k = np.where(k > 1e-12, 1.0 / np.where(k > 1e-12, k, 1.0), 0.0)
         self.row = np.concatenate((-self.d, -self.ca, self.d, self.cb), axis=2)
+        #: ``normal @ [q_a, q_b]`` is how far the contact closed for motions ``q`` = (x, θ)
+        #: (n . (x_b + θ_b × r_b - x_a - θ_a × r_a), as θ . (r × n) = n . (θ × r))
+        self.normal = np.ascontiguousarray(self.row[:, 0])
         self.push = np.concatenate((-self.d * ma[..., None], -self.ia, self.d * mb[..., None],
                                     self.ib), axis=2)
 
@@ -214,15 +243,16 @@ class _Batch:
         self.bodies, self.a, self.b, self.mu = bodies, a, b, mu
         self.ab = np.stack((a, b), axis=1)
         self.j = _Jacobians(bodies, a, b, ra, rb, n, t1, t2)
+        # the (body, component) bin of each entry of a contact's (u_a, u_b), for bincount
+        self.bins = (self.ab.reshape(-1)[:, None] * 6 + np.arange(6)).reshape(-1)
 
     def warm_start(self, lam: np.ndarray) -> None:
         """Apply the impulses ``lam`` of every contact at once (sums per body by bincount)."""
-        du = np.einsum("mk,mkj->mj", lam, self.j.push)
+        du = np.matmul(lam[:, None, :], self.j.push)
         n = self.bodies.n
         # one bincount over (body, component) bins instead of one per component: each bin
         # sums the same values in the same order, so the sums are the same
-        bins = (self.ab.reshape(-1)[:, None] * 6 + np.arange(6)).reshape(-1)
-        self.bodies.u += np.bincount(bins, du.reshape(-1), n * 6).reshape(n, 6)
+        self.bodies.u += np.bincount(self.bins, du.reshape(-1), n * 6).reshape(n, 6)
 
     def sweep(self, i: slice | np.ndarray, lam: np.ndarray, target: np.ndarray,
               friction: bool = True) -> None:
@@ -234,7 +264,7 @@ class _Batch:
         u, j = self.bodies.u, self.j
         ab = self.ab[i].reshape(-1)  # flat: take() gathers 5x faster than a 2-d index
         uab = u.take(ab, axis=0).reshape(-1, 12)
-        speed = np.einsum("mkj,mj->mk", j.row[i], uab)
+        speed = np.matmul(j.row[i], uab[:, :, None])[:, :, 0]
         speed[:, 0] -= target
         old = lam[i].copy()  # a view when ``i`` is a slice
         new = old - speed * j.k[i]
@@ -246,7 +276,7 @@ class _Batch:
         else:
             new[:, 1:] = old[:, 1:]
         lam[i] = new
-        uab += np.einsum("mk,mkj->mj", new - old, j.push[i])
+        uab += np.matmul((new - old)[:, None, :], j.push[i])[:, 0]
         u[ab] = uab.reshape(-1, 6)
 
 
@@ -259,10 +289,8 @@ class _Targets:
         self.h, self.baumgarte, self.slop = h, config.baumgarte, config.slop
         self.max_push = config.max_push_speed
 
-    def __call__(self, disp: np.ndarray, turn: np.ndarray) -> np.ndarray:
-        a, b = self.a, self.b  # (take(): a row gather at a quarter of the cost of [])
-        closing = dot((disp.take(b, axis=0) + cross(turn.take(b, axis=0), self.rb))
-                      - (disp.take(a, axis=0) + cross(turn.take(a, axis=0), self.ra)), self.n)
+    def __call__(self, closing: np.ndarray) -> np.ndarray:
+        """The targets once each contact has closed by ``closing`` (m) in this step."""
         depth = self.depth - closing
         push = np.minimum(self.baumgarte * np.maximum(depth - self.slop, 0.0) / self.h,
                           self.max_push)
@@ -279,19 +307,18 @@ def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_
     bodies = batch.bodies
     spans = [slice(int(idx[0]), int(idx[-1]) + 1) for idx in colors]
     total = np.zeros(lam.shape[0])
-    disp = np.zeros((bodies.n, 3))
-    turn = np.zeros((bodies.n, 3))
+    motion = np.zeros((bodies.n, 6))  # displacement and rotation vector, laid out as ``u``
+    ab = batch.ab.reshape(-1)
     for _ in range(substeps):
         bodies.v += gravity_dv
-        goal = target(disp, turn)
+        goal = target(dot(batch.j.normal, motion.take(ab, axis=0).reshape(-1, 12)))
         batch.warm_start(lam)
         for it in range(iterations):
             for span in (spans if it % 2 == 0 else spans[::-1]):
                 batch.sweep(span, lam, goal[span])
         total += lam[:, 0]
-        disp += bodies.v * h
-        turn += bodies.w * h
-    return total, disp, turn
+        motion += bodies.u * h
+    return total, motion[:, :3], motion[:, 3:]
 
 
 def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
