@@ -62,13 +62,18 @@ def select_backend(name: str = "auto") -> NumpyBackend | Any:
 
     from .opencl_backend import OpenCLBackend
 
-    try:
-        return OpenCLBackend(devices[0])
-    except cl.Error as exc:  # context or kernel build failed on this device
-        if name == "auto":
-            return NumpyBackend()
-        raise BackendError(f"OpenCL device {devices[0].name!r} cannot run the kernels: "
-                           f"{exc}") from exc
+    # The first device whose kernels build: two ICDs may drive the same CPU (the PyPI PoCL
+    # and the distribution's), and an older LLVM cannot compile for a newer CPU at all.
+    failures = []
+    for device in devices:
+        try:
+            return OpenCLBackend(device)
+        except cl.Error as exc:  # context or kernel build failed on this device
+            failures.append(f"OpenCL device {device.name!r} "
+                            f"({device.platform.version}) cannot run the kernels: {exc}")
+    if name == "auto":
+        return NumpyBackend()
+    raise BackendError("\n".join(failures))
 
 
 def kernel_source(name: str) -> str:
