@@ -40,6 +40,7 @@ from dve.protocol.extension import (
 )
 from dve.protocol.pdus import StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId
+from dve.protocol.session.recovery import EventRecovery
 from dve.protocol.transport import Address, MulticastReceiver, TransportError, UdpEndpoint
 from dve.server.logs import EventLog
 
@@ -52,7 +53,6 @@ from .logs import client_logger
 from .membership import CellMembership
 from .multicast_probe import MulticastProbe
 from .receiver import DatagramReader
-from .reliability import EventRecovery
 from .remote import Frame, RemoteEntities, entity_key
 from .session import NotJoined, Session
 from .snapshot import fetch_snapshot
@@ -256,8 +256,7 @@ class Client:
                                                  self.config.world)
             self._world_hash = welcome.world_hash
         self.membership = CellMembership(welcome.group_plan, self.config.view_radius,
-                                         self.config.margin_cells, self.world.building,
-                                         self.config.room_pool)
+                                         self.config.margin_cells, self.world.building)
         self.probe.stop()
         self._next_heartbeat = self.clock()
         try:

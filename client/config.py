@@ -46,7 +46,6 @@ class ClientConfig:
     rejoin_backoff: float = 2.0
     #: The world file (for its building's room groups); None = the packaged default world.
     world: str | None = None
-    room_pool: str = "239.255.2.0/24"
     #: Seconds between upkeep passes (heartbeat due?, Nack polls, memberships); a process
     #: running hundreds of clients (``dve loadtest``) slows it down to stay light.
     maintenance_interval: float = 0.02

@@ -1,9 +1,10 @@
 """Which multicast groups to be in: interest management's grid and room groups.
 
 The Welcome's group plan says how the server maps grid cells to multicast groups
-(``cell_size``, a pool of ``group_count`` groups at ``group_base`` on ``port``); rooms of
-the world's building use the room pool (docs/SESSION_PROTOCOL.md: 239.255.2.0/24). The
-client rebuilds the server's :class:`InterestManager` for one subscriber, itself, and
+(``cell_size``, a pool of ``group_count`` groups at ``group_base`` on ``port``) and rooms of
+the world's building to its room pool (``room_count`` groups at ``room_base``): the client
+takes both from the plan, never from a default of its own. The client rebuilds the
+server's :class:`InterestManager` for one subscriber, itself, and
 follows its joins and leaves: grid groups joined at the view radius and left only past
 radius + margin, room groups by what the room can see and hear, with the room margin, so
 an avatar pacing along a border or a doorway does not flap its memberships.
@@ -27,29 +28,35 @@ from dve.protocol.extension import GroupPlan
 
 from .errors import GroupPlanError
 
-DEFAULT_ROOM_POOL = "239.255.2.0/24"
 _IDENTITY = np.array([[0.0, 0.0, 0.0, 1.0]])
 
 
 def pool_of(plan: GroupPlan) -> GroupPool:
-    """The group pool a plan describes: ``group_base`` is a CIDR block or its first address.
+    """The grid pool a plan describes (see :func:`_pool`)."""
+    return _pool(plan, "group", plan.group_base, int(plan.group_count))
 
-    ``group_count`` must match the block (a bare address takes the block of that size).
-    """
-    count = int(plan.group_count)
+
+def room_pool_of(plan: GroupPlan) -> GroupPool:
+    """The room pool a plan describes (see :func:`_pool`)."""
+    return _pool(plan, "room", plan.room_base, int(plan.room_count))
+
+
+def _pool(plan: GroupPlan, what: str, base: str, count: int) -> GroupPool:
+    """A pool of the plan: ``base`` is a CIDR block or its first address, and ``count``
+    must match the block (a bare address takes the block of that size)."""
     try:
-        if "/" in plan.group_base:
-            network = ipaddress.IPv4Network(plan.group_base)
+        if "/" in base:
+            network = ipaddress.IPv4Network(base)
         else:
             if count < 1 or count & (count - 1):
-                raise GroupPlanError(f"group_count {count} is not a power of two")
+                raise GroupPlanError(f"{what}_count {count} is not a power of two")
             prefix = 32 - (count.bit_length() - 1)
-            network = ipaddress.IPv4Network(f"{plan.group_base}/{prefix}")
+            network = ipaddress.IPv4Network(f"{base}/{prefix}")
         pool = GroupPool(str(network), port=int(plan.port))
     except (ValueError, GroupPoolError) as exc:
         raise GroupPlanError(f"group plan {plan}: {exc}") from exc
     if pool.size != count:
-        raise GroupPlanError(f"group plan says {count} groups, {plan.group_base} holds {pool.size}")
+        raise GroupPlanError(f"group plan says {count} {what} groups, {base} holds {pool.size}")
     return pool
 
 
@@ -69,12 +76,8 @@ class CellMembership:
     """One subscriber's grid (and, given the building, room) groups around a position."""
 
     def __init__(self, plan: GroupPlan, view_radius: float, margin_cells: float = 0.5,
-                 building: Building | None = None, room_pool: str = DEFAULT_ROOM_POOL) -> None:
-        grid_pool = pool_of(plan)
-        try:
-            rooms = GroupPool(room_pool, port=int(plan.port))
-        except GroupPoolError as exc:
-            raise GroupPlanError(f"room pool {room_pool}: {exc}") from exc
+                 building: Building | None = None) -> None:
+        grid_pool, rooms = pool_of(plan), room_pool_of(plan)
         radius_cells = max(1, math.ceil(view_radius / plan.cell_size))
         self.config = InterestConfig(grid=GridSpec(plan.cell_size), grid_pool=grid_pool,
                                      room_pool=rooms, radius_cells=radius_cells,

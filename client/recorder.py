@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from dve.interest_mgmt.grid import GridSpec
-from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import encode_entity_states
 from dve.protocol.codec import AnyPdu, decode_datagram
 from dve.protocol.errors import ProtocolError
@@ -64,7 +63,7 @@ from .config import ClientConfig
 from .errors import ClientError
 from .group_sockets import raise_open_files_limit
 from .joining import JoinAttempt
-from .membership import pool_of
+from .membership import pool_of, room_pool_of
 from .rejects import Rejects
 from .session import Session
 from .snapshot import fetch_snapshot
@@ -152,7 +151,7 @@ def selected_groups(plan: GroupPlan, config: ClientConfig, cells: tuple[tuple[in
         groups = np.unique(grid.group_of_cells(np.array(picked, np.int64)))
     else:
         groups = np.arange(grid.size)
-    rooms = GroupPool(config.room_pool, port=int(plan.port))
+    rooms = room_pool_of(plan)
     pairs = [(config.session_group, config.session_port)]
     pairs += [grid.endpoint(int(g)) for g in groups.tolist()]
     pairs += [rooms.endpoint(g) for g in range(rooms.size)]
@@ -322,7 +321,8 @@ class Recorder:
                 exercise=exercise, group_plan=welcome.group_plan,
                 world_hash=welcome.world_hash, start_time_ns=self.start_ns,
                 session_group=opts.config.session_group,
-                session_port=opts.config.session_port, room_pool=opts.config.room_pool,
+                session_port=opts.config.session_port,
+                room_pool=room_pool_of(welcome.group_plan).network,
                 start_state=start, source=f"{opts.config.server_host}:{opts.config.control_port}",
                 part=1 if self.rotating else 0)
             if self.rotating:

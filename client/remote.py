@@ -16,30 +16,17 @@ import numpy as np
 
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.codec import AnyPdu
-from dve.protocol.enums import TransferRole
-from dve.protocol.pdus import CreateEntityPdu, EntityStatePdu, RemoveEntityPdu, TransferOwnershipPdu
-from dve.protocol.records import EntityId
+from dve.protocol.pdus import CreateEntityPdu, EntityStatePdu, RemoveEntityPdu
+from dve.protocol.records import head_articulation
+from dve.protocol.session.keys import entity_key, entity_keys, owner_keys
+from dve.protocol.session.keys import key_to_id as key_to_id  # re-exported for the client
+from dve.protocol.session.ownership import is_announce, released_to_server
 from dve.sim.dead_reckoning import DRState
 from dve.sim.dr_receiver import RemoteEntityTable
 from dve.sim.orientation import euler_to_quat
 
 #: Owner column value for entities the server owns.
 SERVER_OWNED = -1
-
-
-def entity_keys(ids: np.ndarray) -> np.ndarray:
-    """Packed int64 keys of ``(N, 3)`` (site, application, entity) ids."""
-    ids = np.asarray(ids, np.int64).reshape(-1, 3)
-    return (ids[:, 0] << 32) | (ids[:, 1] << 16) | ids[:, 2]
-
-
-def entity_key(entity: EntityId | Sequence[int]) -> int:
-    site, application, number = entity
-    return (int(site) << 32) | (int(application) << 16) | int(number)
-
-
-def key_to_id(key: int) -> EntityId:
-    return EntityId((key >> 32) & 0xFFFF, (key >> 16) & 0xFFFF, key & 0xFFFF)
 
 
 def batch_from_pdus(pdus: Sequence[EntityStatePdu]) -> EntityStateBatch:
@@ -56,6 +43,11 @@ def batch_from_pdus(pdus: Sequence[EntityStatePdu]) -> EntityStateBatch:
     batch.marking[:] = [p.marking.text.encode("ascii", "replace") for p in pdus]
     batch.timestamp[:] = [p.header.timestamp for p in pdus]
     batch.appearance[:] = [p.appearance for p in pdus]
+    for row, pdu in enumerate(pdus):
+        head = head_articulation(pdu.variable_parameters)
+        if head is not None:
+            batch.has_head[row] = True
+            batch.head[row], batch.head_change[row] = head[:2], head[2]
     return batch
 
 
@@ -73,12 +65,14 @@ def states_from_batch(batch: EntityStateBatch, now: float) -> DRState:
 
 
 class EntityFacts:
-    """Non-motion columns sorted by key: marking and owner (packed key, or SERVER_OWNED)."""
+    """Non-motion columns sorted by key: marking, owner (packed key, or SERVER_OWNED) and an
+    avatar's articulated head (pitch, roll relative to its body; zero for none)."""
 
     def __init__(self) -> None:
         self.keys = np.zeros(0, np.int64)
         self.marking = np.zeros(0, "S11")
         self.owner = np.zeros(0, np.int64)
+        self.head = np.zeros((0, 2), np.float32)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -105,6 +99,8 @@ class EntityFacts:
             self.owner = np.concatenate(
                 (self.owner, np.full(int(new.sum()), SERVER_OWNED, np.int64))
             )[order]
+            self.head = np.concatenate((self.head, np.zeros((int(new.sum()), 2), np.float32))
+                                       )[order]
         at, found = self._rows(keys)
         named = found & (np.char.str_len(marking) > 0)
         self.marking[at[named]] = marking[named]
@@ -114,6 +110,13 @@ class EntityFacts:
         keep = np.ones(len(self.keys), bool)
         keep[at[found]] = False
         self.keys, self.marking, self.owner = self.keys[keep], self.marking[keep], self.owner[keep]
+        self.head = self.head[keep]
+
+    def set_heads(self, keys: np.ndarray, head: np.ndarray) -> None:
+        """Record the heads an Entity State batch carried (keys already added); a PDU
+        without one leaves the entity's head level, as a body without articulation is."""
+        at, _ = self._rows(np.asarray(keys, np.int64))
+        self.head[at] = head
 
     def set_owner(self, keys: np.ndarray, owners: np.ndarray | int) -> None:
         """Record owners (adding unknown keys); a repeated key keeps its last owner."""
@@ -132,6 +135,13 @@ class EntityFacts:
         owner[found] = self.owner[at[found]]
         return marking, owner
 
+    def heads(self, keys: np.ndarray) -> np.ndarray:
+        """The head (pitch, roll) of each key, zero where unknown."""
+        at, found = self._rows(np.asarray(keys, np.int64))
+        head = np.zeros((len(at), 2), np.float32)
+        head[found] = self.head[at[found]]
+        return head
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -144,6 +154,8 @@ class Frame:
     marking: np.ndarray  # (N,) S11
     owner: np.ndarray  # (N,) int64 packed owner id or SERVER_OWNED
     age: np.ndarray  # (N,) s since the last update
+    #: (N, 2) an avatar's articulated head: pitch and roll (rad) relative to its body
+    head: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -176,6 +188,7 @@ class RemoteEntities:
         """Take in Entity State PDUs received at ``now``; returns the keys new to the table."""
         keys = entity_keys(batch.entity_id)
         self.facts.add(keys, batch.marking)
+        self.facts.set_heads(keys, np.where(batch.has_head[:, None], batch.head, 0.0))
         return self.table.apply(now, keys, states_from_batch(batch, now))
 
     def apply_event(self, pdu: AnyPdu) -> None:
@@ -184,19 +197,14 @@ class RemoteEntities:
             self.facts.add(np.array([entity_key(pdu.receiving_id)]))
         elif isinstance(pdu, RemoveEntityPdu):
             self.remove([entity_key(pdu.receiving_id)])
-        elif isinstance(pdu, TransferOwnershipPdu):
-            target = entity_key(pdu.transfer_entity_id)
-            if pdu.transfer_type == TransferRole.ANNOUNCE:
-                # a push back to the simulator (its own site/application) is a release
-                by_server = tuple(pdu.receiving_id[:2]) == tuple(pdu.transfer_entity_id[:2])
-                owner = SERVER_OWNED if by_server else entity_key(pdu.receiving_id)
-                self.facts.set_owner(np.array([target]), owner)
+        elif is_announce(pdu):
+            owner = SERVER_OWNED if released_to_server(pdu) else entity_key(pdu.receiving_id)
+            self.facts.set_owner(np.array([entity_key(pdu.transfer_entity_id)]), owner)
 
     def set_owners(self, owners: np.ndarray) -> None:
         """Owners from a snapshot: rows of (site, app, entity, owner_site, owner_app)."""
         owners = np.asarray(owners, np.int64).reshape(-1, 5)
-        owner_keys = (owners[:, 3] << 32) | (owners[:, 4] << 16)
-        self.facts.set_owner(entity_keys(owners[:, :3]), owner_keys)
+        self.facts.set_owner(entity_keys(owners[:, :3]), owner_keys(owners[:, 3], owners[:, 4]))
 
     def remove(self, keys: Sequence[int] | np.ndarray) -> None:
         keys = np.asarray(keys, np.int64)
@@ -219,4 +227,4 @@ class RemoteEntities:
         keys = self.table.ids.copy()
         marking, owner = self.facts.lookup(keys)
         return Frame(now, keys, position, orientation, marking, owner,
-                     now - self.table.last_update)
+                     now - self.table.last_update, self.facts.heads(keys))

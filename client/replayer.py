@@ -37,18 +37,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import msgpack
 import numpy as np
 
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
-from dve.protocol.bundle import unbundle
-from dve.protocol.codec import decode
 from dve.protocol.enums import StopFreezeReason
-from dve.protocol.errors import CaptureError, ProtocolError
+from dve.protocol.errors import CaptureError
 from dve.protocol.extension import (
     EXTENSION_FAMILY,
     AuthTrailerPdu,
-    GonePdu,
     GroupPlan,
     HeartbeatPdu,
     InterestPdu,
@@ -59,14 +55,18 @@ from dve.protocol.extension import (
     StatusRequestPdu,
     WelcomePdu,
 )
-from dve.protocol.frames import frame
 from dve.protocol.group_auth import TRAILER_SIZE
-from dve.protocol.header import TIMESTAMP_UNIT_S, PduHeader, dis_timestamp
+from dve.protocol.header import PduHeader, dis_timestamp, dis_timestamps
 from dve.protocol.lenient import Leniency
 from dve.protocol.lenient_index import lenient_index
 from dve.protocol.pcap import is_capture, read_udp_payloads
 from dve.protocol.pdus import StopFreezePdu
 from dve.protocol.records import EntityId
+from dve.protocol.session.auth import RateLimit
+from dve.protocol.session.keys import owner_rows
+from dve.protocol.session.late_join import LateJoinHeader, late_join_frames
+from dve.protocol.session.nack import MappedWindow, answer_nack
+from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
 from dve.protocol.session_file import (
     FILE_MAGIC,
     FLAG_UNICAST,
@@ -98,10 +98,9 @@ from dve.protocol.transport import (
     open_send_socket,
     open_unicast_socket,
 )
-from dve.server.auth import AuthRejected, RateLimit, trailer_of, verify
 from dve.server.control_port import ControlPort
 from dve.server.sessions import Session, SessionTable
-from dve.server.snapshot import FRAME_ENTITIES, LateJoinService
+from dve.server.snapshot import LateJoinService
 
 from .errors import ClientError
 from .rejects import Rejects
@@ -112,7 +111,6 @@ SPIN_S = 0.0015
 IDLE_S = 0.02
 #: Records per in-memory chunk of a capture.
 CAPTURE_CHUNK = 4096
-_UNITS_PER_HOUR = 2**31
 #: A replay's sessions: the server's defaults (docs/SESSION_PROTOCOL.md, "Limits").
 SESSION_TIMEOUT_S = 12.0
 SESSION_PDUS_PER_S = 600.0
@@ -715,8 +713,7 @@ class Replayer:
         lo, hi = np.searchsorted(batch.pdu_record, [k, m])
         if hi <= lo:
             return
-        units = int((time.time() % 3600.0) / TIMESTAMP_UNIT_S) % _UNITS_PER_HOUR
-        value = (np.uint32(units << 1) | absolute[lo:hi].astype(np.uint32)).astype(">u4")
+        value = dis_timestamps(time.time() % 3600.0, absolute[lo:hi]).astype(">u4")
         where = stamp_pos[lo:hi, None] + np.arange(4)
         batch.chunk.payload[where] = value.view(np.uint8).reshape(-1, 4)
 
@@ -799,6 +796,7 @@ class ReplayServer:
         self.control = control
         self.world_url = world_url
         self.sessions = SessionTable()
+        self.receiver = ControlReceiver(self.sessions)  # no secret, no anonymous budget
         self.rejected = Rejects()
         self.rejects = self.rejected.counts
 
@@ -864,31 +862,15 @@ class ReplayServer:
             self.rejected.unexpected(exc, where="control", source=f"{address[0]}:{address[1]}")
 
     def _handle(self, data: bytes, address: tuple[str, int], now: float) -> None:
-        try:
-            parts = unbundle(data)
-            trailer = trailer_of(parts[-1])
-            if trailer is None or trailer.session_token == b"":
-                body = parts[:-1] if trailer is not None else parts
-                if len(body) != 1:
-                    raise AuthRejected("anonymous_bundle")
-                self._anonymous(decode(body[0]), address, now)
-                return
-            session = self.sessions.get(trailer.session_token)
-            if session is None:
-                raise AuthRejected("unknown_token")
-            verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], session.counter, None)
-            if not session.limit.allow(len(parts), len(data), now):
-                raise AuthRejected("rate_limited")
-            session.counter, session.last_seen, session.address = trailer.counter, now, address
-            pdus = [decode(part) for part in parts[:-1]]
-        except AuthRejected as exc:
-            self.reject(exc.reason)
-            return
-        except ProtocolError as exc:
-            self.reject(f"malformed_{exc.reason}")
-            return
-        for pdu in pdus:
-            self._dispatch(session, pdu, address)
+        verdict = self.receiver.receive(data, address, now)
+        if isinstance(verdict, Rejected):
+            self.reject(verdict.reason if verdict.error is None
+                        else f"malformed_{verdict.error.reason}")
+        elif isinstance(verdict, Anonymous):
+            self._anonymous(verdict.pdu, address, now)
+        else:
+            for pdu in verdict.pdus:
+                self._dispatch(verdict.session, pdu, address)
 
     def _anonymous(self, pdu: object, address: tuple[str, int], now: float) -> None:
         if isinstance(pdu, JoinPdu):
@@ -926,22 +908,13 @@ class ReplayServer:
             self.reject("read_only_replay")
 
     def _nack(self, nack: NackPdu, address: tuple[str, int]) -> None:
-        kept = self.replayer.events
-        datagrams, missing = [], False
-        for low, high in nack.ranges:
-            for sequence in range(max(1, int(low)), min(int(high), int(low) + 512) + 1):
-                datagram = kept.get((nack.channel, sequence))
-                if datagram is None:
-                    missing = True
-                else:
-                    datagrams.append(datagram)
-        if datagrams:
-            self.control.send(datagrams, address)
-        if missing:
-            have = [seq for channel, seq in kept if channel == nack.channel]
-            last = self.replayer.state.channels.get(nack.channel, 0)
-            self._reply(address, GonePdu(channel=nack.channel,
-                                         first_available=min(have) if have else last + 1))
+        window = replay_window(self.replayer.events, nack.channel,
+                               self.replayer.state.channels.get(nack.channel, 0))
+        answer = answer_nack(window, nack.channel, nack.ranges)
+        if answer.datagrams:
+            self.control.send(answer.datagrams, address)
+        if answer.gone is not None:
+            self._reply(address, answer.gone)
 
     def _status(self, nonce: int) -> StatusReportPdu:
         stats = self.replayer.stats
@@ -964,16 +937,9 @@ class ReplayServer:
             return None
         state = self.replayer.state
         rows = snapshot_rows(self.replayer)
-        owners = [[k >> 32, (k >> 16) & 0xFFFF, k & 0xFFFF, site, app]
-                  for k, (site, app) in sorted(state.owners.items())]
-        head = msgpack.packb({"v": 1, "simulation_time": self.simulation_time,
-                              "world_hash": self.replayer.header.world_hash,
-                              "channels": dict(state.channels), "entities": len(rows),
-                              "owners": owners})
-        block = rows.tobytes()
-        size = FRAME_ENTITIES * ESPDU_SIZE
-        return ([frame(head)] + [frame(block[i:i + size]) for i in range(0, len(block), size)]
-                + [frame(b"")])
+        header = LateJoinHeader(self.simulation_time, self.replayer.header.world_hash,
+                                dict(state.channels), len(rows), owner_rows(state.owners))
+        return late_join_frames(header, rows.tobytes())
 
     def announce_restart(self) -> None:
         """After a jump back: Stop/Freeze on the session group, so clients rejoin and fetch
@@ -1068,6 +1034,16 @@ def _keyboard(replayer: Replayer):
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
+def replay_window(events: dict[tuple[int, int], bytes], channel: int, last: int
+                  ) -> MappedWindow:
+    """A replay's kept event datagrams of one channel as the window :func:`answer_nack`
+    reads: the recording may have holes (what its recorder missed); ``last`` is the
+    channel's position in the replay."""
+    kept = {seq: datagram for (kept_channel, seq), datagram in events.items()
+            if kept_channel == channel}
+    return MappedWindow(kept, min(kept) if kept else last + 1, max([last, *kept]))
+
+
 def snapshot_rows(replayer: Replayer) -> np.ndarray:
     """The late-join Entity State rows at the replay's position, rewritten like the stream."""
     _, rows = replayer.state.entity_rows()
@@ -1075,8 +1051,7 @@ def snapshot_rows(replayer: Replayer) -> np.ndarray:
     if replayer.options.exercise is not None:
         rows[:, 1] = replayer.options.exercise
     if len(rows) and replayer.options.rewrite_timestamps:
-        units = int((time.time() % 3600.0) / TIMESTAMP_UNIT_S) % _UNITS_PER_HOUR
-        stamps = (np.uint32(units << 1) | (rows[:, 7] & 1).astype(np.uint32)).astype(">u4")
+        stamps = dis_timestamps(time.time() % 3600.0, rows[:, 7] & 1).astype(">u4")
         rows[:, 4:8] = stamps.view(np.uint8).reshape(-1, 4)
     assert rows.shape[1] == ESPDU_SIZE
     return rows

@@ -3,8 +3,8 @@
 Framing (docs/SESSION_PROTOCOL.md, "Late join"): 4-byte big-endian length, then the
 payload. The client sends one frame holding its request (the session token; with a shared
 secret the token signed with a fresh counter, ``Session.snapshot_request``); the server
-answers with a msgpack header frame, frames of back-to-back 144-byte Entity State PDUs and
-an empty frame.
+answers with a header frame, frames of back-to-back 144-byte Entity State PDUs and an empty
+frame (the format: :mod:`dve.protocol.session.late_join`).
 The parsing is sans-I/O (:class:`SnapshotAssembler`); :func:`fetch_snapshot` does the I/O.
 """
 
@@ -15,19 +15,18 @@ import contextlib
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-import msgpack
 import numpy as np
 
-from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
+from dve.protocol.batch import EntityStateBatch, decode_entity_states
 from dve.protocol.errors import ProtocolError
 from dve.protocol.frames import FRAME_LENGTH, frame
+from dve.protocol.session.late_join import LateJoinAssembler, LateJoinFrameError
 
 from .errors import ServerTimeout, SnapshotError
 from .receiver import concat_batches
 
 #: Refuse frames above this (a corrupt length must not allocate gigabytes).
 MAX_FRAME = 64 << 20
-SNAPSHOT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -52,61 +51,43 @@ def parse_world_url(url: str) -> tuple[str, int]:
 
 
 class SnapshotAssembler:
-    """Collects the server's frames; :meth:`result` once the empty frame arrived."""
+    """Collects the server's frames (:class:`LateJoinAssembler` reads the format);
+    :meth:`result` once the empty frame arrived. Each state frame is decoded as it comes,
+    so a bad Entity State is refused at once."""
 
     def __init__(self) -> None:
-        self.header: dict | None = None
+        self.frames = LateJoinAssembler()
         self.blocks: list[EntityStateBatch] = []
-        self.done = False
+
+    @property
+    def done(self) -> bool:
+        return self.frames.done
 
     def add(self, payload: bytes) -> None:
-        if self.done:
-            raise SnapshotError("frame after the snapshot's end")
-        if self.header is None:
-            self.header = _parse_header(payload)
-        elif not payload:
-            self.done = True
-        else:
-            if len(payload) % ESPDU_SIZE:
-                raise SnapshotError(f"state frame of {len(payload)} bytes is not whole ESPDUs")
+        try:
+            self.frames.add(payload)
+        except LateJoinFrameError as exc:
+            raise SnapshotError(str(exc)) from exc
+        if self.frames.blocks and len(self.blocks) < len(self.frames.blocks):
             try:
-                self.blocks.append(decode_entity_states(payload))
+                self.blocks.append(decode_entity_states(self.frames.blocks[-1]))
             except ProtocolError as exc:
                 raise SnapshotError(f"bad Entity State in snapshot: {exc}") from exc
 
     def result(self) -> Snapshot:
-        if not self.done or self.header is None:
-            raise SnapshotError("snapshot stream ended before its empty end frame")
-        head = self.header
+        try:
+            head, _ = self.frames.result()
+        except LateJoinFrameError as exc:
+            raise SnapshotError(str(exc)) from exc
         states = concat_batches(self.blocks) if self.blocks else EntityStateBatch.zeros(0)
-        if int(head["entities"]) != len(states):
-            raise SnapshotError(
-                f"snapshot header announces {head['entities']} entities, {len(states)} came"
-            )
         return Snapshot(
-            simulation_time=float(head["simulation_time"]),
-            world_hash=str(head["world_hash"]),
-            channels={int(c): int(s) for c, s in head["channels"].items()},
-            owners=np.asarray(head.get("owners", []), np.int64).reshape(-1, 5),
+            simulation_time=head.simulation_time,
+            world_hash=head.world_hash,
+            channels=dict(head.channels),
+            owners=head.owners,
             states=states,
             entities=len(states),
         )
-
-
-def _parse_header(payload: bytes) -> dict:
-    try:
-        head = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError) as exc:
-        raise SnapshotError(f"snapshot header is not msgpack: {exc}") from exc
-    if not isinstance(head, dict) or head.get("v") != SNAPSHOT_VERSION:
-        raise SnapshotError(f"snapshot header version {head!r:.60} (this build reads 1)")
-    missing = {"simulation_time", "world_hash", "channels", "entities"} - set(head)
-    if missing:
-        raise SnapshotError(f"snapshot header lacks {sorted(missing)}")
-    if not isinstance(head["channels"], dict):
-        raise SnapshotError("snapshot header's channels is not a map")
-    return head
 
 
 async def fetch_snapshot(url: str, request: bytes, timeout: float) -> Snapshot:

@@ -110,6 +110,7 @@ class ViewerFeed:
         blocks = {
             "pos ": frame.position,
             "rot ": frame.orientation,
+            "head": frame.head if frame.head is not None else np.zeros((len(frame), 2)),
             "age ": frame.age,
             "hits": self.flashes.block(now),
             "tool": self.contacts.block(frame, self.roster, scene),

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dve.protocol.extension import DEFAULT_ROOM_POOL
+
 from .awareness import (
     AwarenessProfile,
     Medium,
@@ -57,7 +59,7 @@ class InterestConfig:
 
     grid: GridSpec = field(default_factory=lambda: GridSpec(25.0))
     grid_pool: GroupPool = field(default_factory=GroupPool)
-    room_pool: GroupPool = field(default_factory=lambda: GroupPool("239.255.2.0/24"))
+    room_pool: GroupPool = field(default_factory=lambda: GroupPool(DEFAULT_ROOM_POOL))
     radius_cells: int = 2
     margin_cells: float = 0.5
     room_margin: float = 1.0

@@ -3,21 +3,27 @@
 A numpy structured dtype with the exact big-endian 144-byte ESPDU layout turns whole
 columns into wire bytes (and back) without a Python loop per entity, which is what lets
 the server publish ten thousand entities a tick. Its bytes are identical to the scalar
-codec's (property-tested). PDUs with variable parameter records are not fixed-size and
-go through the scalar codec.
+codec's (property-tested). An avatar's head travels as two Articulated Part records
+(elevation and rotation, §6.2.94.2) behind its PDU, which is then 176 bytes: such rows are
+encoded here too, and :func:`entity_state_offsets` says where each PDU starts. Decoding
+takes 144-byte PDUs only; those with variable parameter records go through the scalar
+codec (:func:`~dve.protocol.records.head_articulation` reads a head from them).
 """
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .bundle import bundle_fixed, check_bundle_size
 from .codec import decode
 from .enums import DeadReckoningAlgorithm
 from .errors import EncodeError, LengthMismatch, UnknownPduType
 from .header import DIS_VERSION, OLDEST_READABLE_VERSION, PduType, ProtocolFamily
-from .wordplan import WordPlan
+from .records import ARTICULATED_PART, HEAD_ELEVATION, HEAD_ROTATION
+from .wordplan import WordPlan, uninitialized_bytearray
 
 ESPDU_SIZE = 144
 
@@ -62,6 +68,22 @@ ESPDU_DTYPE = np.dtype(
     ]
 )
 assert ESPDU_DTYPE.itemsize == ESPDU_SIZE
+#: One Variable Parameter record of type 0, Articulated Part (§6.2.94.2).
+ARTICULATED_PART_DTYPE = np.dtype(
+    [
+        ("record_type", "u1"),
+        ("change_indicator", "u1"),
+        ("attached_to", ">u2"),
+        ("parameter_type", ">u4"),
+        ("value", ">f4"),
+        ("padding", ">u4"),
+    ]
+)
+PARAMETER_SIZE = ARTICULATED_PART_DTYPE.itemsize
+assert PARAMETER_SIZE == 16
+#: A head is two records, elevation then rotation (its azimuth is the body's heading).
+HEAD_PARAMETERS = (HEAD_ELEVATION, HEAD_ROTATION)
+HEAD_SIZE = len(HEAD_PARAMETERS) * PARAMETER_SIZE
 _PLAN = WordPlan(ESPDU_DTYPE)
 _ENTITY_TYPE_MAX = np.array([np.iinfo(np.dtype(code)).max for _, code in _ENTITY_TYPE], np.uint16)
 
@@ -101,6 +123,19 @@ class EntityStateBatch:
     timestamp: np.ndarray  # (N,) uint32 DIS timestamps
     exercise_id: np.ndarray  # (N,) uint8
     pdu_status: np.ndarray  # (N,) uint8
+    # An avatar's articulated head; left out, no row has one (PDUs of other entities).
+    has_head: np.ndarray = None  # type: ignore[assignment]  # (N,) bool
+    head: np.ndarray = None  # type: ignore[assignment]  # (N, 2) float32: elevation, rotation
+    head_change: np.ndarray = None  # type: ignore[assignment]  # (N,) uint8 change indicator
+
+    def __post_init__(self) -> None:
+        n = len(self.entity_id)
+        if self.has_head is None:
+            self.has_head = np.zeros(n, bool)
+        if self.head is None:
+            self.head = np.zeros((n, 2), np.float32)
+        if self.head_change is None:
+            self.head_change = np.zeros(n, np.uint8)
 
     def __len__(self) -> int:
         return len(self.entity_id)
@@ -162,6 +197,7 @@ def _check_ints(batch: EntityStateBatch) -> None:
     ):
         _check_int_column(name, getattr(batch, name), ESPDU_DTYPE[name].base)
     _check_int_column("dr_other_parameters", batch.dr_other_parameters, np.dtype(np.uint8))
+    _check_int_column("head_change", batch.head_change, np.dtype(np.uint8))
     for name in ("entity_type", "alternative_entity_type"):
         column = np.asarray(getattr(batch, name))
         if column.dtype.kind == "i":  # negatives become huge: one comparison finds both
@@ -187,10 +223,14 @@ def _check_ints(batch: EntityStateBatch) -> None:
 
 
 def encode_entity_states(batch: EntityStateBatch) -> bytearray:
-    """Every entity's ESPDU, back to back (``len(batch) * 144`` bytes, written in place)."""
+    """Every entity's ESPDU, back to back: ``len(batch) * 144`` bytes written in place when
+    no row has a head, else each headed PDU followed by its two Articulated Part records
+    (see :func:`entity_state_offsets`)."""
     _check_ints(batch)
     _check_floats(batch)
-    columns: dict[str, np.ndarray | int] = {f.name: getattr(batch, f.name) for f in fields(batch)}
+    heads = np.asarray(batch.has_head, bool)
+    columns: dict[str, np.ndarray | int] = {f.name: getattr(batch, f.name) for f in fields(batch)
+                                            if f.name in ESPDU_DTYPE.names}
     columns["dr_other_parameters"] = _as_void15(batch.dr_other_parameters)
     columns.update(
         protocol_version=DIS_VERSION,
@@ -200,7 +240,59 @@ def encode_entity_states(batch: EntityStateBatch) -> bytearray:
         padding=0,
         number_of_variable_parameters=0,
     )
-    return _PLAN.encode(columns, len(batch))
+    if not heads.any():
+        return _PLAN.encode(columns, len(batch))
+    columns.update(length=np.where(heads, ESPDU_SIZE + HEAD_SIZE, ESPDU_SIZE),
+                   number_of_variable_parameters=heads * len(HEAD_PARAMETERS))
+    return _append_heads(_PLAN.encode(columns, len(batch)), batch, np.flatnonzero(heads))
+
+
+def _append_heads(block: bytearray, batch: EntityStateBatch, rows: np.ndarray) -> bytearray:
+    """Put each headed row's records after its 144 bytes. The rows between two heads stay
+    one contiguous run, so the copies are one per head (per tracked avatar), not per row."""
+    records = np.zeros((len(rows), len(HEAD_PARAMETERS)), ARTICULATED_PART_DTYPE)
+    records["record_type"] = ARTICULATED_PART
+    records["change_indicator"] = np.asarray(batch.head_change)[rows, None]
+    records["parameter_type"] = HEAD_PARAMETERS
+    records["value"] = np.asarray(batch.head)[rows]
+    tails = records.view(np.uint8).reshape(len(rows), HEAD_SIZE)
+    out = uninitialized_bytearray(len(block) + len(rows) * HEAD_SIZE)  # all written below
+    view = memoryview(out)
+    source = memoryview(block)
+    start = 0
+    for k, cut in enumerate(((rows + 1) * ESPDU_SIZE).tolist()):
+        at = start + k * HEAD_SIZE
+        view[at:at + cut - start] = source[start:cut]
+        view[at + cut - start:at + cut - start + HEAD_SIZE] = tails[k].tobytes()
+        start = cut
+    at = start + len(rows) * HEAD_SIZE
+    view[at:] = source[start:]
+    return out
+
+
+def entity_state_offsets(batch: EntityStateBatch) -> np.ndarray:
+    """Where each row's PDU starts in :func:`encode_entity_states`' block, and its end
+    (``len(batch) + 1`` byte offsets)."""
+    sizes = np.where(np.asarray(batch.has_head, bool), ESPDU_SIZE + HEAD_SIZE, ESPDU_SIZE)
+    return np.concatenate(([0], np.cumsum(sizes)))
+
+
+def bundle_entity_states(block: bytes | bytearray, offsets: np.ndarray,
+                         max_size: int) -> list[bytes]:
+    """Cut a block of PDUs starting at ``offsets`` (the last one its end, relative to the
+    block) into datagrams of at most ``max_size`` bytes, whole PDUs each, in order: one
+    search per datagram, never a visit per PDU."""
+    offsets = np.asarray(offsets, np.int64)
+    if len(offsets) > 1 and (np.diff(offsets) == ESPDU_SIZE).all():
+        return bundle_fixed(block, ESPDU_SIZE, max_size)
+    check_bundle_size(max_size)
+    at = offsets.tolist()  # bisect on a list: a numpy call per datagram costs 20x more
+    out, start, last = [], 0, len(at) - 1
+    while start < last:
+        end = min(max(bisect.bisect_right(at, at[start] + max_size) - 1, start + 1), last)
+        out.append(bytes(block[at[start]:at[end]]))
+        start = end
+    return out
 
 
 def _as_void15(values: np.ndarray) -> np.ndarray:
@@ -225,6 +317,10 @@ def _check_floats(batch: EntityStateBatch) -> None:
         if narrowing:
             bad |= (np.abs(np.nan_to_num(column)) > limit).any(axis=1)
         raise EncodeError(f"non-finite {name} in batch row {int(np.flatnonzero(bad)[0])}")
+    head = np.asarray(batch.head)
+    if not (np.isfinite(head).all() and np.abs(head).max(initial=0.0) <= limit):
+        bad = ~np.isfinite(head).all(axis=1) | (np.abs(np.nan_to_num(head)) > limit).any(axis=1)
+        raise EncodeError(f"non-finite head in batch row {int(np.flatnonzero(bad)[0])}")
 
 
 def decode_entity_states(block: bytes | memoryview) -> EntityStateBatch:

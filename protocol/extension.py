@@ -225,14 +225,29 @@ def extension_pdu(pdu_type: int, version: int = 1) -> Callable[[T], T]:
 # --- the session -----------------------------------------------------------------------
 
 
+#: The room pool a Welcome without one means: the pool of docs/SESSION_PROTOCOL.md, the one
+#: every server published rooms on before the group plan carried it. The one home of this
+#: default (the server's setting and interest management's start from it).
+DEFAULT_ROOM_POOL = "239.255.2.0/24"
+
+
 @dataclasses.dataclass(frozen=True)
 class GroupPlan:
-    """How the world's cells map to multicast groups (see interest management)."""
+    """How the world's cells and rooms map to multicast groups (see interest management).
+
+    ``group_base``/``group_count`` is the grid pool, ``room_base``/``room_count`` the room
+    pool (each base a CIDR block or its first address), both on ``port``: every pool the
+    server publishes on travels here, so a client never assumes a server default. A
+    Welcome from before the room pool travelled decodes with :data:`DEFAULT_ROOM_POOL`,
+    the pool those servers used.
+    """
 
     cell_size: float
     group_base: str
     group_count: int
     port: int
+    room_base: str = DEFAULT_ROOM_POOL
+    room_count: int = 256
 
 
 @extension_pdu(pdu_type=150, version=2)

@@ -10,6 +10,8 @@ import struct
 from enum import IntEnum
 from typing import NamedTuple
 
+import numpy as np
+
 from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu
 
 HEADER = struct.Struct(">BBBBIHBB")
@@ -113,6 +115,16 @@ def dis_timestamp(seconds_past_hour: float, absolute: bool = True) -> int:
     """
     units = int((seconds_past_hour % 3600.0) / TIMESTAMP_UNIT_S) % _UNITS_PER_HOUR
     return (units << 1) | (1 if absolute else 0)
+
+
+def dis_timestamps(seconds_past_hour: np.ndarray | float,
+                   absolute: np.ndarray | bool = False) -> np.ndarray:
+    """Vectorised :func:`dis_timestamp`: uint32 stamps of times past the hour (broadcast
+    against ``absolute``, per-PDU flags or one for all), the same units and rounding."""
+    seconds = np.asarray(seconds_past_hour, np.float64)
+    units = (np.mod(seconds, 3600.0) / TIMESTAMP_UNIT_S).astype(np.uint64) % _UNITS_PER_HOUR
+    flags = np.asarray(absolute).astype(np.uint64) & np.uint64(1)
+    return ((units << np.uint64(1)) | flags).astype(np.uint32)
 
 
 def with_timestamp(encoded: bytes, timestamp: int) -> bytes:

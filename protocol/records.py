@@ -6,6 +6,7 @@ Field names follow the standard in snake case, so ``pdu.entity_id.site`` and
 
 from __future__ import annotations
 
+import struct
 from typing import NamedTuple
 
 from .enums import DeadReckoningAlgorithm
@@ -110,6 +111,65 @@ class VariableParameter(NamedTuple):
     data: bytes = bytes(15)
 
 
+#: Variable Parameter record type 0 (SISO-REF-010 UID 56): an articulated part.
+ARTICULATED_PART = 0
+#: Articulated part type metrics (SISO-REF-010 UID 58); a parameter type is class + metric.
+AZIMUTH, ELEVATION, ROTATION = 11, 13, 15
+#: The articulated part class of an avatar's head. SISO-REF-010's classes (UID 59) are
+#: vehicle parts, none a life form's head; "Primary turret number 1" (4096) is the
+#: documented class of the first part that turns on top of a body in azimuth, elevation
+#: and rotation, which is what a head does on the shoulders, and tools that animate
+#: articulated parts (and Wireshark, naming the type) know it.
+HEAD_CLASS = 4096
+HEAD_ELEVATION = HEAD_CLASS + ELEVATION
+HEAD_ROTATION = HEAD_CLASS + ROTATION
+#: The 15 bytes after an articulated part's record type: change indicator, attached-to
+#: part (0: the entity itself), parameter type, value (float32) and 32 bits of padding.
+_ARTICULATED = struct.Struct(">BHIf4x")
+
+
+class ArticulatedPart(NamedTuple):
+    """Articulated Part record (§6.2.94.2): what a Variable Parameter of type 0 means.
+
+    ``change_indicator`` is the owner's count of this part's changes (mod 256), so that a
+    receiver can tell a new articulation from a repeated one.
+    """
+
+    change_indicator: int = 0
+    attached_to: int = 0
+    parameter_type: int = 0
+    value: float = 0.0
+
+    def parameter(self) -> VariableParameter:
+        return VariableParameter(ARTICULATED_PART, _ARTICULATED.pack(*self))
+
+    @classmethod
+    def of(cls, parameter: VariableParameter) -> ArticulatedPart | None:
+        """The articulated part a record holds; None for other record types."""
+        if parameter.record_type != ARTICULATED_PART:
+            return None
+        return cls(*_ARTICULATED.unpack(parameter.data))
+
+
+def head_articulation(parameters: tuple[VariableParameter, ...]
+                      ) -> tuple[float, float, int] | None:
+    """An avatar's head (elevation, rotation in radians, change indicator) from an Entity
+    State's records; None when it has none. Other records (another tool's turret, an
+    attached part) are left alone; a missing metric reads as 0."""
+    head = [0.0, 0.0]
+    change = -1
+    for parameter in parameters:
+        part = ArticulatedPart.of(parameter)
+        if part is None or part.attached_to or part.parameter_type not in _HEAD_METRICS:
+            continue
+        head[_HEAD_METRICS[part.parameter_type]] = part.value
+        change = part.change_indicator
+    return None if change < 0 else (head[0], head[1], change)
+
+
+_HEAD_METRICS = {HEAD_ELEVATION: 0, HEAD_ROTATION: 1}
+
+
 @record(("hour", I32), ("time_past_hour", U32))
 class ClockTime(NamedTuple):
     """Clock Time (§6.2.14): hours since 1970 and a DIS timestamp past the hour."""
@@ -166,6 +226,14 @@ class VariableRecord(NamedTuple):
 
 
 __all__ = [
+    "ARTICULATED_PART",
+    "AZIMUTH",
+    "ELEVATION",
+    "HEAD_CLASS",
+    "HEAD_ELEVATION",
+    "HEAD_ROTATION",
+    "ROTATION",
+    "ArticulatedPart",
     "ClockTime",
     "DeadReckoningParameters",
     "EntityId",
@@ -181,4 +249,5 @@ __all__ = [
     "VariableRecord",
     "Vector3Double",
     "Vector3Float",
+    "head_articulation",
 ]

@@ -31,12 +31,13 @@ import numpy as np
 from .batch import ESPDU_SIZE
 from .bundle import unbundle
 from .codec import decode
-from .enums import TransferRole
 from .errors import ProtocolError
 from .event_datagram import tagged_events
-from .extension import EXTENSION_FAMILY, EventSequencePdu, GroupPlan
+from .extension import DEFAULT_ROOM_POOL, EXTENSION_FAMILY, EventSequencePdu, GroupPlan
 from .header import PduType
-from .pdus import RemoveEntityPdu, TransferOwnershipPdu
+from .pdus import RemoveEntityPdu
+from .session.keys import entity_key, entity_keys, owner_rows
+from .session.ownership import is_announce, released_to_server
 
 FILE_MAGIC = b"DVRSESS\x00"
 FORMAT_VERSION = 1
@@ -131,7 +132,9 @@ class SessionHeader:
     start_time_ns: int
     session_group: str = "239.255.0.1"
     session_port: int = 3000
-    room_pool: str = "239.255.2.0/24"
+    #: The room pool (CIDR); a decoded header's ``group_plan`` carries it too, so a replay's
+    #: Welcome names the pool the recording's rooms were published on.
+    room_pool: str = DEFAULT_ROOM_POOL
     start_state: StartState | None = None
     #: Where the recording came from (the server's control address), free text.
     source: str = ""
@@ -193,9 +196,11 @@ def decode_header(data: Any) -> tuple[SessionHeader, int]:
         body = msgpack.unpackb(packed, raw=False, strict_map_key=False)
         cell_size, base, count, port = body["group_plan"]
         state = body["start_state"]
+        rooms = ipaddress.IPv4Network(str(body["room_pool"]))
         header = SessionHeader(
             exercise=int(body["exercise"]),
-            group_plan=GroupPlan(float(cell_size), str(base), int(count), int(port)),
+            group_plan=GroupPlan(float(cell_size), str(base), int(count), int(port),
+                                 str(rooms), rooms.num_addresses),
             world_hash=str(body["world_hash"]),
             start_time_ns=int(body["start_time_ns"]),
             session_group=str(body["session_group"]),
@@ -837,8 +842,9 @@ class SessionState:
             rows = np.frombuffer(start.states, np.uint8).reshape(-1, ESPDU_SIZE)
             self.add_states(packed_entity_keys(rows), rows)
             self.channels.update(start.channels)
-            for site, app, entity, owner_site, owner_app in start.owners.tolist():
-                self.owners[(site << 32) | (app << 16) | entity] = (owner_site, owner_app)
+            owners = np.asarray(start.owners, np.int64).reshape(-1, 5)
+            self.owners.update(zip(entity_keys(owners[:, :3]).tolist(),
+                                   map(tuple, owners[:, 3:].tolist()), strict=True))
 
     def update(self, chunk: RecordChunk, pdus: PduIndex | None = None) -> None:
         """Follow the records of ``chunk`` (in order)."""
@@ -874,14 +880,13 @@ class SessionState:
         self.channels[tag.channel] = tag.sequence
         if isinstance(event, RemoveEntityPdu):
             self._merge()
-            keep = self.keys != _key(event.receiving_id)
+            keep = self.keys != entity_key(event.receiving_id)
             self.keys, self.rows = self.keys[keep], self.rows[keep]
-            self.owners.pop(_key(event.receiving_id), None)
-        elif (isinstance(event, TransferOwnershipPdu)
-              and event.transfer_type == TransferRole.ANNOUNCE):
-            entity = _key(event.transfer_entity_id)
-            if tuple(event.receiving_id) == tuple(event.originating_id):
-                self.owners.pop(entity, None)  # back to the server
+            self.owners.pop(entity_key(event.receiving_id), None)
+        elif is_announce(event):
+            entity = entity_key(event.transfer_entity_id)
+            if released_to_server(event):
+                self.owners.pop(entity, None)
             else:
                 self.owners[entity] = (event.receiving_id.site, event.receiving_id.application)
         return tag.channel, tag.sequence
@@ -905,27 +910,14 @@ class SessionState:
 
     def start_state(self, simulation_time: float) -> StartState:
         _, rows = self.entity_rows()
-        owners = [
-            [k >> 32, (k >> 16) & 0xFFFF, k & 0xFFFF, site, app]
-            for k, (site, app) in sorted(self.owners.items())
-        ]
         return StartState(
             simulation_time,
             dict(self.channels),
-            np.asarray(owners, np.int64).reshape(-1, 5),
+            owner_rows(self.owners),
             rows.tobytes(),
         )
 
 
-def _key(entity: Any) -> int:
-    return (int(entity.site) << 32) | (int(entity.application) << 16) | int(entity.entity)
-
-
 def packed_entity_keys(rows: np.ndarray, at: int = 12) -> np.ndarray:
     """Packed keys of the 6-byte entity ids at column ``at`` of byte rows."""
-    ids = rows[:, at : at + 6].astype(np.int64)
-    return (
-        (((ids[:, 0] << 8) | ids[:, 1]) << 32)
-        | (((ids[:, 2] << 8) | ids[:, 3]) << 16)
-        | ((ids[:, 4] << 8) | ids[:, 5])
-    )
+    return entity_keys(np.ascontiguousarray(rows[:, at : at + 6]).view(">u2"))

@@ -383,7 +383,9 @@ class Server:
         """Sensor 0 drives the avatar, sensors 1 and 2 its hands (made on first report).
 
         The head sensor gives the avatar its position and only its heading: the body stays
-        upright (:func:`~dve.server.avatars.heading`)."""
+        upright (:func:`~dve.server.avatars.heading`). Its pitch and roll are the head's,
+        published as articulated parts; a nod past the threshold publishes right after the
+        next step, as an intent does."""
         body = self.table.body_of(pdu.entity_id)
         if body is None or body != session.avatar:
             return False
@@ -393,7 +395,12 @@ class Server:
         for sensor in used:
             orientation = sensor.orientation
             if sensor.sensor == 0:
-                driven, orientation = body, tuple(heading(orientation))
+                upright = heading(orientation)
+                head = self.avatars.track_head(body, orientation, upright)
+                driven, orientation = body, tuple(upright)
+                row = self.world.row(body)
+                self.table.head[row] = (True, head.angles, head.change)
+                self.table.urgent[row] |= head.moved
             else:
                 driven = session.hands.get(sensor.sensor)
                 if driven is None:

@@ -7,12 +7,19 @@ step's reach of the avatar (a client cannot teleport its avatar through a wall).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from dve.sim import World, quat
+from dve.sim.orientation import quat_to_euler
 
 _X = np.array([1.0, 0.0, 0.0])
 _Z = np.array([0.0, 0.0, 1.0])
+#: A head that turned this far (rad, in pitch or roll) since it was last published is
+#: published again: DIS's default orientation threshold, the one the body's dead
+#: reckoning uses, so a nod shows as soon as a turn of the body would.
+HEAD_THRESHOLD = float(np.radians(3.0))
 
 
 def heading(orientation: tuple[float, float, float, float]) -> np.ndarray:
@@ -34,8 +41,32 @@ def heading(orientation: tuple[float, float, float, float]) -> np.ndarray:
     return quat.from_axis_angle(_Z, float(np.arctan2(forward[1], forward[0])))
 
 
+def head_angles(orientation: tuple[float, float, float, float],
+                upright: np.ndarray | None = None) -> np.ndarray:
+    """Pitch and roll of a head pose relative to its :func:`heading` (``upright``, when the
+    caller has it already): the elevation and rotation of the head as an articulated part
+    of the upright body (DIS's theta and phi, about the body's y then x axis); zero for a
+    degenerate pose."""
+    q = np.asarray(orientation, float)
+    norm = np.linalg.norm(q)
+    if norm < 1e-9:
+        return np.zeros(2)
+    upright = heading(orientation) if upright is None else upright
+    return quat_to_euler(quat.multiply(quat.conjugate(upright), q / norm))[1:]
+
+
+class HeadPose(NamedTuple):
+    """An avatar's head after a report: its angles, change indicator, and whether it moved
+    past :data:`HEAD_THRESHOLD` since it was last published (then it is news)."""
+
+    angles: np.ndarray  # (2,) pitch, roll (rad) relative to the body
+    change: int  # DIS change indicator, counted mod 256
+    moved: bool
+
+
 class AvatarTable:
-    """One row per avatar body: desired velocity, yaw rate and an optional tracked pose."""
+    """One row per avatar body: desired velocity, yaw rate, an optional tracked pose and the
+    tracked head's pitch and roll (relative to the body, which keeps only the heading)."""
 
     def __init__(self) -> None:
         self.body = np.zeros(0, np.int64)
@@ -44,6 +75,9 @@ class AvatarTable:
         self.tracked = np.zeros(0, bool)
         self.tracked_position = np.zeros((0, 3))
         self.tracked_orientation = np.zeros((0, 4))
+        self.head = np.zeros((0, 2))
+        self.sent_head = np.zeros((0, 2))  # the head as last made news
+        self.head_change = np.zeros(0, np.uint8)
 
     def __len__(self) -> int:
         return len(self.body)
@@ -55,11 +89,14 @@ class AvatarTable:
         self.tracked = np.append(self.tracked, False)
         self.tracked_position = np.vstack((self.tracked_position, np.zeros(3)))
         self.tracked_orientation = np.vstack((self.tracked_orientation, quat.IDENTITY))
+        self.head = np.vstack((self.head, np.zeros(2)))
+        self.sent_head = np.vstack((self.sent_head, np.zeros(2)))
+        self.head_change = np.append(self.head_change, np.uint8(0))
 
     def remove(self, body: int) -> None:
         keep = self.body != body
         for name in ("body", "velocity", "yaw_rate", "tracked", "tracked_position",
-                     "tracked_orientation"):
+                     "tracked_orientation", "head", "sent_head", "head_change"):
             setattr(self, name, getattr(self, name)[keep])
 
     def _row(self, body: int) -> int:
@@ -83,6 +120,19 @@ class AvatarTable:
         q = np.asarray(orientation, float)
         norm = np.linalg.norm(q)
         self.tracked_orientation[row] = q / norm if norm > 1e-9 else quat.IDENTITY
+
+    def track_head(self, body: int, orientation: tuple[float, float, float, float],
+                   upright: np.ndarray | None = None) -> HeadPose:
+        """Take the head sensor's pose (``upright``: its heading, if known): its pitch and
+        roll become the head's, and a turn past the threshold since the last news is news
+        again (its change indicator counts it)."""
+        row = self._row(body)
+        self.head[row] = head_angles(orientation, upright)
+        moved = bool(np.abs(self.head[row] - self.sent_head[row]).max() > HEAD_THRESHOLD)
+        if moved:
+            self.sent_head[row] = self.head[row]
+            self.head_change[row:row + 1] += 1  # wraps at 256, as DIS counts it
+        return HeadPose(self.head[row].copy(), int(self.head_change[row]), moved)
 
     def apply(self, world: World, dt: float, max_speed: float) -> None:
         """Set every avatar's kinematic target for a step of ``dt``."""

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dve.protocol.extension import DEFAULT_ROOM_POOL
+
 from .group_keys import GROUP_KEY_LEAD_S
 
 ENV_PREFIX = "DVE_"
@@ -45,7 +47,7 @@ class ServerSettings:
     metrics_port: int = 9300  # 0 = no metrics endpoint
     cell_size: float = 25.0
     grid_pool: str = "239.255.1.0/24"
-    room_pool: str = "239.255.2.0/24"
+    room_pool: str = DEFAULT_ROOM_POOL  # travels to clients in the Welcome's group plan
     max_clients: int = 256  # Joins beyond this are refused (server_full)
     #: Sessions welcomed but silent since (no authenticated datagram) end after this many
     #: seconds; at most max_pending exist, a new Join ends the oldest (docs/SECURITY.md).

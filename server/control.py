@@ -1,10 +1,13 @@
 """The control port's inbound path: size check, rate limit, authentication, decode, dispatch.
 
-Malformed or hostile input never raises out of here: every rejection is counted by reason
-and logged at most once per reason every few seconds, and an exception nobody foresaw
-becomes the reject ``unexpected_<ExceptionType>`` instead of ending the daemon. Before a
-session exists only Join and StatusRequest are accepted, under one shared rate limit, so a
-flood of strangers cannot crowd out joined clients (each has its own bucket).
+The receive rules themselves (unbundle, trailer, token, verify, rate limit, decode) are the
+session protocol's :class:`~dve.protocol.session.receive.ControlReceiver`; this module
+admits and dispatches what it accepts. Malformed or hostile input never raises out of here:
+every rejection is counted by reason and logged at most once per reason every few seconds,
+and an exception nobody foresaw becomes the reject ``unexpected_<ExceptionType>`` instead
+of ending the daemon. Before a session exists only Join and StatusRequest are accepted,
+under one shared rate limit, so a flood of strangers cannot crowd out joined clients (each
+has its own bucket).
 
 Admission (:mod:`.admission`): a Join without a valid cookie gets a JoinChallenge and
 changes nothing; only the Join that echoes the cookie makes a session, so a spoofed source
@@ -15,11 +18,9 @@ one of them ends it (Leave): nothing after that acts for a session that is gone.
 
 from __future__ import annotations
 
-from dve.protocol.bundle import unbundle
-from dve.protocol.codec import AnyPdu, decode
-from dve.protocol.errors import EncodeError, ProtocolError
+from dve.protocol.codec import AnyPdu
+from dve.protocol.errors import EncodeError
 from dve.protocol.extension import (
-    AuthTrailerPdu,
     AvatarControlPdu,
     HapticStatePdu,
     HeartbeatPdu,
@@ -32,12 +33,13 @@ from dve.protocol.extension import (
     TrackerStatePdu,
 )
 from dve.protocol.pdus import EntityStatePdu, SignalPdu, TransferOwnershipPdu
+from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
 from dve.protocol.transport import Address
 from dve.sim.errors import SimError
 
 from .admission import Cookies, UsedCookies
 from .app import Server
-from .auth import AuthRejected, RateLimit, trailer_of, verify
+from .auth import AuthRejected, RateLimit
 from .entities import EntityLimitError
 from .logs import RateLimitedLog
 from .sessions import Session, SessionLimitError
@@ -60,6 +62,7 @@ class ControlHandler:
         self.status_limit = RateLimit(STATUS_PER_S, STATUS_PER_S * 64, now)
         self.cookies = Cookies()
         self.used_cookies = UsedCookies()
+        self.receiver = ControlReceiver(server.sessions, self.secret, self._anonymous_limit)
 
     def reject(self, reason: str, address: Address, now: float, detail: str = "") -> None:
         self.server.metrics.reject(reason)
@@ -78,34 +81,23 @@ class ControlHandler:
         if len(data) > self.server.settings.max_datagram:
             self.reject("oversize", address, now, f"{len(data)} bytes")
             return
-        try:
-            parts = unbundle(data)
-            trailer = trailer_of(parts[-1])
-            if trailer is None or trailer.session_token == b"":
-                self._anonymous(parts, trailer, data, address, now)
-                return
-            session = self.server.sessions.get(trailer.session_token)
-            if session is None:
-                raise AuthRejected("unknown_token")
-            # authenticate first, so forged datagrams cannot use up the session's budget
-            verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], session.counter,
-                   self.secret)
-            if not session.limit.allow(len(parts), len(data), now):
-                raise AuthRejected("rate_limited")
-            session.counter = trailer.counter
-            session.last_seen = now
-            session.address = address
-            if session.pending:
-                self.server.sessions.promote(session)
-            pdus = [decode(part) for part in parts[:-1]]
-        except AuthRejected as exc:
-            self.reject(exc.reason, address, now)
+        verdict = self.receiver.receive(data, address, now)
+        if isinstance(verdict, Rejected):
+            if verdict.error is not None:
+                self.reject(f"malformed_{type(verdict.error).__name__}", address, now,
+                            str(verdict.error))
+            else:
+                self.reject(verdict.reason, address, now)
             return
-        except ProtocolError as exc:
-            self.reject(f"malformed_{type(exc).__name__}", address, now, str(exc))
+        if isinstance(verdict, Anonymous):
+            try:
+                self._anonymous(verdict.pdu, len(data), address, now)
+            except AuthRejected as exc:
+                self.reject(exc.reason, address, now)
             return
+        session = verdict.session
         self.server.metrics.received("AuthTrailerPdu")
-        for pdu in pdus:
+        for pdu in verdict.pdus:
             if self.server.sessions.get(session.token) is not session:
                 break  # it left (or was ended) earlier in this datagram
             try:
@@ -116,22 +108,13 @@ class ControlHandler:
                 # input that decoded but cannot be applied (a pose the world refuses, ...)
                 self.reject("unusable_input", address, now, f"{type(pdu).__name__}: {exc}")
 
-    def _anonymous(self, parts: list[memoryview], trailer: AuthTrailerPdu | None, data: bytes,
-                   address: Address, now: float) -> None:
-        body = parts[:-1] if trailer is not None else parts
-        limit = self.status_limit if _is_status_request(body) else self.anonymous
-        if not limit.allow(len(parts), len(data), now):
-            raise AuthRejected("rate_limited_anonymous")
-        if len(body) != 1:
-            raise AuthRejected("anonymous_bundle")
-        if self.secret is not None:
-            if trailer is None:
-                raise AuthRejected("missing_trailer")
-            verify(trailer, memoryview(data)[:len(data) - len(parts[-1])], -1, self.secret)
-        pdu = decode(body[0])
+    def _anonymous_limit(self, body: list[memoryview]) -> RateLimit:
+        return self.status_limit if _is_status_request(body) else self.anonymous
+
+    def _anonymous(self, pdu: AnyPdu, size: int, address: Address, now: float) -> None:
         self._count_in(pdu)
         if isinstance(pdu, JoinPdu):
-            self._join(pdu, len(data), address, now)
+            self._join(pdu, size, address, now)
         elif isinstance(pdu, StatusRequestPdu):
             self.server.pending.reply(address, self.server.status(pdu.nonce))
         else:

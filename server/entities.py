@@ -19,7 +19,7 @@ import numpy as np
 
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.enums import EntityKind
-from dve.protocol.header import TIMESTAMP_UNIT_S
+from dve.protocol.header import dis_timestamps
 from dve.protocol.records import EntityId
 from dve.protocol.session_bodies import AVATAR_HALF_LENGTH, AVATAR_RADIUS
 from dve.sim import BodyKind, Shape, World, capsule
@@ -35,6 +35,9 @@ from dve.sim.orientation import quat_to_euler
 from .id_pool import IdPool
 
 MAX_ENTITY_NUMBER = 65534
+#: The ``head`` column: whether the row is a tracked avatar with a head, the head's pitch and
+#: roll relative to the body (rad) and its DIS change indicator.
+HEAD = np.dtype([("on", bool), ("angles", np.float32, (2,)), ("change", np.uint8)])
 #: A DIS receiver drops an entity unheard for this many heartbeats (IEEE 1278.1's
 #: HBT_TIMEOUT_MPLIER): 12 s at the 5 s heartbeat.
 DIS_TIMEOUT_HEARTBEATS = 2.4
@@ -42,12 +45,6 @@ DIS_TIMEOUT_HEARTBEATS = 2.4
 
 class EntityLimitError(RuntimeError):
     """No 16-bit DIS entity number is free now (the caller refuses what asked for one)."""
-
-
-def dis_timestamps(seconds: np.ndarray) -> np.ndarray:
-    """Relative DIS timestamps (low bit 0) of simulation times, vectorized."""
-    units = (np.mod(seconds, 3600.0) / TIMESTAMP_UNIT_S).astype(np.uint64) % (1 << 31)
-    return (units << np.uint64(1)).astype(np.uint32)
 
 
 @dataclass(frozen=True)
@@ -99,6 +96,8 @@ class EntityTable:
         self.discontinuous = np.zeros(world.count, bool)
         #: Rows to publish ahead of the tick's full pass (see :meth:`publish_urgent`).
         self.urgent = np.zeros(world.count, bool)
+        #: A tracked avatar's head, published as articulated parts (set by the server).
+        self.head = np.zeros(world.count, HEAD)
         #: Each row's DIS entity number, and the body of each number (-1: none).
         self.number = world.id + 1
         first = int(self.number.max(initial=0)) + 1
@@ -162,6 +161,7 @@ class EntityTable:
                                                         "S11"))
         self.discontinuous = np.append(self.discontinuous, True)
         self.urgent = np.append(self.urgent, False)
+        self.head = np.append(self.head, np.zeros(1, HEAD))
         return body
 
     def remove(self, bodies: list[int]) -> None:
@@ -180,7 +180,7 @@ class EntityTable:
         new_count = count - len(np.unique(rows))
         holes = np.sort(rows[rows < new_count])
         movers = np.flatnonzero(keep[new_count:]) + new_count
-        for name in ("entity_kind", "marking", "discontinuous", "urgent", "number"):
+        for name in ("entity_kind", "marking", "discontinuous", "urgent", "number", "head"):
             column = getattr(self, name)
             column[holes] = column[movers]
             setattr(self, name, column[:new_count])
@@ -227,6 +227,10 @@ class EntityTable:
         batch.marking[:] = self.marking[rows]
         batch.timestamp[:] = dis_timestamps(state.time)
         batch.exercise_id[:] = self.identity.exercise
+        head = self.head[rows]
+        batch.has_head[:] = head["on"]
+        batch.head[:] = head["angles"]
+        batch.head_change[:] = head["change"]
         return batch
 
     def current_state(self, rows: np.ndarray) -> DRState:

@@ -18,8 +18,8 @@ from dve.interest_mgmt.building import Building
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.interest_mgmt.manager import InterestConfig, InterestManager, TickResult
-from dve.protocol.batch import ESPDU_SIZE, encode_entity_states
-from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle_fixed
+from dve.protocol.batch import bundle_entity_states, encode_entity_states, entity_state_offsets
+from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE
 from dve.protocol.extension import GroupPlan
 from dve.protocol.group_auth import TRAILER_SIZE
 from dve.protocol.session_bodies import AURA
@@ -56,9 +56,11 @@ def interest_config(cell_size: float, grid_pool: str, room_pool: str, port: int
 
 
 def group_plan(config: InterestConfig) -> GroupPlan:
-    """What Welcome tells clients about the grid groups."""
-    pool = config.grid_pool
-    return GroupPlan(config.grid.cell_size, pool.network, pool.size, pool.port)
+    """What Welcome tells clients about the grid and room groups (both pools: a client
+    that assumed a room pool missed a server's indoor entities on any other)."""
+    pool, rooms = config.grid_pool, config.room_pool
+    return GroupPlan(config.grid.cell_size, pool.network, pool.size, pool.port,
+                     rooms.network, rooms.size)
 
 
 class Publisher:
@@ -127,8 +129,8 @@ class Publisher:
         if not len(decision.rows):
             return []
         order = np.argsort(groups, kind="stable")
-        block = encode_entity_states(table.batch(decision.rows[order],
-                                                 decision.state.take(order)))
+        batch = table.batch(decision.rows[order], decision.state.take(order))
+        block, at = encode_entity_states(batch), entity_state_offsets(batch)
         sorted_groups = groups[order]
         starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
         ends = np.r_[starts[1:], len(sorted_groups)]
@@ -139,10 +141,10 @@ class Publisher:
         out = []
         for group, start, end in zip(sorted_groups[starts[first]].tolist(),
                                      starts[first].tolist(), ends[first].tolist(), strict=True):
-            part = block[start * ESPDU_SIZE:end * ESPDU_SIZE]
+            part = block[at[start]:at[end]]
             out.append(Outgoing(self._endpoint(group),
-                                bundle_fixed(part, ESPDU_SIZE, self.bundle_size), end - start,
-                                group))
+                                bundle_entity_states(part, at[start:end + 1] - at[start],
+                                                     self.bundle_size), end - start, group))
         return out
 
     def relay(self, table: EntityTable, decision: PublishDecision) -> list[list[bytes]]:
@@ -163,7 +165,8 @@ class Publisher:
         sub, pick = sub[order], pick[order]
         if not len(pick):
             return [[] for _ in range(n_sub)]
-        block = encode_entity_states(table.batch(decision.rows[pick], decision.state.take(pick)))
+        batch = table.batch(decision.rows[pick], decision.state.take(pick))
+        block, at = encode_entity_states(batch), entity_state_offsets(batch)
         bounds = np.searchsorted(sub, np.arange(n_sub + 1))
-        return [bundle_fixed(block[lo * ESPDU_SIZE:hi * ESPDU_SIZE], ESPDU_SIZE, self.bundle_size)
+        return [bundle_entity_states(block[at[lo]:at[hi]], at[lo:hi + 1] - at[lo], self.bundle_size)
                 if hi > lo else [] for lo, hi in itertools.pairwise(bounds)]

@@ -2,9 +2,10 @@
 
 Late join (docs/SESSION_PROTOCOL.md): the client sends one frame holding its session token
 (with a shared secret: the token, a counter and a mac, :mod:`dve.protocol.snapshot_request`);
-the server answers with a msgpack header frame, frames of back-to-back 144-byte Entity State
-PDUs and an empty frame. The frames are built in one synchronous call between two ticks, so
-the entity states and the event sequence numbers in the header belong to the same instant.
+the server answers with a header frame, frames of back-to-back 144-byte Entity State PDUs and
+an empty frame (:mod:`dve.protocol.session.late_join`). The frames are built in one
+synchronous call between two ticks, so the entity states and the event sequence numbers in
+the header belong to the same instant.
 
 The on-disk snapshots that ``--restore`` reads are in :mod:`dve.server.disk_snapshot`.
 """
@@ -15,17 +16,15 @@ import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
 from dve.protocol.batch import encode_entity_states
-from dve.protocol.frames import FRAME_LENGTH, frame
+from dve.protocol.frames import FRAME_LENGTH
+from dve.protocol.session import late_join
 from dve.protocol.snapshot_request import SnapshotRequestError
 
 from .entities import EntityTable
 
-#: Entity State PDUs per TCP frame.
-FRAME_ENTITIES = 512
 MAX_REQUEST_FRAME = 256
 REQUEST_TIMEOUT_S = 5.0
 
@@ -37,12 +36,11 @@ def late_join_frames(table: EntityTable, world_hash: str, channels: dict[int, in
     owned = np.flatnonzero(w.owner >= 0)
     owners = [[table.identity.site, table.identity.application, int(table.number[r]),
                int(w.owner[r]), 1] for r in owned.tolist()]
-    header = msgpack.packb({"v": 1, "simulation_time": float(w.time), "world_hash": world_hash,
-                            "channels": channels, "entities": int(w.count), "owners": owners})
-    block = encode_entity_states(table.batch(rows, table.current_state(rows)))
-    size = FRAME_ENTITIES * 144
-    return ([frame(header)] + [frame(block[i:i + size]) for i in range(0, len(block), size)]
-            + [frame(b"")])
+    header = late_join.LateJoinHeader(float(w.time), world_hash, channels, int(w.count),
+                            np.asarray(owners, np.int64).reshape(-1, 5))
+    batch = table.batch(rows, table.current_state(rows))
+    batch.has_head[:] = False  # 144-byte frames; heads come with the avatars' next updates
+    return late_join.late_join_frames(header, encode_entity_states(batch))
 
 
 @dataclass

@@ -16,21 +16,18 @@ import struct
 from collections import Counter
 from dataclasses import dataclass, field
 
-import msgpack
 import numpy as np
 
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
-from dve.protocol.bundle import bundle_fixed, unbundle
-from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.bundle import bundle_fixed
+from dve.protocol.codec import AnyPdu
 from dve.protocol.event_datagram import event_datagram
 from dve.protocol.extension import (
-    AuthTrailerPdu,
     AvatarControlPdu,
     EventSequencePdu,
     ForceFeedbackPdu,
-    GonePdu,
     GroupPlan,
     HapticStatePdu,
     HeartbeatPdu,
@@ -43,6 +40,10 @@ from dve.protocol.extension import (
 )
 from dve.protocol.pdus import RemoveEntityPdu, SignalPdu, StopFreezePdu
 from dve.protocol.records import EntityId
+from dve.protocol.session.auth import RateLimit
+from dve.protocol.session.late_join import LateJoinHeader, late_join_frames
+from dve.protocol.session.nack import MappedWindow, answer_nack
+from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
 from dve.protocol.transport import MulticastConfig, MulticastSender, UdpEndpoint
 
 SITE = 1
@@ -61,6 +62,8 @@ class FakeClient:
     welcome: WelcomePdu
     counter: int = 0
     interest: InterestPdu | None = None
+    last_seen: float = 0.0
+    limit: RateLimit = field(default_factory=lambda: RateLimit(1e9, 1e12, 0.0))  # unlimited
 
 
 @dataclass
@@ -199,31 +202,22 @@ class FakeServer:
 
     # ---------------------------------------------------------------- control port
     async def _control_loop(self) -> None:
+        """The session protocol's own receive rules (ControlReceiver), then dispatch."""
+        receiver = ControlReceiver(self.clients)  # a FakeClient is never pending: no promote
         while True:
             data, address = await self.control.recv()
-            try:
-                pdus = [decode(part) for part in unbundle(data)]
-            except Exception:
-                self.rejects["malformed"] += 1
-                continue
-            if isinstance(pdus[0], JoinPdu):
-                await self._join(pdus[0], address)
-                continue
-            trailer = pdus[-1]
-            if not isinstance(trailer, AuthTrailerPdu):
-                self.rejects["no_trailer"] += 1
-                continue
-            client = self.clients.get(trailer.session_token)
-            if client is None:
-                self.rejects["unknown_token"] += 1
-                continue
-            if trailer.counter <= client.counter:
-                self.rejects["replay"] += 1
-                continue
-            client.counter = trailer.counter
-            for pdu in pdus[:-1]:
-                self.received.append(pdu)
-                await self._handle(client, pdu)
+            verdict = receiver.receive(data, address, 0.0)
+            if isinstance(verdict, Rejected):
+                self.rejects[verdict.reason] += 1
+            elif isinstance(verdict, Anonymous):
+                if isinstance(verdict.pdu, JoinPdu):
+                    await self._join(verdict.pdu, address)
+                else:
+                    self.rejects["needs_session"] += 1
+            else:
+                for pdu in verdict.pdus:
+                    self.received.append(pdu)
+                    await self._handle(verdict.session, pdu)
 
     async def _join(self, join: JoinPdu, address: tuple[str, int]) -> None:
         welcome = self.by_nonce.get(join.nonce)
@@ -262,17 +256,9 @@ class FakeServer:
                 await self.announce(RemoveEntityPdu(receiving_id=client.avatar))
         elif isinstance(pdu, NackPdu):
             self.nacks.append(pdu)
-            replies = []
-            for lo, hi in pdu.ranges:
-                if lo < self.first_available:
-                    replies.append(
-                        GonePdu(channel=0, first_available=self.first_available).encode()
-                    )
-                replies += [
-                    self.history[s]
-                    for s in range(max(lo, self.first_available), hi + 1)
-                    if s in self.history
-                ]
+            window = MappedWindow(self.history, self.first_available, self.sequence)
+            answer = answer_nack(window, 0, pdu.ranges)
+            replies = answer.datagrams + ([answer.gone.encode()] if answer.gone else [])
             if replies:
                 await self.control.send(replies, client.address)
         elif isinstance(pdu, AvatarControlPdu) and client.avatar is not None:
@@ -308,25 +294,12 @@ class FakeServer:
                 return
             self.snapshot_requests += 1
             await self.hold_snapshot.wait()
-            owners = [
-                [*map(int, c.avatar), SITE, c.application]
-                for c in self.clients.values()
-                if c.avatar is not None
-            ]
-            head = {
-                "v": 1,
-                "simulation_time": 0.0,
-                "world_hash": "0" * 64,
-                "channels": {0: self.sequence},
-                "entities": len(self.world.ids),
-                "owners": owners,
-            }
-            frames = [msgpack.packb(head)]
-            if len(self.world.ids):
-                frames.append(encode_entity_states(self.world.batch()))
-            frames.append(b"")
-            for payload in frames:
-                writer.write(struct.pack(">I", len(payload)) + payload)
+            owners = [[*map(int, c.avatar), SITE, c.application]
+                      for c in self.clients.values() if c.avatar is not None]
+            header = LateJoinHeader(0.0, "0" * 64, {0: self.sequence}, len(self.world.ids),
+                                    np.array(owners, np.int64).reshape(-1, 5))
+            states = encode_entity_states(self.world.batch()) if len(self.world.ids) else b""
+            writer.writelines(late_join_frames(header, states))
             await writer.drain()
         finally:
             writer.close()

@@ -13,7 +13,6 @@ import contextlib
 import os
 import secrets
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -24,10 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
 from dve.client.session import join_bytes
-from dve.protocol.batch import decode_entity_states
+from dve.protocol.batch import ESPDU_SIZE, decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
 from dve.protocol.errors import ProtocolError
@@ -40,8 +37,10 @@ from dve.protocol.extension import (
     NackPdu,
     WelcomePdu,
 )
+from dve.protocol.frames import FRAME_LENGTH, frame
 from dve.protocol.group_auth import strip_trailer
 from dve.protocol.pdus import EntityStatePdu
+from dve.protocol.session.late_join import LateJoinAssembler
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
 from dve.server.auth import sign
 from dve.sim.worldfile import load_default_world
@@ -312,21 +311,20 @@ class TestClient:
 
 async def late_join_snapshot(request: bytes, timeout: float = 5.0
                              ) -> tuple[dict, list[EntityStatePdu]]:
-    """Fetch the TCP snapshot: the header map and every entity's Entity State. ``request``
-    is the session token (with a secret: ``dve.protocol.snapshot_request``'s frame)."""
+    """Fetch the TCP snapshot: the header (as the wire's map) and every entity's Entity
+    State. ``request`` is the session token (with a secret: ``dve.protocol.snapshot_request``'s
+    frame). The frames are read by the protocol's one :class:`LateJoinAssembler`."""
     reader, writer = await asyncio.wait_for(asyncio.open_connection(*SNAPSHOT), timeout)
+    assembler = LateJoinAssembler()
     try:
-        writer.write(struct.pack(">I", len(request)) + request)
+        writer.write(frame(request))
         await writer.drain()
-        frames = []
-        while True:
-            (length,) = struct.unpack(">I", await asyncio.wait_for(reader.readexactly(4), timeout))
-            if length == 0:
-                break
-            frames.append(await asyncio.wait_for(reader.readexactly(length), timeout))
+        while not assembler.done:
+            (length,) = FRAME_LENGTH.unpack(
+                await asyncio.wait_for(reader.readexactly(FRAME_LENGTH.size), timeout))
+            assembler.add(await asyncio.wait_for(reader.readexactly(length), timeout))
     finally:
         writer.close()
-    header = msgpack.unpackb(frames[0], strict_map_key=False)
-    block = b"".join(frames[1:])
-    states = [decode(block[i:i + 144]) for i in range(0, len(block), 144)]
-    return header, states
+    header, block = assembler.result()
+    states = [decode(block[i:i + ESPDU_SIZE]) for i in range(0, len(block), ESPDU_SIZE)]
+    return header.as_map(), states

@@ -651,3 +651,51 @@ async def test_replay_seeks_show_the_entities_of_that_time(netns: NetNamespace,
     logged = (tmp_path / "view.log").read_text()
     assert "Traceback" not in logged, logged[-3000:]
     assert "replay of" in logged
+
+
+@needs_chromium
+async def test_a_tracked_avatar_nods_on_the_page_while_its_body_stands(
+        netns: NetNamespace, tmp_path: Path) -> None:
+    import socket
+
+    from dve.sim import quat
+    from dve.sim.orientation import quat_to_euler
+
+    yaw, pitch, roll = 0.6, 0.5, -0.2
+    z, y, x = np.eye(3)[::-1]
+    pose = quat.multiply(quat.from_axis_angle(z, yaw), quat.multiply(
+        quat.from_axis_angle(y, pitch), quat.from_axis_angle(x, roll)))
+    line = ("T 0 2.0 -6.0 1.7 " + " ".join(f"{v:.6f}" for v in pose)).encode()
+    with _processes(tmp_path) as start:
+        start(netns, "server", [*DVE, "server", "--metrics-port", "0"])
+        start(netns, "nod", [*DVE, "tracker", "--source", "udp", "9555", "--sensors", "1",
+                             "--name", "nod", "--quiet", "--join-timeout", "40"])
+        start(netns, "view", [*DVE, "view", "--http-port", "8080", "--view-radius", "150",
+                              "--join-timeout", "40"])
+        start(netns, "chromium", _chromium(tmp_path))
+        device = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        async def bridge():  # the head tracker's device bridge, reporting at 50 Hz
+            while True:
+                device.sendto(line, ("127.0.0.1", 9555))
+                await asyncio.sleep(0.02)
+
+        async def head_of_nod():
+            positions = await page.evaluate("window.dveViewer ? dveViewer.entityPositions() : {}")
+            shown = [e for e in positions.values() if e["marking"] == "nod" and "head" in e]
+            if not shown:
+                return None
+            angles = quat_to_euler(np.array(shown[0]["head"]))
+            return shown[0] if abs(angles[1] - pitch) < 0.02 else None
+
+        reporting = asyncio.create_task(bridge())
+        try:
+            async with ClientSession() as http, _page(http) as page:
+                nod = await _until("the tracked avatar's head to pitch on the page",
+                                   head_of_nod, 60.0)
+        finally:
+            reporting.cancel()
+            device.close()
+    np.testing.assert_allclose(nod["up"], (0.0, 0.0, 1.0), atol=1e-3)  # the body stands
+    _, theta, phi = quat_to_euler(np.array(nod["head"]))
+    assert abs(theta - pitch) < 0.02 and abs(phi - roll) < 0.02, (theta, phi)

@@ -438,10 +438,13 @@ const _v = new THREE.Vector3();
 const _pose = new THREE.Quaternion();
 const _forward = new THREE.Vector3();
 const UP = new THREE.Vector3(0, 0, 1);
+const _nod = new THREE.Euler(0, 0, 0, 'ZYX');
+const _nodQ = new THREE.Quaternion();
 
 // An avatar stands: its body takes only the heading of the pose it is sent (where its +x
 // points on the ground) and its head the rest, a nod or a tilt. dve's server sends upright
-// avatars already (it drives the body by the head sensor's heading); this keeps a pose from
+// avatars already (it drives the body by the head sensor's heading and sends the nod as the
+// head's articulated part, the frame's "head" block); this keeps a pose from
 // elsewhere (another DIS source, a recording from an older server) from laying one down.
 function splitAvatarPose(pose, body, head) {
   _forward.set(1, 0, 0).applyQuaternion(pose);
@@ -467,7 +470,7 @@ function applyFrame(frame) {
   if (b['focs']) showFocus(b['focs'].data);
   if (b['cell'] && state.world) showCells(b['cell'].data, state.world.cell_size);
   showFlashes(b['hits'].data, b['hits'].rows);
-  const pos = b['pos '], rot = b['rot '];
+  const pos = b['pos '], rot = b['rot '], nods = b['head'];
   state.frameRoster = frame.roster;
   if (frame.roster !== state.rosterVersion || pos.rows !== state.objects.length) return;
   for (let i = 0; i < pos.rows; i++) {
@@ -476,7 +479,15 @@ function applyFrame(frame) {
     const head = object.userData.head;
     const pose = head ? _pose : object.quaternion;
     pose.set(rot.data[4 * i], rot.data[4 * i + 1], rot.data[4 * i + 2], rot.data[4 * i + 3]);
-    if (head) splitAvatarPose(pose, object.quaternion, head.quaternion);
+    if (head) {
+      splitAvatarPose(pose, object.quaternion, head.quaternion);
+      // the head's articulated part (DIS elevation and rotation): pitch about the body's y,
+      // roll about its x, on top of whatever tilt the pose itself brought
+      if (nods) {
+        _nod.set(nods.data[2 * i + 1], nods.data[2 * i], 0);
+        head.quaternion.multiply(_nodQ.setFromEuler(_nod));
+      }
+    }
     if (object.userData.arrow) object.userData.arrow.visible = false;
   }
   const tool = b['tool'];
