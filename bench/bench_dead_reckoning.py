@@ -6,7 +6,7 @@ angular velocities; no accelerations, the publisher estimates those):
 
 * vehicles driving with turns, braking to a stop and pulling away (kinematic model, 300 Hz);
 * walking avatars with stops, heading changes and a 3 cm gait bob;
-* ballistic and bouncing spheres simulated by ``dve.sim.step`` (120 Hz, restitution 0-0.8);
+* ballistic and bouncing spheres simulated by ``dve.sim.physics.step`` (120 Hz, restitution 0-0.8);
 * spinning objects: a steady tilted spin and a precessing top.
 
 Policies, all with the DIS defaults 1 m / 3 degrees / 5 s heartbeat:
@@ -15,8 +15,9 @@ Policies, all with the DIS defaults 1 m / 3 degrees / 5 s heartbeat:
 * ``fpw``: DIS FPW for every entity, publish on threshold crossing or heartbeat;
 * ``fpw_pos_only``: the same without the orientation bound (FPW cannot follow rotation at
   all, so this is the kinder reference for its position behaviour);
-* ``ours``: start from a per-kind algorithm and let the shadow-model policy of
-  ``dve.sim.dr_publisher`` switch per entity to the candidate that would have lasted longest.
+* ``ours``: start from a per-kind algorithm and let the shadow-model policy
+  of ``dve.sim.dead_reckoning.publisher`` switch per entity to the candidate that would
+  have lasted longest.
 
 The receiver gets each update in the tick it is sent and extrapolates every entity at each
 tick from the last update it has; the error is the distance to the true position at that
@@ -38,14 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
-from dve.sim import quat, shapes
-from dve.sim.dead_reckoning import DRAlgorithm
-from dve.sim.dr_publisher import DeadReckoningPublisher
-from dve.sim.dr_receiver import RemoteEntityTable
+from dve.sim import quat
+from dve.sim.dead_reckoning.models import DRAlgorithm
+from dve.sim.dead_reckoning.publisher import DeadReckoningPublisher
+from dve.sim.dead_reckoning.receiver import RemoteEntityTable
 from dve.sim.orientation import angle_between
+from dve.sim.physics import shapes
+from dve.sim.physics.step import step
+from dve.sim.physics.world import BodyKind, World
 from dve.sim.quat import from_rotation_vector
-from dve.sim.step import step
-from dve.sim.world import BodyKind, World
 
 TICK_HZ = 30
 TICK = 1.0 / TICK_HZ
@@ -134,7 +136,7 @@ def _ground_vehicles(rng, n, seconds, *, walkers: bool) -> Recording:
 
 
 def _physics_objects(rng, n, seconds) -> Recording:
-    """Spheres thrown over a ground plane, simulated by dve.sim.step at 120 Hz."""
+    """Spheres thrown over a ground plane, simulated by dve.sim.physics.step at 120 Hz."""
     world = World()
     world.add_body(shapes.plane(), kind=BodyKind.STATIC, restitution=0.8)
     restitution = np.linspace(0.0, 0.8, n)

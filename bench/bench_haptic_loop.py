@@ -21,10 +21,10 @@ import sys
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.haptic import HapticSettings, run_haptic
-from dve.client.haptic_app import default_target
-from dve.client.haptic_devices import VirtualDevice, press_path
-from dve.client.servo import ServoLoop, ServoStats
+from dve.client.devices.haptic import HapticSettings, run_haptic
+from dve.client.devices.haptic_drivers import VirtualDevice, press_path
+from dve.client.devices.haptic_main import default_target
+from dve.client.devices.servo import ServoLoop, ServoStats
 from dve.protocol.transport import new_event_loop
 
 PORT, CONTROL, SNAPSHOT = 3200, 3201, 3202

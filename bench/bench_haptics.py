@@ -41,9 +41,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from dve.sim.haptics import HapticBody, HapticRenderer
-from dve.sim.haptics_device import DEVICES, Material
-from dve.sim.sdf import SignedDistanceGrid, build_signed_distance_grid
+from dve.sim.haptics.device import DEVICES, Material
+from dve.sim.haptics.rendering import HapticBody, HapticRenderer
+from dve.sim.haptics.sdf import SignedDistanceGrid, build_signed_distance_grid
 
 MAJOR, MINOR = 0.05, 0.015
 SERVO_PERIOD_US = 1000.0

@@ -39,14 +39,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dve.client.loadtest import LoadTestOptions, find_knee, run_loadtest
-from dve.client.loadtest_world import write_world
+from dve.client.loadtest.main import LoadTestOptions, find_knee, run_loadtest
+from dve.client.loadtest.world import write_world
 from dve.client.session import Session as ClientSession
 from dve.protocol.extension import AvatarControlPdu
+from dve.protocol.logs import RateLimitedLog, configure
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
 from dve.server.control import ControlHandler
-from dve.server.logs import RateLimitedLog, configure
 
 TICK_HZ = 30.0
 ENTITIES = 10_000

@@ -25,11 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dve.sim import BodyKind, StepConfig, World, shapes, step
+from dve.sim import BodyKind, StepConfig, World, step
 from dve.sim import quat as q
-from dve.sim.shapes import ShapeType
-from dve.sim.sleep import SleepConfig
-from dve.sim.solver import SolverConfig
+from dve.sim.physics import shapes
+from dve.sim.physics.shapes import ShapeType
+from dve.sim.physics.sleep import SleepConfig
+from dve.sim.physics.solver import SolverConfig
 
 DT = 1.0 / 240.0
 G = 9.81

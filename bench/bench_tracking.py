@@ -19,7 +19,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from dve.sim.tracking_kinematic import KinematicKalmanFilter
+from dve.sim.tracking.kinematic import KinematicKalmanFilter
 
 from tracking_lean import LeanTracker
 from tracking_smoothing import DoubleExponentialSmoother

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from server_idle import IDLE_WINDOW_S, TICK_HZ, WARMUP_TICKS, idle_server
 
-from dve.client.haptic import HapticSettings
-from dve.client.haptic_app import pick_crate
-from dve.client.haptic_devices import push_path
+from dve.client.devices.haptic import HapticSettings
+from dve.client.devices.haptic_drivers import push_path
+from dve.client.devices.haptic_main import pick_crate
 from dve.protocol.codec import decode
 from dve.protocol.extension import HapticStatePdu
 from dve.server.app import Server

@@ -5,7 +5,7 @@ For one sensor a 6-state filter is a few dozen multiplications; numpy's per-call
 2x2 covariance blocks ``(pp, pv, vv)`` with closed-form updates, run here on floats. When all
 three axes share the same noise the three blocks are the same numbers (the covariance does not
 depend on the data), so the tracker keeps one block for all axes until per-axis noise makes them
-differ. It computes what :class:`~dve.sim.tracking_kinematic.KinematicKalmanFilter` computes
+differ. It computes what :class:`~dve.sim.tracking.kinematic.KinematicKalmanFilter` computes
 with ``order=2`` for one sensor (the tests hold them to each other): a comparison peer, so it
 lives with the benchmarks rather than in the package.
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from dve.sim.tracking import TrackingError, check_forgetting, check_interval
+from dve.sim.tracking.common import TrackingError, check_forgetting, check_interval
 
 AXES = 3
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dve.sim.tracking import TrackingError, check_interval
+from dve.sim.tracking.common import TrackingError, check_interval
 
 
 class DoubleExponentialSmoother:

@@ -13,11 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dve.client.remote import Frame, entity_key
 from dve.protocol.enums import SignalEncodingClass, encoding_scheme
 from dve.protocol.pdus import SignalPdu
 from dve.protocol.records import EntityId
-
-from .remote import Frame, entity_key
 
 #: Encoding class raw binary data (0x4000), no TDL messages counted in the low 14 bits.
 TEXT_ENCODING = encoding_scheme(SignalEncodingClass.RAW_BINARY_DATA)

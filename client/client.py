@@ -24,6 +24,20 @@ from typing import Self
 
 import numpy as np
 
+from dve.client.chat import chat_pdu
+from dve.client.config import ClientConfig
+from dve.client.errors import ClientError, MulticastUnavailable
+from dve.client.group_sockets import GroupSockets
+from dve.client.joining import JoinAttempt
+from dve.client.late_join import fetch_snapshot
+from dve.client.logs import client_logger
+from dve.client.membership import CellMembership
+from dve.client.multicast_probe import MulticastProbe
+from dve.client.receiver import DatagramReader
+from dve.client.remote import Frame, RemoteEntities, entity_key
+from dve.client.session import NotJoined, Session
+from dve.client.stats import ClientStats
+from dve.client.world import LocalWorld, match_world
 from dve.protocol.codec import AnyPdu
 from dve.protocol.enums import TransferRole
 from dve.protocol.errors import GroupAuthError
@@ -38,26 +52,11 @@ from dve.protocol.extension import (
     MediumInterest,
     WelcomePdu,
 )
+from dve.protocol.logs import EventLog
 from dve.protocol.pdus import StopFreezePdu, TransferOwnershipPdu
 from dve.protocol.records import EntityId
 from dve.protocol.session.recovery import EventRecovery
 from dve.protocol.transport import Address, MulticastReceiver, TransportError, UdpEndpoint
-from dve.server.logs import EventLog
-
-from .chat import chat_pdu
-from .config import ClientConfig
-from .errors import ClientError, MulticastUnavailable
-from .group_sockets import GroupSockets
-from .joining import JoinAttempt
-from .logs import client_logger
-from .membership import CellMembership
-from .multicast_probe import MulticastProbe
-from .receiver import DatagramReader
-from .remote import Frame, RemoteEntities, entity_key
-from .session import NotJoined, Session
-from .snapshot import fetch_snapshot
-from .stats import ClientStats
-from .world import LocalWorld, match_world
 
 Listener = Callable[[AnyPdu], None]
 

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dve.client.multicast_probe import DEFAULT_WINDOW
 from dve.protocol.transport import DEFAULT_GROUP, DEFAULT_INTERFACE, DIS_PORT
-
-from .multicast_probe import DEFAULT_WINDOW
 
 #: ``auto``: multicast, and the server's unicast relay when multicast proves unavailable
 #: (docs/SESSION_PROTOCOL.md, "Multicast or relay"); ``on``: multicast or fail; ``off``:

@@ -13,12 +13,11 @@ import contextlib
 import math
 from collections.abc import Awaitable, Callable
 
+from dve.client.errors import ServerTimeout
+from dve.client.session import Session
 from dve.protocol.codec import AnyPdu
 from dve.protocol.extension import JoinChallengePdu, WelcomePdu
 from dve.protocol.transport import Address, TransportError
-
-from .errors import ServerTimeout
-from .session import Session
 
 
 class JoinAttempt:

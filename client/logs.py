@@ -1,14 +1,14 @@
 """The client library's structured log lines (logger ``dve.client``) in the server's format.
 
 The library only logs (``multicast_fallback`` and the like); the ``dve`` client commands
-send those lines to stderr as ``event key=value ...``, the format of dve.server.logs.
+send those lines to stderr as ``event key=value ...``, the format of dve.protocol.logs.
 """
 
 from __future__ import annotations
 
 import logging
 
-from dve.server.logs import configure
+from dve.protocol.logs import configure
 
 LOGGER_NAME = "dve.client"
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dve.client.errors import GroupPlanError
 from dve.interest_mgmt.awareness import AwarenessProfile
 from dve.interest_mgmt.building import Building
 from dve.interest_mgmt.errors import GroupPoolError
@@ -25,8 +26,6 @@ from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.interest_mgmt.manager import InterestConfig, InterestManager
 from dve.protocol.extension import GroupPlan
-
-from .errors import GroupPlanError
 
 _IDENTITY = np.array([[0.0, 0.0, 0.0, 1.0]])
 

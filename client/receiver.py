@@ -14,6 +14,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from dve.client.rejects import Rejects
+from dve.client.remote import batch_from_pdus
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
@@ -22,9 +24,6 @@ from dve.protocol.event_datagram import tagged_events
 from dve.protocol.extension import EventSequencePdu
 from dve.protocol.header import PduType
 from dve.protocol.pdus import EntityStatePdu
-
-from .rejects import Rejects
-from .remote import batch_from_pdus
 
 _ENTITY_STATE = int(PduType.ENTITY_STATE)
 

@@ -13,9 +13,8 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
-from dve.server.logs import EventLog, RateLimitedLog
-
-from .logs import client_logger
+from dve.client.logs import client_logger
+from dve.protocol.logs import EventLog, RateLimitedLog
 
 
 class Rejects:

@@ -21,8 +21,8 @@ from dve.protocol.records import head_articulation
 from dve.protocol.session.keys import entity_key, entity_keys, owner_keys
 from dve.protocol.session.keys import key_to_id as key_to_id  # re-exported for the client
 from dve.protocol.session.ownership import is_announce, released_to_server
-from dve.sim.dead_reckoning import DRState
-from dve.sim.dr_receiver import RemoteEntityTable
+from dve.sim.dead_reckoning.models import DRState
+from dve.sim.dead_reckoning.receiver import RemoteEntityTable
 from dve.sim.orientation import euler_to_quat
 
 #: Owner column value for entities the server owns.

@@ -19,6 +19,8 @@ import secrets
 import time
 from collections.abc import Callable, Sequence
 
+from dve.client.errors import ClientError
+from dve.client.group_trust import GroupTrust
 from dve.protocol.auth import sign
 from dve.protocol.extension import (
     GroupKeyPdu,
@@ -29,10 +31,7 @@ from dve.protocol.extension import (
     WelcomePdu,
 )
 from dve.protocol.header import PduHeader, dis_timestamp, with_timestamp
-from dve.protocol.snapshot_request import snapshot_request
-
-from .errors import ClientError
-from .group_trust import GroupTrust
+from dve.protocol.late_join_request import snapshot_request
 
 #: The nonce is a msgpack integer; 63 bits keep it a plain signed int everywhere.
 _NONCE_BITS = 63
@@ -142,7 +141,7 @@ class Session:
 
     def snapshot_request(self) -> bytes:
         """The late-join request frame's payload: the token, signed with a fresh counter
-        when a secret is configured (:mod:`dve.protocol.snapshot_request`)."""
+        when a secret is configured (:mod:`dve.protocol.late_join_request`)."""
         self.snapshot_counter += 1
         return snapshot_request(self.token, self.snapshot_counter, self.secret)
 

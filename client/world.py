@@ -14,7 +14,7 @@ from pathlib import Path
 
 from dve.interest_mgmt.building import Building, building_from_world
 from dve.sim.errors import SimError
-from dve.sim.worldfile import LoadedWorld, load_default_world, load_world
+from dve.sim.physics.worldfile import LoadedWorld, load_default_world, load_world
 
 
 @dataclass(frozen=True)

@@ -127,9 +127,9 @@ def client_command(name: str, avatar: bool, bot: str | None, quiet: bool, log_pa
     With an avatar and no --bot, arrows/WASD steer it and space stops. On a terminal q
     quits (a bot's client and an observer too); Ctrl-C ends it as --duration does.
     """
-    from dve.client.bots import make_bot
+    from dve.client.console.bots import make_bot
+    from dve.client.console.main import RunOptions, run_client
     from dve.client.errors import ClientError
-    from dve.client.runner import RunOptions, run_client
 
     if bot is not None:
         try:
@@ -186,8 +186,8 @@ def tracker_command(source: str, source_arg: str | None, name: str, rate: float,
     Line protocol for udp/stdin, one report per line (VRPN layout, world coordinates):
     `T sensor x y z qx qy qz qw [time]`, `B button 0|1`, `A channel value`.
     """
-    from dve.client.tracker import FilterSettings
-    from dve.client.tracker_app import (
+    from dve.client.devices.tracker import FilterSettings
+    from dve.client.devices.tracker_main import (
         SourceSpecError,
         TrackerOptions,
         check_source,
@@ -249,8 +249,8 @@ def haptic_command(device_name: str, driver: str, udp_port: int, tool_path: str,
     With no options a virtual device pushes a crate of the local server's world to and fro
     (the default world's light cardboard box at the haptic station).
     """
-    from dve.client.haptic import HapticSettings
-    from dve.client.haptic_app import HapticOptions, UnknownCrate, run_haptic_app
+    from dve.client.devices.haptic import HapticSettings
+    from dve.client.devices.haptic_main import HapticOptions, UnknownCrate, run_haptic_app
 
     options = HapticOptions(
         config=_config(name, True, 50.0, session), driver=driver, udp_port=udp_port,

@@ -1,4 +1,4 @@
-"""``dve demo``: argument parsing only (``dve.client.demo`` runs it)."""
+"""``dve demo``: argument parsing only (``dve.client.demo.main`` runs it)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def demo_command(duration: float | None, bots: int, http_port: int, out: str | N
     Exit codes: 0 when every client connected and every process ran and stopped cleanly,
     1 when one never connected or failed.
     """
-    from dve.client.demo import DemoError, DemoOptions, run_demo
+    from dve.client.demo.main import DemoError, DemoOptions, run_demo
     from dve.client.errors import ClientError
 
     folder = Path(out) if out else Path(f"dve-demo-{time.strftime('%Y%m%d-%H%M%S')}")

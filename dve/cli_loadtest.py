@@ -1,4 +1,4 @@
-"""``dve loadtest``: argument parsing only (``dve.client.loadtest`` does the work).
+"""``dve loadtest``: argument parsing only (``dve.client.loadtest.main`` does the work).
 
 Exit codes: 0 when the run finished and every ``--require`` held, 1 when a requirement
 failed or the run could not be made (one-line message), 2 on bad arguments.
@@ -77,17 +77,17 @@ def loadtest_command(server: str | None, spawn_server: bool, metrics_port: int,
 
     Writes report.json, report.md (a table against the targets) and PNG plots to --out.
     """
-    from dve.client.loadtest import (
+    from dve.client.loadtest.main import (
         LoadTestError,
         LoadTestOptions,
         check_requirements,
         run_loadtest,
         summary_table,
     )
-    from dve.client.loadtest import find_knee as knee_search
-    from dve.client.loadtest_progress import LiveProgress
-    from dve.client.loadtest_report import Requirement, RequirementError, check_names
-    from dve.client.loadtest_server import ServerAddress, ServerStartError
+    from dve.client.loadtest.main import find_knee as knee_search
+    from dve.client.loadtest.progress import LiveProgress
+    from dve.client.loadtest.report import Requirement, RequirementError, check_names
+    from dve.client.loadtest.server import ServerAddress, ServerStartError
 
     if server and spawn_server:
         raise click.UsageError("--server and --spawn-server exclude each other")

@@ -1,5 +1,5 @@
 """``dve record``, ``dve replay``, ``dve inspect``, ``dve export``: argument parsing only
-(dve.client.recorder, .replayer and .inspect_session do the work).
+(dve.client.sessions.record, .replayer and .inspect_session do the work).
 
 dve/cli.py registers all four with the top-level group.
 """
@@ -53,7 +53,7 @@ def _echo_err(line: str) -> None:
 def _runtime(work):
     """Expected failures become one-line errors (exit 1)."""
     from dve.client.errors import ClientError
-    from dve.client.inspect_session import InspectError
+    from dve.client.sessions.inspect import InspectError
     from dve.protocol.session_file import SessionFileError
     from dve.protocol.transport import TransportError
 
@@ -99,7 +99,7 @@ def record_command(output: Path | None, server: str, session_group: str, session
                    repair_file: Path | None) -> None:
     """Record every PDU of a running session to a .dvr file (with the start snapshot)."""
     from dve.client.config import ClientConfig
-    from dve.client.recorder import RecordOptions, repair, run_record
+    from dve.client.sessions.record import RecordOptions, repair, run_record
 
     if repair_file is not None:
         records, warnings = _runtime(lambda: repair(repair_file))
@@ -167,7 +167,7 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
     Keys (on a terminal): space pauses/resumes, arrows seek 10 s, + and - change speed,
     q quits. Clients joining the replay get the world as it is at the replay position.
     """
-    from dve.client.replayer import (
+    from dve.client.sessions.replay import (
         ReplayError,
         ReplayOptions,
         is_destination,
@@ -214,7 +214,7 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
               help="For pcap/pcapng input: the UDP port that carries DIS.")
 def inspect_command(session: str, plot_path: str | None, capture_port: int | None) -> None:
     """Summarise a session: duration, PDUs by type, entities, bytes/s, gaps, damage."""
-    from dve.client.inspect_session import plot, summarise
+    from dve.client.sessions.inspect import plot, summarise
 
     summary = _runtime(lambda: summarise(session, capture_port, tracks=plot_path is not None))
     for line in summary.lines():
@@ -235,7 +235,7 @@ def inspect_command(session: str, plot_path: str | None, capture_port: int | Non
 def export_command(session: str, pcap_path: str | None, jsonl_path: str | None,
                    capture_port: int | None) -> None:
     """Write a session's PDUs as pcap or JSON lines."""
-    from dve.client.inspect_session import export_jsonl, export_pcap
+    from dve.client.sessions.inspect import export_jsonl, export_pcap
 
     if not pcap_path and not jsonl_path:
         raise click.UsageError("export needs --pcap OUT and/or --jsonl OUT")

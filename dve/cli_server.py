@@ -59,7 +59,7 @@ def server_command(config_file: str | None, **options: object) -> None:
               help="The server's shared secret (it answers only signed requests).")
 def status_command(address: str, timeout: float, as_json: bool, secret: str | None) -> None:
     """Print a running server's live summary (tick rate and times, entities, clients, rates)."""
-    from dve.server.status import StatusUnavailable, format_status, query_status
+    from dve.client.status import StatusUnavailable, format_status, query_status
 
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():

@@ -1,4 +1,4 @@
-"""``dve view``: argument parsing only (``dve.client.viewer`` does the work).
+"""``dve view``: argument parsing only (``dve.client.viewer.main`` does the work).
 
 dve/cli.py registers it with the top-level group.
 """
@@ -15,7 +15,7 @@ from dve.cli_client import _config, _run, _vec, session_options
 def _origin_names(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]
                   ) -> tuple[str, ...]:
     """Refuse a malformed ``--allow-origin`` as the usage error it is (exit 2)."""
-    from dve.client.viewer_origin import AllowedName, AllowedNameError
+    from dve.client.viewer.origin import AllowedName, AllowedNameError
 
     for value in values:
         try:
@@ -54,7 +54,7 @@ def view_command(name: str, http_port: int, frame_rate: float, view_radius: floa
     entity in the list to follow it. The page's camera moves the viewer's interest.
     With --replay the viewer replays the recording itself (on ports the kernel picks).
     """
-    from dve.client.viewer import ViewerOptions, run_viewer
+    from dve.client.viewer.main import ViewerOptions, run_viewer
 
     options = ViewerOptions(config=_config(name, False, view_radius, session),
                             http_port=http_port, frame_rate=frame_rate, focus=_vec(focus),

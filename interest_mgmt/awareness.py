@@ -24,7 +24,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .errors import ShapeMismatchError
+from dve.interest_mgmt.errors import ShapeMismatchError
 
 
 class Medium(IntEnum):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import GeometryError, ShapeMismatchError
+from dve.interest_mgmt.errors import GeometryError, ShapeMismatchError
 
 OUTSIDE = -1
 

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .awareness import N_MEDIA, Medium
-from .csr import Csr
-from .errors import InterestError
+from dve.interest_mgmt.awareness import N_MEDIA, Medium
+from dve.interest_mgmt.csr import Csr
+from dve.interest_mgmt.errors import InterestError
 
 _NEVER = np.iinfo(np.int64).min // 2
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bsp import BspTree, build_room_bsp
-from .errors import GeometryError
+from dve.interest_mgmt.bsp import BspTree, build_room_bsp
+from dve.interest_mgmt.errors import GeometryError
 
 _EPS = 1e-6
 
@@ -120,7 +120,8 @@ def build_building(names: list[str], lo: np.ndarray, hi: np.ndarray,
 
 
 def building_from_world(loaded: object) -> Building:
-    """The building of a ``dve.sim.worldfile.LoadedWorld`` (its ``rooms`` and ``portals``)."""
+    """The building of a ``dve.sim.physics.worldfile.LoadedWorld`` (its ``rooms`` and
+    ``portals``)."""
     rooms = loaded.rooms  # type: ignore[attr-defined]
     portals = loaded.portals  # type: ignore[attr-defined]
     return build_building(

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import GridConfigError
+from dve.interest_mgmt.errors import GridConfigError
 
 _CELLS_PER_ENTITY = 8
 _MIN_CELLS = 4096

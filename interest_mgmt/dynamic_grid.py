@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .csr import expand_ranges
-from .errors import GridConfigError
-from .grid import GridSpec
-from .groups import GroupPool
+from dve.interest_mgmt.csr import expand_ranges
+from dve.interest_mgmt.errors import GridConfigError
+from dve.interest_mgmt.grid import GridSpec
+from dve.interest_mgmt.groups import GroupPool
 
 
 @dataclass(frozen=True)

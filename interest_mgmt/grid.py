@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .errors import GridConfigError, ShapeMismatchError
+from dve.interest_mgmt.errors import GridConfigError, ShapeMismatchError
 
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .grid import GridSpec
-from .groups import GroupPool
-from .keysets import HysteresisMembership, MembershipChanges
+from dve.interest_mgmt.grid import GridSpec
+from dve.interest_mgmt.groups import GroupPool
+from dve.interest_mgmt.keysets import HysteresisMembership, MembershipChanges
 
 
 def region_group_keys(grid: GridSpec, pool: GroupPool, membership: HysteresisMembership,

@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import GroupPoolError
+from dve.interest_mgmt.errors import GroupPoolError
 
 SCOPE = ipaddress.IPv4Network("239.255.0.0/16")
 Mapping = Literal["tiled", "hashed"]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .csr import Csr, csr_from_sorted_rows, expand_ranges
+from dve.interest_mgmt.csr import Csr, csr_from_sorted_rows, expand_ranges
 
 
 @dataclass(frozen=True)

@@ -26,9 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dve.protocol.extension import DEFAULT_ROOM_POOL
-
-from .awareness import (
+from dve.interest_mgmt.awareness import (
     AwarenessProfile,
     Medium,
     apply_gates,
@@ -36,19 +34,20 @@ from .awareness import (
     forward_vectors,
     gate_radii,
 )
-from .building import Building
-from .candidates import near_pairs, sorted_columns
-from .cell_table import CellTable, Spans, build_cell_table, expand, fit_grid
-from .csr import Csr, csr_from_sorted_rows, expand_ranges
-from .dynamic_grid import CellSplits, SplitPolicy
-from .errors import GridConfigError, ShapeMismatchError
-from .grid import GridSpec
-from .grid_groups import region_group_keys
-from .groups import GroupPool
-from .keysets import HysteresisMembership, MembershipChanges
-from .pvs import compute_pvs, hop_reach
-from .sightlines import RoomPortals, Wedges, trace_wedges
-from .span_cache import SpanCache
+from dve.interest_mgmt.building import Building
+from dve.interest_mgmt.candidates import near_pairs, sorted_columns
+from dve.interest_mgmt.cell_table import CellTable, Spans, build_cell_table, expand, fit_grid
+from dve.interest_mgmt.csr import Csr, csr_from_sorted_rows, expand_ranges
+from dve.interest_mgmt.dynamic_grid import CellSplits, SplitPolicy
+from dve.interest_mgmt.errors import GridConfigError, ShapeMismatchError
+from dve.interest_mgmt.grid import GridSpec
+from dve.interest_mgmt.grid_groups import region_group_keys
+from dve.interest_mgmt.groups import GroupPool
+from dve.interest_mgmt.keysets import HysteresisMembership, MembershipChanges
+from dve.interest_mgmt.pvs import compute_pvs, hop_reach
+from dve.interest_mgmt.sightlines import RoomPortals, Wedges, trace_wedges
+from dve.interest_mgmt.span_cache import SpanCache
+from dve.protocol.extension import DEFAULT_ROOM_POOL
 
 _SEE, _HEAR = np.uint8(1), np.uint8(2)
 

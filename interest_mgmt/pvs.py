@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .building import Building
+from dve.interest_mgmt.building import Building
 
 _TOL = 1e-9
 

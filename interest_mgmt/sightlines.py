@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .building import Building
-from .csr import expand_ranges
+from dve.interest_mgmt.building import Building
+from dve.interest_mgmt.csr import expand_ranges
 
 _ANGLE_TOL = 1e-7  # rad: grazing a door jamb still counts as seen
 _FRONT_EPS = 1e-9  # m: how far in front of the first portal a clipped endpoint is put

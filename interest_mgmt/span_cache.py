@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .awareness import ground_cone
-from .cell_table import Spans, TableGrid
+from dve.interest_mgmt.awareness import ground_cone
+from dve.interest_mgmt.cell_table import Spans, TableGrid
 
 
 @dataclass

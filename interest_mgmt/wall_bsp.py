@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bsp import BspTree, leaf_code
-from .errors import GeometryError, ShapeMismatchError
+from dve.interest_mgmt.bsp import BspTree, leaf_code
+from dve.interest_mgmt.errors import GeometryError, ShapeMismatchError
 
 _TOL = 1e-9
 

@@ -11,8 +11,8 @@ import hashlib
 import hmac
 import struct
 
-from .extension import AuthTrailerPdu
-from .header import PduHeader
+from dve.protocol.extension import AuthTrailerPdu
+from dve.protocol.header import PduHeader
 
 MAC_SIZE = 16
 _COUNTER = struct.Struct(">Q")

@@ -17,13 +17,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .bundle import bundle_fixed, check_bundle_size
-from .codec import decode
-from .enums import DeadReckoningAlgorithm
-from .errors import EncodeError, LengthMismatch, UnknownPduType
-from .header import DIS_VERSION, OLDEST_READABLE_VERSION, PduType, ProtocolFamily
-from .records import ARTICULATED_PART, HEAD_ELEVATION, HEAD_ROTATION
-from .wordplan import WordPlan, uninitialized_bytearray
+from dve.protocol.bundle import bundle_fixed, check_bundle_size
+from dve.protocol.codec import decode
+from dve.protocol.enums import DeadReckoningAlgorithm
+from dve.protocol.errors import EncodeError, LengthMismatch, UnknownPduType
+from dve.protocol.header import DIS_VERSION, OLDEST_READABLE_VERSION, PduType, ProtocolFamily
+from dve.protocol.records import ARTICULATED_PART, HEAD_ELEVATION, HEAD_ROTATION
+from dve.protocol.wordplan import WordPlan, uninitialized_bytearray
 
 ESPDU_SIZE = 144
 

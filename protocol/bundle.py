@@ -9,8 +9,8 @@ from __future__ import annotations
 import struct
 from collections.abc import Iterable
 
-from .errors import BadBundle, OversizeMessage
-from .header import HEADER_SIZE, MAX_PDU_SIZE
+from dve.protocol.errors import BadBundle, OversizeMessage
+from dve.protocol.header import HEADER_SIZE, MAX_PDU_SIZE
 
 #: The size that crosses common networks without IP fragmentation.
 DEFAULT_BUNDLE_SIZE = 1400

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from .bundle import unbundle
-from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu, UnknownPduType
-from .extension import EXTENSION_FAMILY, EXTENSION_PDUS, ExtensionPdu
-from .header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_TEXT, READABLE_VERSIONS, PduType
-from .pdu import Pdu, make_fast_decoder
-from .pdus import STANDARD_PDUS
+from dve.protocol.bundle import unbundle
+from dve.protocol.errors import (
+    BadVersion,
+    LengthMismatch,
+    OversizeMessage,
+    TruncatedPdu,
+    UnknownPduType,
+)
+from dve.protocol.extension import EXTENSION_FAMILY, EXTENSION_PDUS, ExtensionPdu
+from dve.protocol.header import HEADER_SIZE, MAX_PDU_SIZE, READABLE_TEXT, READABLE_VERSIONS, PduType
+from dve.protocol.pdu_base import Pdu, make_fast_decoder
+from dve.protocol.pdus import STANDARD_PDUS
 
 AnyPdu = Pdu | ExtensionPdu
 

@@ -16,9 +16,9 @@ import struct
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-from .errors import EncodeError, LengthMismatch, NonFiniteValue, TruncatedPdu
-from .layout import F32, U8, U16, record
-from .records import EntityId, Vector3Float
+from dve.protocol.errors import EncodeError, LengthMismatch, NonFiniteValue, TruncatedPdu
+from dve.protocol.layout import F32, U8, U16, record
+from dve.protocol.records import EntityId, Vector3Float
 
 
 @record(("emitter_name", U16), ("function", U8), ("emitter_number", U8))

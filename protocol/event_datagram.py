@@ -15,8 +15,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from .errors import ProtocolError
-from .extension import EXTENSION_FAMILY, EventSequencePdu
+from dve.protocol.errors import ProtocolError
+from dve.protocol.extension import EXTENSION_FAMILY, EventSequencePdu
 
 _TAG_TYPE = EventSequencePdu.PDU_TYPE
 

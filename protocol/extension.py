@@ -25,10 +25,10 @@ from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
-from .errors import EncodeError, NestingTooDeep, OversizeMessage, SchemaMismatch
-from .header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader, ProtocolFamily
-from .plain import PlainDataError, check_fields, describe, to_plain
-from .records import EntityId
+from dve.protocol.errors import EncodeError, NestingTooDeep, OversizeMessage, SchemaMismatch
+from dve.protocol.header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, PduHeader, ProtocolFamily
+from dve.protocol.plain import PlainDataError, check_fields, describe, to_plain
+from dve.protocol.records import EntityId
 
 #: (x, y, z) in metres or metres per second, world frame.
 Vec3 = tuple[float, float, float]

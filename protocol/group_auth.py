@@ -22,8 +22,8 @@ import hmac
 import struct
 from dataclasses import dataclass
 
-from .auth import MAC_SIZE
-from .errors import (
+from dve.protocol.auth import MAC_SIZE
+from dve.protocol.errors import (
     BadGroupKeyWrap,
     GroupAuthError,
     GroupMacMismatch,
@@ -31,7 +31,7 @@ from .errors import (
     MissingGroupTrailer,
     UnknownGroupKey,
 )
-from .extension import AuthTrailerPdu
+from dve.protocol.extension import AuthTrailerPdu
 
 __all__ = [
     "GROUP_KEY_SIZE",

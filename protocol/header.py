@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu
+from dve.protocol.errors import BadVersion, LengthMismatch, OversizeMessage, TruncatedPdu
 
 HEADER = struct.Struct(">BBBBIHBB")
 HEADER_SIZE = HEADER.size

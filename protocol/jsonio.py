@@ -11,14 +11,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from .codec import AnyPdu
-from .errors import EncodeError
-from .extension import EXTENSION_PDUS, ExtensionPdu
-from .header import PduHeader
-from .layout import Count, Pad, Scalar
-from .pdu import Pdu
-from .pdus import STANDARD_PDUS
-from .plain import PlainDataError, check_fields, from_plain, to_plain
+from dve.protocol.codec import AnyPdu
+from dve.protocol.errors import EncodeError
+from dve.protocol.extension import EXTENSION_PDUS, ExtensionPdu
+from dve.protocol.header import PduHeader
+from dve.protocol.layout import Count, Pad, Scalar
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.pdus import STANDARD_PDUS
+from dve.protocol.plain import PlainDataError, check_fields, from_plain, to_plain
 
 
 class PduSpecError(ValueError):

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from .errors import EncodeError
+from dve.protocol.errors import EncodeError
 
 _tuple_new = tuple.__new__
 

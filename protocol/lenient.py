@@ -27,8 +27,8 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from .codec import AnyPdu, decode, pdu_class
-from .errors import (
+from dve.protocol.codec import AnyPdu, decode, pdu_class
+from dve.protocol.errors import (
     BadBundle,
     LengthMismatch,
     OversizeMessage,
@@ -37,8 +37,8 @@ from .errors import (
     UnknownPduType,
     UnpaddedDatum,
 )
-from .header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduHeader
-from .pdu import Pdu
+from dve.protocol.header import HEADER, HEADER_SIZE, MAX_PDU_SIZE, READABLE_VERSIONS, PduHeader
+from dve.protocol.pdu_base import Pdu
 
 TRAILING_BYTES = "trailing_bytes"
 LENGTH_MISMATCH = "length_mismatch"

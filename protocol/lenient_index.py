@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .batch import ESPDU_SIZE
-from .errors import ProtocolError
-from .header import PduType
-from .lenient import Leniency, read_dis
-from .pdus import STANDARD_PDUS
-from .session_file import PduIndex, RecordChunk, index_pdus
+from dve.protocol.batch import ESPDU_SIZE
+from dve.protocol.errors import ProtocolError
+from dve.protocol.header import PduType
+from dve.protocol.lenient import Leniency, read_dis
+from dve.protocol.pdus import STANDARD_PDUS
+from dve.protocol.session_file import PduIndex, RecordChunk, index_pdus
 
 #: An Entity State's count of 16-byte Variable Parameter records (§7.2.2).
 _VP_COUNT_OFFSET = 19

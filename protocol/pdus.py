@@ -16,14 +16,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import F32, U8, U16, U32, Count, Pad
-from .pdu import Pdu
-from .pdus_emission import DesignatorPdu, ElectromagneticEmissionPdu, IffPdu
-from .pdus_entity_update import EntityStateUpdatePdu
-from .pdus_radio import ReceiverPdu, TransmitterPdu
-from .pdus_simman import (
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import F32, U8, U16, U32, Count, Pad
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.pdus_emission import DesignatorPdu, ElectromagneticEmissionPdu, IffPdu
+from dve.protocol.pdus_entity_update import EntityStateUpdatePdu
+from dve.protocol.pdus_radio import ReceiverPdu, TransmitterPdu
+from dve.protocol.pdus_simman import (
     ORIGIN_AND_RECEIVER,
     ActionRequestPdu,
     ActionResponsePdu,
@@ -33,8 +33,8 @@ from .pdus_simman import (
     EventReportPdu,
     datum_fields,
 )
-from .pdus_warfare import DetonationPdu, FirePdu
-from .records import (
+from dve.protocol.pdus_warfare import DetonationPdu, FirePdu
+from dve.protocol.records import (
     ClockTime,
     DeadReckoningParameters,
     EntityId,
@@ -47,7 +47,7 @@ from .records import (
     Vector3Double,
     Vector3Float,
 )
-from .tails import BitData, RecordList, RecordSets
+from dve.protocol.tails import BitData, RecordList, RecordSets
 
 
 class EntityStatePdu(Pdu):

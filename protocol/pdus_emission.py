@@ -9,12 +9,18 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .emission_records import EmissionSystem, EmissionSystems, IffLayer, IffLayers, SystemIdentifier
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import F32, U8, U16, Count, Pad
-from .pdu import Pdu
-from .records import EntityId, EventId, Vector3Double, Vector3Float
+from dve.protocol.emission_records import (
+    EmissionSystem,
+    EmissionSystems,
+    IffLayer,
+    IffLayers,
+    SystemIdentifier,
+)
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import F32, U8, U16, Count, Pad
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.records import EntityId, EventId, Vector3Double, Vector3Float
 
 
 class ElectromagneticEmissionPdu(Pdu):

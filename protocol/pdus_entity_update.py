@@ -13,12 +13,18 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import U8, U32, Count, Pad
-from .pdu import Pdu
-from .records import EntityId, EulerAngles, VariableParameter, Vector3Double, Vector3Float
-from .tails import RecordList
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import U8, U32, Count, Pad
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.records import (
+    EntityId,
+    EulerAngles,
+    VariableParameter,
+    Vector3Double,
+    Vector3Float,
+)
+from dve.protocol.tails import RecordList
 
 
 class EntityStateUpdatePdu(Pdu):

@@ -10,12 +10,19 @@ from __future__ import annotations
 import struct
 from typing import TYPE_CHECKING, NamedTuple
 
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import F32, U8, U16, U64, Count, Pad, layout_of, record
-from .pdu import Pdu
-from .records import EntityId, EntityType, EulerAngles, VariableRecord, Vector3Double, Vector3Float
-from .tails import OctetData, VariableRecords
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import F32, U8, U16, U64, Count, Pad, layout_of, record
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.records import (
+    EntityId,
+    EntityType,
+    EulerAngles,
+    VariableRecord,
+    Vector3Double,
+    Vector3Float,
+)
+from dve.protocol.tails import OctetData, VariableRecords
 
 
 @record(("spread_spectrum", U16), ("major_modulation", U16), ("detail", U16), ("radio_system", U16))

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import U32, Count, Pad
-from .pdu import Pdu
-from .records import EntityId, FixedDatum, VariableDatum
-from .tails import RecordList, U32List, VariableDatums
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import U32, Count, Pad
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.records import EntityId, FixedDatum, VariableDatum
+from dve.protocol.tails import RecordList, U32List, VariableDatums
 
 #: Originating ID and Receiving ID, the simulation management header (§6.2.81).
 ORIGIN_AND_RECEIVER: tuple[tuple[str, Any], ...] = (

@@ -7,12 +7,19 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, NamedTuple
 
-from .header import PduType
-from .header import ProtocolFamily as Family
-from .layout import F32, U8, U16, U32, Count, Pad, record
-from .pdu import Pdu
-from .records import EntityId, EntityType, EventId, VariableParameter, Vector3Double, Vector3Float
-from .tails import RecordList
+from dve.protocol.header import PduType
+from dve.protocol.header import ProtocolFamily as Family
+from dve.protocol.layout import F32, U8, U16, U32, Count, Pad, record
+from dve.protocol.pdu_base import Pdu
+from dve.protocol.records import (
+    EntityId,
+    EntityType,
+    EventId,
+    VariableParameter,
+    Vector3Double,
+    Vector3Float,
+)
+from dve.protocol.tails import RecordList
 
 
 @record(

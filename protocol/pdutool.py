@@ -14,12 +14,12 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from .bundle import DEFAULT_BUNDLE_SIZE, bundle
-from .errors import CaptureError, ProtocolError
-from .header import HEADER_SIZE, MAX_PDU_SIZE, PduHeader
-from .jsonio import PduSpecError, pdu_from_json, pdu_name, pdu_to_json
-from .lenient import Decoded, Forgiven, Item, Leniency, UnknownPdu, read_datagram
-from .pcap import is_capture, read_udp_payloads
+from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE, bundle
+from dve.protocol.errors import CaptureError, ProtocolError
+from dve.protocol.header import HEADER_SIZE, MAX_PDU_SIZE, PduHeader
+from dve.protocol.jsonio import PduSpecError, pdu_from_json, pdu_name, pdu_to_json
+from dve.protocol.lenient import Decoded, Forgiven, Item, Leniency, UnknownPdu, read_datagram
+from dve.protocol.pcap import is_capture, read_udp_payloads
 
 #: Keys of a ``decode --json`` line that describe where a PDU came from, not the PDU.
 META_KEYS = frozenset({"frame", "time", "src", "dst", "offset"})

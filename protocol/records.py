@@ -9,8 +9,8 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
-from .enums import DeadReckoningAlgorithm
-from .layout import F32, F64, I32, U8, U16, U32, Pad, Text, raw, record
+from dve.protocol.enums import DeadReckoningAlgorithm
+from dve.protocol.layout import F32, F64, I32, U8, U16, U32, Pad, Text, raw, record
 
 
 @record(("site", U16), ("application", U16), ("entity", U16))

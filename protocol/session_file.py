@@ -28,16 +28,16 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from .batch import ESPDU_SIZE
-from .bundle import unbundle
-from .codec import decode
-from .errors import ProtocolError
-from .event_datagram import tagged_events
-from .extension import DEFAULT_ROOM_POOL, EXTENSION_FAMILY, EventSequencePdu, GroupPlan
-from .header import PduType
-from .pdus import RemoveEntityPdu
-from .session.keys import entity_key, entity_keys, owner_rows
-from .session.ownership import is_announce, released_to_server
+from dve.protocol.batch import ESPDU_SIZE
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.event_datagram import tagged_events
+from dve.protocol.extension import DEFAULT_ROOM_POOL, EXTENSION_FAMILY, EventSequencePdu, GroupPlan
+from dve.protocol.header import PduType
+from dve.protocol.pdus import RemoveEntityPdu
+from dve.protocol.session.keys import entity_key, entity_keys, owner_rows
+from dve.protocol.session.ownership import is_announce, released_to_server
 
 FILE_MAGIC = b"DVRSESS\x00"
 FORMAT_VERSION = 1

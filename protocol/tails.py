@@ -11,9 +11,9 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
-from .errors import EncodeError, LengthMismatch, TruncatedPdu, UnpaddedDatum
-from .layout import check_raw_lengths, layout_of
-from .records import RecordSet, VariableDatum, VariableRecord
+from dve.protocol.errors import EncodeError, LengthMismatch, TruncatedPdu, UnpaddedDatum
+from dve.protocol.layout import check_raw_lengths, layout_of
+from dve.protocol.records import RecordSet, VariableDatum, VariableRecord
 
 
 def _pad(size: int, unit: int) -> int:

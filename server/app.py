@@ -37,6 +37,7 @@ from dve.protocol.extension import (
     WelcomePdu,
 )
 from dve.protocol.header import PduHeader, dis_timestamp, with_timestamp
+from dve.protocol.late_join_request import SnapshotRequestError, parse_snapshot_request
 from dve.protocol.pdus import (
     AcknowledgePdu,
     CollisionPdu,
@@ -48,9 +49,20 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId, EventId, Vector3Float
+from dve.protocol.session.auth import RateLimit, TokenBucket
 from dve.protocol.session_bodies import HAND_RADIUS
-from dve.protocol.snapshot_request import SnapshotRequestError, parse_snapshot_request
 from dve.protocol.transport import Address
+from dve.server.avatars import AvatarTable, heading
+from dve.server.config import ServerSettings
+from dve.server.entities import EntityLimitError, EntityTable, Identity, Thresholds
+from dve.server.group_keys import GroupKeySchedule
+from dve.server.haptic_tools import HapticTools
+from dve.server.late_join import late_join_frames
+from dve.server.metrics import ServerMetrics
+from dve.server.ownership import Ownership
+from dve.server.publishing import Outgoing, Publisher, group_plan, interest_config
+from dve.server.reliability import SESSION_CHANNEL, EventChannel
+from dve.server.sessions import Session, SessionLimitError, SessionTable
 from dve.sim import (
     BodyKind,
     LoadedWorld,
@@ -60,23 +72,10 @@ from dve.sim import (
     sphere,
     step,
 )
-from dve.sim.dead_reckoning import DRState
-from dve.sim.dr_publisher import PublishDecision
-from dve.sim.events import CollisionEvents
+from dve.sim.dead_reckoning.models import DRState
+from dve.sim.dead_reckoning.publisher import PublishDecision
 from dve.sim.orientation import euler_to_quat
-
-from .auth import RateLimit, TokenBucket
-from .avatars import AvatarTable, heading
-from .config import ServerSettings
-from .entities import EntityLimitError, EntityTable, Identity, Thresholds
-from .group_keys import GroupKeySchedule
-from .haptics import HapticTools
-from .metrics import ServerMetrics
-from .ownership import Ownership
-from .publishing import Outgoing, Publisher, group_plan, interest_config
-from .reliability import SESSION_CHANNEL, EventChannel
-from .sessions import Session, SessionLimitError, SessionTable
-from .snapshot import late_join_frames
+from dve.sim.physics.events import CollisionEvents
 
 #: Where avatars appear: rows of slots along the yard, one slot per site, further rows
 #: southwards (-y), so hundreds of avatars never stand inside each other (overlapping

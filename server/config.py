@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from dve.protocol.extension import DEFAULT_ROOM_POOL
-
-from .group_keys import GROUP_KEY_LEAD_S
+from dve.server.group_keys import GROUP_KEY_LEAD_S
 
 ENV_PREFIX = "DVE_"
 

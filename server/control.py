@@ -32,17 +32,16 @@ from dve.protocol.extension import (
     StatusRequestPdu,
     TrackerStatePdu,
 )
+from dve.protocol.logs import RateLimitedLog
 from dve.protocol.pdus import EntityStatePdu, SignalPdu, TransferOwnershipPdu
+from dve.protocol.session.auth import AuthRejected, RateLimit
 from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
 from dve.protocol.transport import Address
+from dve.server.admission import Cookies, UsedCookies
+from dve.server.app import Server
+from dve.server.entities import EntityLimitError
+from dve.server.sessions import Session, SessionLimitError
 from dve.sim.errors import SimError
-
-from .admission import Cookies, UsedCookies
-from .app import Server
-from .auth import AuthRejected, RateLimit
-from .entities import EntityLimitError
-from .logs import RateLimitedLog
-from .sessions import Session, SessionLimitError
 
 #: Shared budgets of datagrams that carry no session, per second: Joins, and StatusRequests
 #: apart from them so that `dve status` still answers while strangers flood Joins.

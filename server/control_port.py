@@ -20,8 +20,7 @@ import socket
 from collections.abc import Iterable
 
 from dve.protocol.transport import Address, open_unicast_socket
-
-from .fair_queue import FairQueue
+from dve.server.fair_queue import FairQueue
 
 #: Datagrams one source may have waiting (a quarter of the default inbox: a burst that
 #: its session's rate limit refuses is still read and counted there), and sources with

@@ -31,15 +31,13 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from dve.protocol.logs import EventLog, RateLimitedLog
 from dve.protocol.transport import MulticastConfig, MulticastSender, new_event_loop
-from dve.sim import World
-from dve.sim.errors import WorldFileError
-
-from .app import WORLD_LIMIT, Server, load_server_world
-from .config import ConfigError, ServerSettings, reloaded
-from .control import ControlHandler
-from .control_port import ControlPort
-from .disk_snapshot import (
+from dve.server.app import WORLD_LIMIT, Server, load_server_world
+from dve.server.config import ConfigError, ServerSettings, reloaded
+from dve.server.control import ControlHandler
+from dve.server.control_port import ControlPort
+from dve.server.disk_snapshot import (
     SnapshotError,
     SnapshotScope,
     SnapshotSeries,
@@ -47,14 +45,15 @@ from .disk_snapshot import (
     restore_latest,
     write_atomic,
 )
-from .entities import EntityLimitError
-from .listening import ListeningSockets
-from .logs import EventLog, RateLimitedLog
-from .metrics import ServerMetrics
-from .reliability import SESSION_CHANNEL
-from .snapshot import LateJoinService
-from .start import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK
-from .tick import TickLoop
+from dve.server.entities import EntityLimitError
+from dve.server.late_join import LateJoinService
+from dve.server.listening import ListeningSockets
+from dve.server.metrics import ServerMetrics
+from dve.server.reliability import SESSION_CHANNEL
+from dve.server.start import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK
+from dve.server.tick import TickLoop
+from dve.sim import World
+from dve.sim.errors import WorldFileError
 
 #: How long shutdown waits for a periodic snapshot still being written.
 SHUTDOWN_WRITE_WAIT_S = 1.0

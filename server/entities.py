@@ -22,17 +22,16 @@ from dve.protocol.enums import EntityKind
 from dve.protocol.header import dis_timestamps
 from dve.protocol.records import EntityId
 from dve.protocol.session_bodies import AVATAR_HALF_LENGTH, AVATAR_RADIUS
+from dve.server.id_pool import IdPool
 from dve.sim import BodyKind, Shape, World, capsule
-from dve.sim.dead_reckoning import DRState, dr_parameters
-from dve.sim.dr_publisher import (
+from dve.sim.dead_reckoning.models import DRState, dr_parameters
+from dve.sim.dead_reckoning.publisher import (
     DEFAULT_CANDIDATES,
     DeadReckoningPublisher,
     PublishDecision,
     algorithm_for_body_kind,
 )
 from dve.sim.orientation import quat_to_euler
-
-from .id_pool import IdPool
 
 MAX_ENTITY_NUMBER = 65534
 #: The ``head`` column: whether the row is a tracked avatar with a head, the head's pitch and

@@ -13,7 +13,7 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from .metrics_http import MetricsEndpoint
+from dve.server.metrics_http import MetricsEndpoint
 
 _TICK_BUCKETS = (0.001, 0.002, 0.004, 0.008, 0.012, 0.0167, 0.025, 0.033, 0.05, 0.1, 0.25)
 #: Tick durations kept for the live p50/p99.

@@ -23,9 +23,8 @@ from dve.protocol.bundle import DEFAULT_BUNDLE_SIZE
 from dve.protocol.extension import GroupPlan
 from dve.protocol.group_auth import TRAILER_SIZE
 from dve.protocol.session_bodies import AURA
-from dve.sim.dr_publisher import PublishDecision, PublishReason
-
-from .entities import EntityTable
+from dve.server.entities import EntityTable
+from dve.sim.dead_reckoning.publisher import PublishDecision, PublishReason
 
 #: Spatial model of every entity (visual, audio, text, haptic radii in metres): what a
 #: client perceives, used to filter what is relayed to clients without multicast

@@ -18,11 +18,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from dve.protocol.extension import WelcomePdu
-from dve.protocol.snapshot_request import TOKEN_SIZE
+from dve.protocol.late_join_request import TOKEN_SIZE
+from dve.protocol.session.auth import RateLimit, TokenBucket
 from dve.protocol.transport import Address
-
-from .auth import RateLimit, TokenBucket
-from .id_pool import IdPool
+from dve.server.id_pool import IdPool
 
 FIRST_CLIENT_SITE = 2
 LAST_CLIENT_SITE = 65534

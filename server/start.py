@@ -12,9 +12,9 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
-from .config import ConfigError, load_settings
-from .listening import ListeningSockets, PortUnavailable
-from .logs import configure
+from dve.protocol.logs import configure
+from dve.server.config import ConfigError, load_settings
+from dve.server.listening import ListeningSockets, PortUnavailable
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG = 0, 1, 2
 
@@ -35,7 +35,9 @@ def run(config_file: str | None, flags: Mapping[str, Any],
     except PortUnavailable as exc:
         log.error("cannot_start", error=str(exc))
         return EXIT_FAILURE
-    from .daemon import run_bound  # the world, physics and metrics: only once the ports are ours
+    from dve.server.daemon import (
+        run_bound,  # the world, physics and metrics: only once the ports are ours
+    )
 
     return run_bound(settings, log, sockets,
                      lambda: load_settings(config_file, os.environ, flags))

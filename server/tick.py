@@ -21,13 +21,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from dve.protocol.logs import EventLog
 from dve.protocol.transport import MulticastSender, TransportError
-
-from .app import Outbox, Server
-from .control import ControlHandler
-from .control_port import ControlPort
-from .logs import EventLog
-from .tick_watch import TickWatch
+from dve.server.app import Outbox, Server
+from dve.server.control import ControlHandler
+from dve.server.control_port import ControlPort
+from dve.server.tick_watch import TickWatch
 
 MAX_CATCHUP = 4
 HOUSEKEEPING_S = 1.0

@@ -8,12 +8,19 @@ Typical use::
     for i in range(len(result.events)): ...
 """
 
-from .errors import BodyError, MeshError, ShapeError, SimError, UnknownBodyError, WorldFileError
-from .events import CollisionEvents
-from .shapes import Shape, ShapeType, box, capsule, mesh, plane, sphere
-from .step import StepConfig, StepResult, step
-from .world import BodyKind, World
-from .worldfile import LoadedWorld, Portal, Room, load_default_world, load_world
+from dve.sim.errors import (
+    BodyError,
+    MeshError,
+    ShapeError,
+    SimError,
+    UnknownBodyError,
+    WorldFileError,
+)
+from dve.sim.physics.events import CollisionEvents
+from dve.sim.physics.shapes import Shape, ShapeType, box, capsule, mesh, plane, sphere
+from dve.sim.physics.step import StepConfig, StepResult, step
+from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.worldfile import LoadedWorld, Portal, Room, load_default_world, load_world
 
 __all__ = [
     "BodyError", "BodyKind", "CollisionEvents", "LoadedWorld", "MeshError", "Portal", "Room",

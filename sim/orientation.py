@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import quat
-from .geometry import norm
+from dve.sim import quat
+from dve.sim.physics.geometry import norm
 
 
 def euler_to_quat(euler: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import cross, norm
+from dve.sim.physics.geometry import cross, norm
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 

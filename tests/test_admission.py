@@ -35,6 +35,12 @@ from dve.protocol.extension import (
     StatusRequestPdu,
     WelcomePdu,
 )
+from dve.protocol.late_join_request import (
+    SnapshotRequestError,
+    parse_snapshot_request,
+    snapshot_request,
+)
+from dve.protocol.logs import EventLog, RateLimitedLog
 from dve.protocol.pdus import (
     AcknowledgePdu,
     CreateEntityPdu,
@@ -42,20 +48,14 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId
-from dve.protocol.snapshot_request import (
-    SnapshotRequestError,
-    parse_snapshot_request,
-    snapshot_request,
-)
+from dve.protocol.session.auth import sign
 from dve.protocol.transport import UdpEndpoint
 from dve.server import entities, sessions
 from dve.server.admission import COOKIE_LIFETIME_S, COOKIE_SIZE, Cookies, UsedCookies
 from dve.server.app import Server, load_server_world
-from dve.server.auth import sign
 from dve.server.config import ConfigError, ServerSettings, load_settings
 from dve.server.control import ControlHandler
 from dve.server.id_pool import IdPool
-from dve.server.logs import EventLog, RateLimitedLog
 
 from test_server_support import CONTROL, TestClient, late_join_snapshot, run_server
 

@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from dve.cli import cli
-from dve.client.status_lines import STATUS_INTERVAL_S
+from dve.client.devices.status_lines import STATUS_INTERVAL_S
 
 from netns import NetNamespace
 from test_server_support import run_server
@@ -122,7 +122,7 @@ def test_tracker_source_without_its_argument_is_a_usage_error(argv: list[str]) -
 
 
 def test_q_is_the_quit_key_of_every_client() -> None:
-    from dve.client.keyboard import Keyboard, QuitKeys
+    from dve.client.console.keyboard import Keyboard, QuitKeys
 
     for keys in (QuitKeys(), Keyboard()):
         keys.press(b"x")

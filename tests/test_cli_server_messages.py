@@ -74,8 +74,8 @@ def test_a_busy_port_fails_before_the_world_and_physics_are_imported(netns: NetN
              "held.bind(('127.0.0.1', 3200))\n"
              "from dve.server.start import run\n"
              "code = run(None, {'iface': '127.0.0.1', 'control_port': 3200})\n"
-             "slow = [m for m in ('dve.server.app', 'dve.sim.step', 'dve.server.metrics',\n"
-             "                    'aiohttp', 'dve.sim.worldfile') if m in sys.modules]\n"
+             "slow = [m for m in ('dve.server.app', 'dve.sim.physics.step', 'dve.server.metrics',\n"
+             "                    'aiohttp', 'dve.sim.physics.worldfile') if m in sys.modules]\n"
              "print(code, slow)\n")
     done = netns.run([sys.executable, "-c", probe], timeout=30)
     assert done.stdout.strip() == "1 []", done.stdout + done.stderr

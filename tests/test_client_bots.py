@@ -9,12 +9,20 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from dve.client.bots import BotSpecError, Circle, Follow, Patrol, Wander, load_patrol, make_bot
 from dve.client.chat import ChatLine
+from dve.client.console.bots import (
+    BotSpecError,
+    Circle,
+    Follow,
+    Patrol,
+    Wander,
+    load_patrol,
+    make_bot,
+)
+from dve.client.console.keyboard import Keyboard
+from dve.client.console.view import map_cells, render, stats_line
 from dve.client.errors import PatrolFileError
-from dve.client.keyboard import Keyboard
 from dve.client.remote import Frame, RemoteEntities, entity_key
-from dve.client.view import map_cells, render, stats_line
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.records import EntityId
 

@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dve.client.bots import Circle, Wander
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.haptic import HapticSettings, run_haptic
-from dve.client.haptic_app import default_target
-from dve.client.haptic_devices import VirtualDevice, press_path
-from dve.client.tracker import run_tracker
-from dve.client.tracker_sources import SyntheticSource
+from dve.client.console.bots import Circle, Wander
+from dve.client.devices.haptic import HapticSettings, run_haptic
+from dve.client.devices.haptic_drivers import VirtualDevice, press_path
+from dve.client.devices.haptic_main import default_target
+from dve.client.devices.tracker import run_tracker
+from dve.client.devices.tracker_sources import SyntheticSource
 
 from netns import NetNamespace
 

@@ -14,7 +14,7 @@ import pytest
 
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.haptic import (
+from dve.client.devices.haptic import (
     HapticLoop,
     HapticSettings,
     LocalScene,
@@ -22,19 +22,19 @@ from dve.client.haptic import (
     device_profile,
     run_haptic,
 )
-from dve.client.haptic_app import pick_crate
-from dve.client.haptic_devices import UdpBridgeDevice, VirtualDevice, press_path, push_path
+from dve.client.devices.haptic_drivers import UdpBridgeDevice, VirtualDevice, press_path, push_path
+from dve.client.devices.haptic_main import pick_crate
+from dve.client.devices.servo import ServoLoop
 from dve.client.remote import entity_key
-from dve.client.servo import ServoLoop
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.extension import HapticStatePdu
 from dve.protocol.session_bodies import TOOL_RADIUS
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
-from dve.server.haptics import MAX_FORCE as COUPLING_MAX_FORCE
-from dve.server.haptics import PUSH_LINGER
-from dve.sim.haptics_device import Material
-from dve.sim.worldfile import load_default_world
+from dve.server.haptic_tools import MAX_FORCE as COUPLING_MAX_FORCE
+from dve.server.haptic_tools import PUSH_LINGER
+from dve.sim.haptics.device import Material
+from dve.sim.physics.worldfile import load_default_world
 
 from client_fake_server import FakeServer
 from netns import NetNamespace

@@ -16,9 +16,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dve.client.haptic import HapticLoop, HapticSettings, device_profile
-from dve.client.haptic_keyboard import ROW_ASPECT, TerminalDevice, ToolControl
-from dve.client.servo_process import ServoProcess
+from dve.client.devices.haptic import HapticLoop, HapticSettings, device_profile
+from dve.client.devices.haptic_keyboard import ROW_ASPECT, TerminalDevice, ToolControl
+from dve.client.devices.servo_process import ServoProcess
 from dve.client.terminal_input import (
     MOUSE_OFF,
     MOUSE_ON,

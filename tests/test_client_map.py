@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 from rich.console import Console
 
-from dve.client.demo_dashboard import DashboardState, render_dashboard
+from dve.client.console.view import map_cells, map_columns, map_legend, render
+from dve.client.demo.dashboard import DashboardState, render_dashboard
 from dve.client.remote import Frame, RemoteEntities, entity_key
-from dve.client.view import map_cells, map_columns, map_legend, render
 from dve.protocol.batch import EntityStateBatch
 
 ME = entity_key((1, 1, 1))

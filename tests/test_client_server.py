@@ -23,7 +23,7 @@ from dve.client.config import ClientConfig
 from dve.client.errors import ServerTimeout
 from dve.client.remote import SERVER_OWNED, entity_key, key_to_id
 from dve.protocol.pdus import AcknowledgePdu, CreateEntityPdu, RemoveEntityPdu
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from netns import NetNamespace
 from waiting import eventually as wait_until

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dve.client.bvh import BvhError, load_bvh, parse_bvh
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.deepmimic import DEFAULT_JOINTS, load_deepmimic
-from dve.client.tracker import FilterSettings, TrackerFilter, run_tracker
-from dve.client.tracker_sources import BvhSource, LineSource, SyntheticSource, TrackerSample
+from dve.client.devices.bvh_motion import BvhError, load_bvh, parse_bvh
+from dve.client.devices.deepmimic import DEFAULT_JOINTS, load_deepmimic
+from dve.client.devices.tracker import FilterSettings, TrackerFilter, run_tracker
+from dve.client.devices.tracker_sources import BvhSource, LineSource, SyntheticSource, TrackerSample
 from dve.sim import quat
 
 from client_fake_server import FakeServer
@@ -194,7 +194,7 @@ def test_deepmimic_walk_clip_or_a_clear_error() -> None:
 
 @pytest.mark.netns
 async def test_udp_line_source_feeds_reports(netns: NetNamespace) -> None:
-    from dve.client.tracker_app import feed_udp
+    from dve.client.devices.tracker_main import feed_udp
     from dve.protocol.transport import UdpEndpoint
 
     source = LineSource(sensors=1)

@@ -13,12 +13,11 @@ from hypothesis import strategies as st
 
 from dve.client.chat import ChatLog, chat_pdu, chat_text
 from dve.client.errors import GroupPlanError, SnapshotError
+from dve.client.late_join import SnapshotAssembler, parse_world_url
 from dve.client.membership import CellMembership, pool_of
 from dve.client.receiver import DatagramReader, parse_datagram
-from dve.client.reliability import EventRecovery
 from dve.client.remote import SERVER_OWNED, RemoteEntities, entity_key
 from dve.client.session import Session
-from dve.client.snapshot import SnapshotAssembler, parse_world_url
 from dve.client.stats import RateMeter, extrapolation_error
 from dve.protocol.auth import compute_mac
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
@@ -38,6 +37,7 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId, VariableParameter, Vector3Double
+from dve.protocol.session.recovery import EventRecovery
 
 PLAN = GroupPlan(cell_size=25.0, group_base="239.255.1.0/24", group_count=256, port=3000)
 
@@ -293,7 +293,7 @@ def test_chat_heard_only_where_auras_overlap() -> None:
 
 def test_room_groups_from_the_matched_world() -> None:
     from dve.client.world import file_hash, match_world
-    from dve.sim.worldfile import load_default_world
+    from dve.sim.physics.worldfile import load_default_world
 
     source = load_default_world().source
     local = match_world(file_hash(source))

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from dve.sim import quat
-from dve.sim.dead_reckoning import (
+from dve.sim.dead_reckoning.models import (
     DeadReckoningError,
     DRAlgorithm,
     DRState,

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 
 from dve.sim import quat
-from dve.sim.dead_reckoning import DeadReckoningError, DRAlgorithm
-from dve.sim.dr_publisher import (
+from dve.sim.dead_reckoning.models import DeadReckoningError, DRAlgorithm
+from dve.sim.dead_reckoning.publisher import (
     DEFAULT_SHADOW_STRIDE,
     DeadReckoningPublisher,
     PublishReason,
     algorithm_for_body_kind,
 )
 from dve.sim.orientation import angle_between
+from dve.sim.physics.world import BodyKind
 from dve.sim.quat import from_rotation_vector
-from dve.sim.world import BodyKind
 
 TICK = 1.0 / 30.0
 

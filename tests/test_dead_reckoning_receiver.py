@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dve.sim import quat
-from dve.sim.dead_reckoning import DeadReckoningError, DRAlgorithm, DRState
-from dve.sim.dr_receiver import RemoteEntityTable
+from dve.sim.dead_reckoning.models import DeadReckoningError, DRAlgorithm, DRState
+from dve.sim.dead_reckoning.receiver import RemoteEntityTable
 from dve.sim.orientation import angle_between
 from dve.sim.quat import from_rotation_vector
 

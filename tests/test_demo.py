@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from dve.client.demo import DemoError, DemoPorts, DemoSummary
-from dve.client.demo_processes import KILL_WAIT_S, ChildProcess, stop_children
-from dve.server.status import StatusUnavailable, query_status
+from dve.client.demo.main import DemoError, DemoPorts, DemoSummary
+from dve.client.demo.processes import KILL_WAIT_S, ChildProcess, stop_children
+from dve.client.status import StatusUnavailable, query_status
 
 from netns import NetNamespace
 

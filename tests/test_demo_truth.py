@@ -12,16 +12,16 @@ from click.testing import CliRunner
 from rich.console import Console
 
 from dve.cli_demo import demo_command, invoked_as
-from dve.client import demo as demo_module
-from dve.client.demo import DemoSummary
-from dve.client.demo_dashboard import (
+from dve.client.demo import main as demo_module
+from dve.client.demo.dashboard import (
     DashboardState,
     progress_line,
     rate_style,
     render_dashboard,
 )
-from dve.client.demo_joins import JoinPhase, JoinWatch, log_size
-from dve.client.demo_processes import ChildProcess
+from dve.client.demo.joins import JoinPhase, JoinWatch, log_size
+from dve.client.demo.main import DemoSummary
+from dve.client.demo.processes import ChildProcess
 
 
 class Alive(ChildProcess):
@@ -136,8 +136,8 @@ def test_the_server_logs_each_admitted_client_by_name_as_the_watch_reads_it(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from test_admission import HOME, Harness
 
+    from dve.protocol.logs import RateLimitedLog, configure
     from dve.server.control import ControlHandler
-    from dve.server.logs import RateLimitedLog, configure
 
     log_path = tmp_path / "server.log"
     with log_path.open("w") as out:

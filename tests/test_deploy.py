@@ -17,7 +17,7 @@ import pytest
 from ruamel.yaml import YAML
 
 from dve.cli import cli
-from dve.client.demo import DemoOptions, DemoPorts, plan_children
+from dve.client.demo.main import DemoOptions, DemoPorts, plan_children
 from dve.server.config import load_settings
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from dve.sim import quat
-from dve.sim.dead_reckoning import DRAlgorithm
-from dve.sim.dr_publisher import DeadReckoningPublisher
+from dve.sim.dead_reckoning.models import DRAlgorithm
+from dve.sim.dead_reckoning.publisher import DeadReckoningPublisher
 
 N, DT = 24, 1 / 60
 

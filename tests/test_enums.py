@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dve.client.chat import TEXT_ENCODING
-from dve.client.replayer import STOP_REASON_RESTART
+from dve.client.sessions.replay import STOP_REASON_RESTART
 from dve.protocol import enums
 from dve.protocol.enums import (
     AcknowledgeFlag,
@@ -26,7 +26,7 @@ from dve.protocol.enums import (
 )
 from dve.server.entities import EntityTable, Identity
 from dve.sim import BodyKind, load_default_world
-from dve.sim.dead_reckoning import DRAlgorithm
+from dve.sim.dead_reckoning.models import DRAlgorithm
 
 
 def _values(enum: type) -> dict[str, int]:

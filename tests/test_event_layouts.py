@@ -16,10 +16,10 @@ from hypothesis import strategies as st
 from test_session_file import _header, _states
 
 from dve.client.config import ClientConfig
-from dve.client.inspect_session import export_jsonl, summarise
-from dve.client.loadtest_bot import BotRole, LoadBot
+from dve.client.loadtest.bot import BotRole, LoadBot
 from dve.client.receiver import SequencedEvent, parse_datagram
-from dve.client.replayer import Replayer, ReplayOptions
+from dve.client.sessions.inspect import export_jsonl, summarise
+from dve.client.sessions.replay import Replayer, ReplayOptions
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode
 from dve.protocol.event_datagram import event_datagram, is_sequence_tag, tagged_events

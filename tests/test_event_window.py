@@ -1,4 +1,4 @@
-"""The client's sequence window (client/reliability.py): events far ahead of the last one
+"""The client's sequence window (protocol/session/recovery.py): events far ahead of the last one
 released are counted and dropped, with neither a Nack nor a re-sync, so a forged sequence
 cannot make a client hold back or lose the server's real events."""
 
@@ -9,7 +9,7 @@ import random
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dve.client.reliability import BEHIND_RUN, DEFAULT_WINDOW, EventRecovery
+from dve.protocol.session.recovery import BEHIND_RUN, DEFAULT_WINDOW, EventRecovery
 
 
 def _started(released: int = 10) -> EventRecovery:

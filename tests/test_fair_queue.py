@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.protocol.extension import AvatarControlPdu, HeartbeatPdu
-from dve.server.auth import sign
+from dve.protocol.session.auth import sign
 from dve.server.fair_queue import INBOX_FULL, SOURCE_FULL, TOO_MANY_SOURCES, FairQueue
 
 from test_server_support import CONTROL, TestClient, run_server

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from dve.client.group_trust import GroupTrust, parse_source
-from dve.client.replayer import without_group_trailers
+from dve.client.sessions.replay import without_group_trailers
 from dve.protocol.auth import compute_mac
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.bundle import unbundle

@@ -10,15 +10,15 @@ import pytest
 from click.testing import CliRunner
 
 from dve.cli import cli
-from dve.client import haptic_app
-from dve.client.haptic import HapticLoop, HapticSettings
-from dve.client.haptic_devices import VirtualDevice
-from dve.client.servo import ServoLoop
+from dve.client.devices import haptic_main as haptic_app
+from dve.client.devices.haptic import HapticLoop, HapticSettings
+from dve.client.devices.haptic_drivers import VirtualDevice
+from dve.client.devices.servo import ServoLoop
 from dve.protocol.extension import HapticStatePdu
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
-from dve.sim.coupling import table as coupling_table
-from dve.sim.haptics_device import DEVICES
+from dve.sim.haptics.device import DEVICES
+from dve.sim.physics.coupling import table as coupling_table
 
 
 @pytest.fixture

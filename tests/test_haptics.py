@@ -10,14 +10,15 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim import quat, shapes
+from dve.sim import quat
 from dve.sim.errors import ShapeError
-from dve.sim.haptics import HapticBody, HapticRenderer, follow_world
-from dve.sim.haptics_device import DEVICES, DeviceProfile, HapticsError, Material
-from dve.sim.haptics_shapes import BoxField, PlaneField, SphereField, field_for_shape
-from dve.sim.mesh import TriangleMesh
-from dve.sim.sdf import build_signed_distance_grid
-from dve.sim.world import World
+from dve.sim.haptics.device import DEVICES, DeviceProfile, HapticsError, Material
+from dve.sim.haptics.rendering import HapticBody, HapticRenderer, follow_world
+from dve.sim.haptics.sdf import build_signed_distance_grid
+from dve.sim.haptics.shapes import BoxField, PlaneField, SphereField, field_for_shape
+from dve.sim.physics import shapes
+from dve.sim.physics.mesh import TriangleMesh
+from dve.sim.physics.world import World
 
 STIFF = DeviceProfile("test", max_stiffness=1e6, max_force=1e6)
 SPRING = Material(stiffness=500.0, damping=0.0)

@@ -33,17 +33,17 @@ from hypothesis import strategies as st
 
 from dve.client import receiver as receiver_module
 from dve.client.receiver import DatagramReader
-from dve.client.recorder import Recorder, RecordOptions, SessionSink
 from dve.client.rejects import Rejects
-from dve.client.replayer import ReplayServer
-from dve.client.viewer_http import (
+from dve.client.sessions.record import Recorder, RecordOptions, SessionSink
+from dve.client.sessions.replay import ReplayServer
+from dve.client.viewer.http import (
     MAX_COMMAND_DEPTH,
     PageHub,
     ViewerCommandError,
     parse_command,
     viewer_app,
 )
-from dve.client.viewer_origin import OriginPolicy
+from dve.client.viewer.origin import OriginPolicy
 from dve.protocol import errors
 from dve.protocol.auth import sign
 from dve.protocol.codec import decode
@@ -55,12 +55,12 @@ from dve.protocol.extension import (
     StatusRequestPdu,
 )
 from dve.protocol.header import HEADER, HEADER_SIZE, PduHeader
+from dve.protocol.logs import EventLog, RateLimitedLog
 from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.records import EntityId
+from dve.protocol.session.auth import MAX_TRAILER_SIZE, AuthRejected, trailer_of
 from dve.protocol.session_file import ipv4_int, load_records, scan
 from dve.protocol.transport import MulticastConfig, open_send_socket
-from dve.server.auth import MAX_TRAILER_SIZE, AuthRejected, trailer_of
-from dve.server.logs import EventLog, RateLimitedLog
 
 # ------------------------------------------------------------------ hostile datagrams
 
@@ -513,7 +513,7 @@ async def test_a_command_that_raises_is_one_reject_and_the_socket_stays_up() -> 
         if command["type"] == "crash":
             raise KeyError("a bug a page found")
         if command["type"] == "focus":
-            from dve.client.viewer import _vector
+            from dve.client.viewer.main import _vector
             _vector(command, "position")
         seen.append(command)
 

@@ -11,7 +11,7 @@ from dve.interest_mgmt.bsp import OUTSIDE, build_room_bsp, locate_brute_force
 from dve.interest_mgmt.building import building_from_world
 from dve.interest_mgmt.errors import GeometryError
 from dve.interest_mgmt.pvs import compute_pvs, hop_reach, separable
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from interest_oracle import segments_clear
 from office_grid import grid_building

@@ -10,7 +10,7 @@ from dve.interest_mgmt.building import Building, building_from_world
 from dve.interest_mgmt.errors import GridConfigError
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.manager import InterestConfig, InterestManager
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from interest_oracle import AwarenessOracle
 from office_grid import grid_building

@@ -19,9 +19,9 @@ from hypothesis import strategies as st
 from test_cli_pdu import dve
 from test_record_replay import _options, _Sink
 
-from dve.client.inspect_session import export_jsonl, export_pcap, summarise
 from dve.client.receiver import parse_datagram
-from dve.client.replayer import Replayer
+from dve.client.sessions.inspect import export_jsonl, export_pcap, summarise
+from dve.client.sessions.replay import Replayer
 from dve.protocol import errors
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.codec import decode, decode_datagram, encode

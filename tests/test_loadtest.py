@@ -18,14 +18,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.cli import cli
-from dve.client.loadtest import LoadTestOptions, plan_workers, sampling_of, summary_table
-from dve.client.loadtest_bot import BehaviourSpecError, make_behaviour
-from dve.client.loadtest_faults import netem_argv, private_netns_name, rewrite_welcome
-from dve.client.loadtest_figures import FIGURES, figure, show
-from dve.client.loadtest_latency import IntentMatcher, world_velocity
-from dve.client.loadtest_markdown import markdown
-from dve.client.loadtest_plots import client_count_varied
-from dve.client.loadtest_report import (
+from dve.client.loadtest.bot import BehaviourSpecError, make_behaviour
+from dve.client.loadtest.faults import netem_argv, private_netns_name, rewrite_welcome
+from dve.client.loadtest.figures import FIGURES, figure, show
+from dve.client.loadtest.latency import IntentMatcher, world_velocity
+from dve.client.loadtest.main import LoadTestOptions, plan_workers, sampling_of, summary_table
+from dve.client.loadtest.markdown import markdown
+from dve.client.loadtest.plots import client_count_varied
+from dve.client.loadtest.report import (
     Requirement,
     RequirementError,
     client_figures,
@@ -38,14 +38,14 @@ from dve.client.loadtest_report import (
     next_step,
     target_rows,
 )
-from dve.client.loadtest_sampling import DR_SAMPLES_WANTED, LATENCY_SAMPLES_WANTED, IntentPacer
-from dve.client.loadtest_server import parse_metrics
-from dve.client.loadtest_worker import socket_drops
-from dve.client.loadtest_world import WorldSpecError, world_document
+from dve.client.loadtest.sampling import DR_SAMPLES_WANTED, LATENCY_SAMPLES_WANTED, IntentPacer
+from dve.client.loadtest.server import parse_metrics
+from dve.client.loadtest.worker import socket_drops
+from dve.client.loadtest.world import WorldSpecError, world_document
 from dve.protocol.codec import decode_datagram
 from dve.protocol.extension import GroupPlan, HeartbeatPdu, WelcomePdu
 from dve.protocol.records import EntityId
-from dve.sim.dead_reckoning import DRAlgorithm
+from dve.sim.dead_reckoning.models import DRAlgorithm
 from dve.sim.orientation import world_to_body_matrix
 
 from netns import NetNamespace
@@ -352,7 +352,7 @@ def _series(connected: list[int]) -> list[dict]:
 
 def test_plots_have_titles_and_legends_and_ramp_png_only_when_clients_varied(
         tmp_path: Path, saved_figures: dict) -> None:
-    from dve.client.loadtest_plots import write_plots
+    from dve.client.loadtest.plots import write_plots
 
     report = {**_report(), "series": _series([5, 5, 5, 5])}
     (tmp_path / "ramp.png").write_bytes(b"an earlier run's")
@@ -376,7 +376,7 @@ def test_plots_have_titles_and_legends_and_ramp_png_only_when_clients_varied(
 
 
 def test_a_missed_target_shows_but_exits_0_unless_required(monkeypatch, tmp_path) -> None:
-    import dve.client.loadtest as loadtest
+    import dve.client.loadtest.main as loadtest
 
     monkeypatch.setattr(loadtest, "run_loadtest", lambda options, show=None: _report())
     out = CliRunner().invoke(cli, ["loadtest", "--quiet", "--out", str(tmp_path)])
@@ -522,7 +522,7 @@ def test_netem_only_inside_a_named_namespace(tmp_path: Path) -> None:
 
 
 def test_server_figures_over_the_window() -> None:
-    from dve.client.loadtest_report import Window, server_figures
+    from dve.client.loadtest.report import Window, server_figures
 
     def sample(t: float, ticks: float, sim: float, cpu: float, slow: float) -> dict:
         status = {"ticks": ticks, "simulation_time": sim, "tick_p50_ms": 5.0,
@@ -545,7 +545,7 @@ def test_server_figures_over_the_window() -> None:
 
 
 def test_state_bundle_fast_path_finds_the_own_avatar() -> None:
-    from dve.client.loadtest_bot import is_state_bundle, own_state_offset
+    from dve.client.loadtest.bot import is_state_bundle, own_state_offset
     from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
 
     batch = EntityStateBatch.zeros(3)
@@ -569,7 +569,7 @@ def test_knee_search_bisects_between_the_last_hold_and_the_first_failure(
         monkeypatch, tmp_path) -> None:
     """With ``refine`` the doubling search goes back between the last count that held and
     the first that did not; the knee is the largest count held below every failure."""
-    import dve.client.loadtest as loadtest
+    import dve.client.loadtest.main as loadtest
 
     tried: list[int] = []
 
@@ -589,7 +589,7 @@ def test_knee_search_bisects_between_the_last_hold_and_the_first_failure(
 
 
 def test_a_step_the_load_generator_cannot_run_counts_as_not_held(monkeypatch, tmp_path) -> None:
-    import dve.client.loadtest as loadtest
+    import dve.client.loadtest.main as loadtest
 
     def fake_run(options, show=None):
         if options.clients > 200:
@@ -614,7 +614,7 @@ def test_dr_samples_come_at_their_interval_and_take_at_most_half_the_time(
     import asyncio
     from types import SimpleNamespace
 
-    import dve.client.loadtest_worker as loadtest_worker
+    import dve.client.loadtest.worker as loadtest_worker
 
     now = [0.0]
     real_sleep = asyncio.sleep

@@ -23,7 +23,7 @@ import pytest
 from dve.client.client import Client
 from dve.client.config import ClientConfig
 from dve.client.remote import entity_key
-from dve.client.replayer import Replayer, ReplayOptions
+from dve.client.sessions.replay import Replayer, ReplayOptions
 from dve.protocol.auth import sign
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.codec import decode_datagram
@@ -39,7 +39,7 @@ from dve.protocol.transport import (
     UdpEndpoint,
     open_receive_socket,
 )
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from netns import NetNamespace
 from test_server_support import CONTROL, SESSION_GROUP, ServerProcess, run_server

@@ -114,9 +114,10 @@ def test_inspect_plot_without_matplotlib_names_the_plots_extra(tmp_path: Path) -
 
 def test_the_server_and_the_plain_clients_need_no_extra() -> None:
     imports = ("import sys\nfor n in ('scipy', 'matplotlib', 'psutil'): sys.modules[n] = None\n"
-               "import dve.server.daemon, dve.client.runner, dve.client.bots, "
-               "dve.client.tracker_app, dve.client.recorder, dve.client.replayer, "
-               "dve.client.demo")
+               "import dve.server.daemon, dve.client.console.main, dve.client.console.bots, "
+               "dve.client.devices.tracker_main, dve.client.sessions.record, "
+               "dve.client.sessions.replay, "
+               "dve.client.demo.main")
     done = subprocess.run([sys.executable, "-c", imports], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr

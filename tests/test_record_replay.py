@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 from test_client_e2e import drive
 
-from dve.client.bots import Circle, Wander
 from dve.client.client import Client
 from dve.client.config import ClientConfig
-from dve.client.recorder import GroupTap, selected_groups
-from dve.client.replayer import Replayer, ReplayOptions
+from dve.client.console.bots import Circle, Wander
+from dve.client.sessions.record import GroupTap, selected_groups
+from dve.client.sessions.replay import Replayer, ReplayOptions
 from dve.protocol.session_file import (
     FLAG_UNICAST,
     SessionFileError,
@@ -258,7 +258,7 @@ signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 from test_session_file import _header
-from dve.client.recorder import RecordingError, SessionSink
+from dve.client.sessions.record import RecordingError, SessionSink
 sink = SessionSink(Path({str(tmp_path / "full.dvr")!r}))
 sink.write(sink.encoder.start(_header()))
 try:
@@ -428,7 +428,7 @@ async def test_loop_replays_the_window_again_until_stopped(tmp_path: Path) -> No
 
 
 def test_entity_states_at_a_time_and_the_time_parsers(tmp_path: Path) -> None:
-    from dve.client.replayer import ReplayError, is_destination, parse_speed, parse_time
+    from dve.client.sessions.replay import ReplayError, is_destination, parse_speed, parse_time
 
     path = tmp_path / "s.dvr"
     _synthetic(path, seconds=2.0)
@@ -480,7 +480,7 @@ async def test_observers_join_a_replay_and_rejoin_after_seeks(netns, tmp_path: P
 
 
 def test_cells_and_region_pick_their_grid_groups() -> None:
-    from dve.client.recorder import RecordingError
+    from dve.client.sessions.record import RecordingError
     from dve.protocol.extension import GroupPlan
 
     plan = GroupPlan(25.0, "239.255.1.0/24", 256, 3000)
@@ -496,7 +496,7 @@ def test_cells_and_region_pick_their_grid_groups() -> None:
 def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
     import json
 
-    from dve.client.inspect_session import export_jsonl, plot, summarise
+    from dve.client.sessions.inspect import export_jsonl, plot, summarise
 
     path = tmp_path / "s.dvr"
     foreign = b"\x07\x01\xc8\x63\x00\x00\x00\x00\x00\x10\x00\x00" + b"WXYZ"
@@ -519,7 +519,7 @@ def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
 
 
 async def test_captures_on_any_port_and_pcapng_replay(tmp_path: Path) -> None:
-    from dve.client.replayer import ReplayError
+    from dve.client.sessions.replay import ReplayError
     from dve.protocol.pcap import write_pcap
 
     states = [bytes([7, 1, 1, 1]) + bytes(4) + (144).to_bytes(2, "big") + bytes(134)

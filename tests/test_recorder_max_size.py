@@ -13,7 +13,7 @@ from pathlib import Path
 
 from test_session_file import _header
 
-from dve.client.recorder import Recorder, RecordOptions, SessionSink
+from dve.client.sessions.record import Recorder, RecordOptions, SessionSink
 from dve.protocol.session_file import RECORD_BYTES, SessionEncoder, scan
 
 LIMIT = 12 * 1024

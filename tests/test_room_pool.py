@@ -19,7 +19,7 @@ from dve.client.remote import entity_key
 from dve.protocol.codec import decode
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.session_file import SessionHeader, decode_header, encode_header
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from netns import NetNamespace
 from test_server_support import run_server

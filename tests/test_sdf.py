@@ -8,9 +8,9 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim.geometry import box_signed_distance
-from dve.sim.mesh import TriangleMesh
-from dve.sim.sdf import SdfError, SignedDistanceGrid, build_signed_distance_grid
+from dve.sim.haptics.sdf import SdfError, SignedDistanceGrid, build_signed_distance_grid
+from dve.sim.physics.geometry import box_signed_distance
+from dve.sim.physics.mesh import TriangleMesh
 
 SPACING = 0.05
 

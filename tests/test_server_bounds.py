@@ -12,15 +12,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dve.client.status import query_status
 from dve.protocol.enums import TransferRole
 from dve.protocol.extension import HapticStatePdu, TrackerSensor, TrackerStatePdu
+from dve.protocol.logs import EventLog, RateLimitedLog
 from dve.protocol.pdus import TransferOwnershipPdu
+from dve.protocol.session.auth import sign
 from dve.server.app import HAND_SENSORS, InvalidSensor, Server, load_server_world
-from dve.server.auth import sign
 from dve.server.config import ServerSettings
 from dve.server.control import ControlHandler
-from dve.server.logs import EventLog, RateLimitedLog
-from dve.server.status import query_status
 from dve.sim import BodyKind
 
 from test_server_support import CONTROL, DEFAULT_WORLD_ENTITIES, TestClient, run_server

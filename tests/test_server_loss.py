@@ -25,7 +25,7 @@ from dve.protocol.header import timestamp_seconds
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, MulticastSender, UdpEndpoint
 from dve.server.publishing import interest_config
 from dve.sim import load_default_world
-from dve.sim.dead_reckoning import extrapolate_euler
+from dve.sim.dead_reckoning.models import extrapolate_euler
 
 from test_server_support import SESSION_GROUP, TestClient, late_join_snapshot, run_server
 

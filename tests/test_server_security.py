@@ -18,8 +18,8 @@ from dve.protocol.extension import (
     StatusReportPdu,
     StatusRequestPdu,
 )
+from dve.protocol.session.auth import sign
 from dve.protocol.transport import UdpEndpoint
-from dve.server.auth import sign
 
 from test_server_support import CONTROL, TestClient, run_server
 

@@ -40,10 +40,10 @@ from dve.protocol.extension import (
 from dve.protocol.frames import FRAME_LENGTH, frame
 from dve.protocol.group_auth import strip_trailer
 from dve.protocol.pdus import EntityStatePdu
+from dve.protocol.session.auth import sign
 from dve.protocol.session.late_join import LateJoinAssembler
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
-from dve.server.auth import sign
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from netns import NetNamespace
 
@@ -312,7 +312,7 @@ class TestClient:
 async def late_join_snapshot(request: bytes, timeout: float = 5.0
                              ) -> tuple[dict, list[EntityStatePdu]]:
     """Fetch the TCP snapshot: the header (as the wire's map) and every entity's Entity
-    State. ``request`` is the session token (with a secret: ``dve.protocol.snapshot_request``'s
+    State. ``request`` is the session token (with a secret: ``dve.protocol.late_join_request``'s
     frame). The frames are read by the protocol's one :class:`LateJoinAssembler`."""
     reader, writer = await asyncio.wait_for(asyncio.open_connection(*SNAPSHOT), timeout)
     assembler = LateJoinAssembler()

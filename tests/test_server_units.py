@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from dve.client.status import format_status
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode, decode_datagram
@@ -22,12 +23,11 @@ from dve.protocol.extension import (
 )
 from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu, SignalPdu
 from dve.protocol.records import EntityId
+from dve.protocol.session.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
 from dve.server.app import OutOfWorld, Server, load_server_world
-from dve.server.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
 from dve.server.reliability import EventChannel
 from dve.server.sessions import SessionLimitError
-from dve.server.status import format_status
 from dve.server.tick import plan
 
 # --------------------------------------------------------------------------- settings

@@ -27,18 +27,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim import BodyKind, StepConfig, World, opencl_backend, quat, shapes, step
-from dve.sim import backend as backend_module
-from dve.sim.backend import NumpyBackend, _opencl_devices, select_backend
-from dve.sim.broadphase import StaticGrid, self_pairs
-from dve.sim.contacts import Contacts
+from dve.sim import BodyKind, StepConfig, World, quat, step
 from dve.sim.errors import BackendError
-from dve.sim.narrow_box import box_box, box_closest, box_plane
-from dve.sim.narrow_round import round_vs_convex
-from dve.sim.opencl_backend import OpenCLBackend
-from dve.sim.shapes import ShapeType
-from dve.sim.sleep import SleepConfig
-from dve.sim.solver import SolverConfig
+from dve.sim.opencl import backend as opencl_backend
+from dve.sim.opencl.backend import OpenCLBackend
+from dve.sim.physics import backend as backend_module
+from dve.sim.physics import shapes
+from dve.sim.physics.backend import NumpyBackend, _opencl_devices, select_backend
+from dve.sim.physics.broadphase import StaticGrid, self_pairs
+from dve.sim.physics.contacts import Contacts
+from dve.sim.physics.narrow_box import box_box, box_closest, box_plane
+from dve.sim.physics.narrow_round import round_vs_convex
+from dve.sim.physics.shapes import ShapeType
+from dve.sim.physics.sleep import SleepConfig
+from dve.sim.physics.solver import SolverConfig
 
 ATOL_CONTACT = 1e-10
 ATOL_STEP = 1e-9

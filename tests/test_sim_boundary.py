@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim import World, WorldFileError, load_default_world, load_world, shapes
-from dve.sim.boundary import MIN_MARGIN, Boundary, default_boundary
+from dve.sim import World, WorldFileError, load_default_world, load_world
+from dve.sim.physics import shapes
+from dve.sim.physics.boundary import MIN_MARGIN, Boundary, default_boundary
 
 MATERIALS = """
 [materials.rubber]

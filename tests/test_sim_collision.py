@@ -7,12 +7,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.sim import World, quat, sphere, step
-from dve.sim.broadphase import self_pairs
-from dve.sim.collision import CollisionCache
-from dve.sim.geometry import box_signed_distance, cross, norm
-from dve.sim.narrow_box import box_box, box_closest, box_plane
-from dve.sim.narrow_mesh import box_triangle, round_triangle
-from dve.sim.narrow_round import round_round, round_vs_convex
+from dve.sim.physics.broadphase import self_pairs
+from dve.sim.physics.collision import CollisionCache
+from dve.sim.physics.geometry import box_signed_distance, cross, norm
+from dve.sim.physics.narrow_box import box_box, box_closest, box_plane
+from dve.sim.physics.narrow_mesh import box_triangle, round_triangle
+from dve.sim.physics.narrow_round import round_round, round_vs_convex
 
 coord = st.floats(-1.5, 1.5, allow_nan=False)
 unit = st.floats(-1.0, 1.0, allow_nan=False)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dve.sim import BodyKind, StepConfig, World, load_default_world, shapes, step
-from dve.sim.coupling import Coupling, couple
-from dve.sim.sleep import SleepConfig
+from dve.sim import BodyKind, StepConfig, World, load_default_world, step
+from dve.sim.physics import shapes
+from dve.sim.physics.coupling import Coupling, couple
+from dve.sim.physics.sleep import SleepConfig
 
 NO_SLEEP = StepConfig(sleep=SleepConfig(enabled=False))
 
@@ -180,7 +181,7 @@ def test_default_world_settles_without_penetration() -> None:
 def test_ball_and_crate_on_mesh_ramp() -> None:
     from importlib import resources
 
-    from dve.sim.mesh import load_mesh
+    from dve.sim.physics.mesh import load_mesh
 
     with resources.as_file(resources.files("dve.sim") / "data" / "ramp.obj") as path:
         ramp = load_mesh(path)  # wedge rising along +x from 0 to 1.5 m over 6 m

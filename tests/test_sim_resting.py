@@ -7,9 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from dve.sim import BodyKind, World, shapes, step
+from dve.sim import BodyKind, World, step
+from dve.sim.physics import shapes
 
-step_module = sys.modules["dve.sim.step"]
+step_module = sys.modules["dve.sim.physics.step"]
 DT = 1 / 60
 
 

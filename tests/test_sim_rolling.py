@@ -8,8 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dve.sim import BodyKind, StepConfig, World, load_default_world, shapes, step
-from dve.sim.sleep import SleepConfig
+from dve.sim import BodyKind, StepConfig, World, load_default_world, step
+from dve.sim.physics import shapes
+from dve.sim.physics.sleep import SleepConfig
 
 NO_SLEEP = StepConfig(sleep=SleepConfig(enabled=False))
 G = 9.81

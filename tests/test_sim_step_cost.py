@@ -8,11 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from dve.sim import BodyKind, World, shapes, step
-from dve.sim.coupling import Coupling, couple
-from dve.sim.solver import color_batches
+from dve.sim import BodyKind, World, step
+from dve.sim.physics import shapes
+from dve.sim.physics.coupling import Coupling, couple
+from dve.sim.physics.solver import color_batches
 
-collision_module = sys.modules["dve.sim.collision"]
+collision_module = sys.modules["dve.sim.physics.collision"]
 DT = 1 / 60
 
 

@@ -18,12 +18,12 @@ from dve.sim import (
     WorldFileError,
     load_default_world,
     load_world,
-    shapes,
 )
-from dve.sim.bvh import AABBTree
-from dve.sim.mass import mass_properties
-from dve.sim.mesh import MeshInstance, load_mesh
-from dve.sim.shapes import ShapeType
+from dve.sim.physics import shapes
+from dve.sim.physics.bvh import AABBTree
+from dve.sim.physics.mass import mass_properties
+from dve.sim.physics.mesh import MeshInstance, load_mesh
+from dve.sim.physics.shapes import ShapeType
 
 
 def test_capacity_doubles_and_ids_stay_stable() -> None:

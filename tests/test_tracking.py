@@ -7,8 +7,8 @@ import pytest
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from dve.sim.tracking import TrackingError, kinematic_transition
-from dve.sim.tracking_kinematic import KinematicKalmanFilter
+from dve.sim.tracking.common import TrackingError, kinematic_transition
+from dve.sim.tracking.kinematic import KinematicKalmanFilter
 
 from tracking_lean import LeanTracker
 from tracking_smoothing import DoubleExponentialSmoother

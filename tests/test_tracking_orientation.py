@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from dve.sim import quat
-from dve.sim.tracking import TrackingError
-from dve.sim.tracking_orientation import (
+from dve.sim.tracking.common import TrackingError
+from dve.sim.tracking.orientation import (
     JointLimits,
     OrientationEKF,
     left_matrix,

@@ -30,20 +30,20 @@ from dve.client.client import Client
 from dve.client.config import ClientConfig
 from dve.client.membership import CellMembership
 from dve.client.remote import entity_key
-from dve.client.viewer_feed import FeedItem, Versioned, ViewerFeed
-from dve.client.viewer_frames import FrameFormatError, decode_frame, encode_frame
-from dve.client.viewer_http import PageHub, ViewerCommandError, viewer_app
-from dve.client.viewer_interest import ViewMembership
-from dve.client.viewer_kinds import KindedEntities
-from dve.client.viewer_scene import WorldScene
-from dve.client.viewer_slot import LatestFrameSlot, SlotClosed
+from dve.client.viewer.feed import FeedItem, Versioned, ViewerFeed
+from dve.client.viewer.frames import FrameFormatError, decode_frame, encode_frame
+from dve.client.viewer.http import PageHub, ViewerCommandError, viewer_app
+from dve.client.viewer.interest import ViewMembership
+from dve.client.viewer.kinds import KindedEntities
+from dve.client.viewer.scene import WorldScene
+from dve.client.viewer.slot import LatestFrameSlot, SlotClosed
 from dve.client.world import file_hash, match_world
 from dve.protocol.batch import EntityStateBatch
 from dve.protocol.enums import EntityKind
 from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.pdus import CollisionPdu
 from dve.protocol.records import EntityId, EventId, Vector3Float
-from dve.sim.worldfile import load_default_world
+from dve.sim.physics.worldfile import load_default_world
 
 from netns import NetNamespace
 
@@ -246,7 +246,7 @@ async def test_many_pages_one_slow_page_drops_and_the_others_do_not() -> None:
 
 
 def test_the_viewer_insists_on_multicast() -> None:
-    from dve.client.viewer import ViewerError, observer_config
+    from dve.client.viewer.main import ViewerError, observer_config
 
     assert observer_config(ClientConfig(multicast="auto")).multicast == "on"
     with pytest.raises(ViewerError, match="needs multicast"):
@@ -586,7 +586,7 @@ def _avatars_and_ids(positions: dict[str, dict[str, Any]]) -> tuple[set[str], se
 async def test_replay_seeks_show_the_entities_of_that_time(netns: NetNamespace,
                                                            tmp_path: Path) -> None:
     from dve.client.remote import key_to_id
-    from dve.client.replayer import Replayer, ReplayOptions
+    from dve.client.sessions.replay import Replayer, ReplayOptions
 
     recording = tmp_path / "session.dvr"
     with _processes(tmp_path) as start:

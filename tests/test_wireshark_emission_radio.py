@@ -26,7 +26,7 @@ from dve.protocol.emission_records import (
     TrackJamData,
 )
 from dve.protocol.pcap import write_pcap
-from dve.protocol.pdu import Pdu
+from dve.protocol.pdu_base import Pdu
 from dve.protocol.pdus_emission import DesignatorPdu, ElectromagneticEmissionPdu, IffPdu
 from dve.protocol.pdus_radio import ModulationType, ReceiverPdu, TransmitterPdu
 from dve.protocol.pdus_warfare import DetonationPdu, FirePdu, MunitionDescriptor

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import hmac
 
-from ..auth import MAC_SIZE, compute_mac, sign
-from ..codec import decode
-from ..extension import EXTENSION_FAMILY, AuthTrailerPdu
+from dve.protocol.auth import MAC_SIZE, compute_mac, sign
+from dve.protocol.codec import decode
+from dve.protocol.extension import EXTENSION_FAMILY, AuthTrailerPdu
 
 __all__ = ["MAX_TRAILER_SIZE", "AuthRejected", "RateLimit", "TokenBucket", "sign", "trailer_of",
            "verify"]

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..records import EntityId
+from dve.protocol.records import EntityId
 
 
 def entity_keys(ids: np.ndarray) -> np.ndarray:

@@ -17,9 +17,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from ..batch import ESPDU_SIZE
-from ..errors import ProtocolError
-from ..frames import frame
+from dve.protocol.batch import ESPDU_SIZE
+from dve.protocol.errors import ProtocolError
+from dve.protocol.frames import frame
 
 #: The header's ``"v"``: bump it when the header's fields change meaning.
 LATE_JOIN_VERSION = 1

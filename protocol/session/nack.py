@@ -15,7 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
-from ..extension import GonePdu
+from dve.protocol.extension import GonePdu
 
 #: Events one answer may resend (bounds the work of one Nack whatever the budget).
 MAX_RESEND_PER_NACK = 512

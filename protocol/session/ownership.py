@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from ..enums import TransferRole
-from ..pdus import TransferOwnershipPdu
+from dve.protocol.enums import TransferRole
+from dve.protocol.pdus import TransferOwnershipPdu
 
 
 def released_to_server(pdu: TransferOwnershipPdu) -> bool:

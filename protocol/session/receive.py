@@ -16,10 +16,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from ..bundle import unbundle
-from ..codec import AnyPdu, decode
-from ..errors import ProtocolError
-from .auth import AuthRejected, RateLimit, trailer_of, verify
+from dve.protocol.bundle import unbundle
+from dve.protocol.codec import AnyPdu, decode
+from dve.protocol.errors import ProtocolError
+from dve.protocol.session.auth import AuthRejected, RateLimit, trailer_of, verify
 
 Address = tuple[str, int]
 

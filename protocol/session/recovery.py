@@ -23,7 +23,7 @@ import random
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..extension import NackPdu
+from dve.protocol.extension import NackPdu
 
 DEFAULT_BACKOFF = 0.05  # s: the first wait is uniform in [0, this)
 DEFAULT_RETRIES = 5

@@ -1,0 +1,1 @@
+"""``dve client``: the terminal client, its drivers (keyboard, bots), map and log."""

@@ -1,0 +1,1 @@
+"""``dve demo``: the whole system on one machine, from one command."""

@@ -1,0 +1,1 @@
+"""``dve loadtest``: the orchestrator, its bots and workers, faults, figures and report."""

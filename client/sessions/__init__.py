@@ -1,0 +1,1 @@
+"""Recorded sessions: ``dve record``, ``dve replay``, ``dve inspect`` and ``dve export``."""
