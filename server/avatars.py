@@ -11,8 +11,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dve.sim import World, quat
+from dve.sim import UnknownBodyError, World, quat
 from dve.sim.orientation import quat_to_euler
+from dve.sim.table import Column, ColumnSpec, RowTable
 
 _X = np.array([1.0, 0.0, 0.0])
 _Z = np.array([0.0, 0.0, 1.0])
@@ -20,6 +21,17 @@ _Z = np.array([0.0, 0.0, 1.0])
 #: published again: DIS's default orientation threshold, the one the body's dead
 #: reckoning uses, so a nod shows as soon as a turn of the body would.
 HEAD_THRESHOLD = float(np.radians(3.0))
+#: An avatar's intent columns (a row's id is its world body id).
+_COLUMNS: dict[str, ColumnSpec] = {
+    "velocity": (float, (3,), 0.0),
+    "yaw_rate": (float, (), 0.0),
+    "tracked": (bool, (), False),
+    "tracked_position": (float, (3,), 0.0),
+    "tracked_orientation": (float, (4,), quat.IDENTITY),
+    "head": (float, (2,), 0.0),
+    "sent_head": (float, (2,), 0.0),  # the head as last made news
+    "head_change": (np.uint8, (), 0),
+}
 
 
 def heading(orientation: tuple[float, float, float, float]) -> np.ndarray:
@@ -66,41 +78,48 @@ class HeadPose(NamedTuple):
 
 class AvatarTable:
     """One row per avatar body: desired velocity, yaw rate, an optional tracked pose and the
-    tracked head's pitch and roll (relative to the body, which keeps only the heading)."""
+    tracked head's pitch and roll (relative to the body, which keeps only the heading).
+
+    A :class:`~dve.sim.table.RowTable` whose ids are the avatars' body ids: a body's row is
+    a lookup, and the columns stay aligned through adds and removes.
+    """
+
+    velocity = Column("_intents")
+    yaw_rate = Column("_intents")
+    tracked = Column("_intents")
+    tracked_position = Column("_intents")
+    tracked_orientation = Column("_intents")
+    head = Column("_intents")
+    sent_head = Column("_intents")
+    head_change = Column("_intents")
 
     def __init__(self) -> None:
-        self.body = np.zeros(0, np.int64)
-        self.velocity = np.zeros((0, 3))
-        self.yaw_rate = np.zeros(0)
-        self.tracked = np.zeros(0, bool)
-        self.tracked_position = np.zeros((0, 3))
-        self.tracked_orientation = np.zeros((0, 4))
-        self.head = np.zeros((0, 2))
-        self.sent_head = np.zeros((0, 2))  # the head as last made news
-        self.head_change = np.zeros(0, np.uint8)
+        self.table = RowTable(8)
+        self._intents = self.table.register("intents", _COLUMNS)
 
     def __len__(self) -> int:
-        return len(self.body)
+        return self.table.count
+
+    @property
+    def body(self) -> np.ndarray:
+        """The body of every row."""
+        return self.table.ids
 
     def add(self, body: int) -> None:
-        self.body = np.append(self.body, body)
-        self.velocity = np.vstack((self.velocity, np.zeros(3)))
-        self.yaw_rate = np.append(self.yaw_rate, 0.0)
-        self.tracked = np.append(self.tracked, False)
-        self.tracked_position = np.vstack((self.tracked_position, np.zeros(3)))
-        self.tracked_orientation = np.vstack((self.tracked_orientation, quat.IDENTITY))
-        self.head = np.vstack((self.head, np.zeros(2)))
-        self.sent_head = np.vstack((self.sent_head, np.zeros(2)))
-        self.head_change = np.append(self.head_change, np.uint8(0))
+        """A row for ``body`` (standing still, untracked)."""
+        self.table.add(1, [body])
 
     def remove(self, body: int) -> None:
-        keep = self.body != body
-        for name in ("body", "velocity", "yaw_rate", "tracked", "tracked_position",
-                     "tracked_orientation", "head", "sent_head", "head_change"):
-            setattr(self, name, getattr(self, name)[keep])
+        """Drop ``body``'s row, if it has one."""
+        row = self.table.find(body)
+        if row[0] >= 0:
+            self.table.remove(row)
 
     def _row(self, body: int) -> int:
-        return int(np.flatnonzero(self.body == body)[0])
+        row = int(self.table.find(body)[0])
+        if row < 0:
+            raise UnknownBodyError(f"body {body} is no avatar")
+        return row
 
     def control(self, body: int, velocity: tuple[float, float, float], yaw_rate: float) -> bool:
         """Take the wish; True when it differs from the one in force (a new intent)."""

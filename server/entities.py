@@ -1,13 +1,16 @@
-"""The server's entity table: the simulation world and the dead-reckoning publisher, row-aligned.
+"""The server's entity table: the simulation world, the dead-reckoning publisher and the DIS
+metadata, row-aligned.
 
-Both keep one row per entity and both fill holes the same way on removal, so every add and
-remove goes through here. Entities are under the server's site and application: the server
-simulates every entity, avatars too. DIS entity numbers are 16 bits (0 is "no entity"):
-the world file's bodies keep world id + 1 for good (clients map those numbers to the world
-file's shapes); bodies made later (avatars, hands, tools) take numbers above them from an
-:class:`~.id_pool.IdPool`, and a number removed rests for the DIS entity time-out before it
-is reused, so churn never runs out of numbers and no receiver mistakes a new entity for an
-old one. The rest is measured in simulated time, which never runs ahead of the wall clock.
+All three are column groups on the world's :class:`~dve.sim.table.RowTable`, so a body added
+or removed in the world is added or removed in every group at once; adds go through here to
+take an entity number and configure the new rows. Entities are under the server's site and
+application: the server simulates every entity, avatars too. DIS entity numbers are 16 bits
+(0 is "no entity"): the world file's bodies keep world id + 1 for good (clients map those
+numbers to the world file's shapes); bodies made later (avatars, hands, tools) take numbers
+above them from an :class:`~dve.protocol.session.id_pool.IdPool`, and a number removed rests
+for the DIS entity time-out before it is reused, so churn never runs out of numbers and no
+receiver mistakes a new entity for an old one. The rest is measured in simulated time, which
+never runs ahead of the wall clock.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ from dve.protocol.batch import EntityStateBatch
 from dve.protocol.enums import EntityKind
 from dve.protocol.header import dis_timestamps
 from dve.protocol.records import EntityId
+from dve.protocol.session.id_pool import IdPool
 from dve.protocol.session_bodies import AVATAR_HALF_LENGTH, AVATAR_RADIUS
-from dve.server.id_pool import IdPool
 from dve.sim import BodyKind, Shape, World, capsule
 from dve.sim.dead_reckoning.models import DRState, dr_parameters
 from dve.sim.dead_reckoning.publisher import (
@@ -32,6 +35,7 @@ from dve.sim.dead_reckoning.publisher import (
     algorithm_for_body_kind,
 )
 from dve.sim.orientation import quat_to_euler
+from dve.sim.table import Column, ColumnSpec
 
 MAX_ENTITY_NUMBER = 65534
 #: The ``head`` column: whether the row is a tracked avatar with a head, the head's pitch and
@@ -40,6 +44,15 @@ HEAD = np.dtype([("on", bool), ("angles", np.float32, (2,)), ("change", np.uint8
 #: A DIS receiver drops an entity unheard for this many heartbeats (IEEE 1278.1's
 #: HBT_TIMEOUT_MPLIER): 12 s at the 5 s heartbeat.
 DIS_TIMEOUT_HEARTBEATS = 2.4
+#: The DIS metadata column group; a new row is a discontinuity (it was just created).
+_DIS_COLUMNS: dict[str, ColumnSpec] = {
+    "number": (np.int64, (), 0),  # the row's DIS entity number
+    "entity_kind": (np.int64, (), EntityKind.PLATFORM),
+    "marking": ("S11", (), b""),
+    "discontinuous": (bool, (), True),
+    "urgent": (bool, (), False),  # publish ahead of the tick's full pass (publish_urgent)
+    "head": (HEAD, (), np.zeros((), HEAD)),  # a tracked avatar's head, set by the server
+}
 
 
 class EntityLimitError(RuntimeError):
@@ -73,6 +86,13 @@ class Thresholds:
 class EntityTable:
     """World rows plus publisher rows plus the DIS metadata the world does not keep."""
 
+    number = Column("_dis")
+    entity_kind = Column("_dis")
+    marking = Column("_dis")
+    discontinuous = Column("_dis")
+    urgent = Column("_dis")
+    head = Column("_dis")
+
     def __init__(self, world: World, identity: Identity,
                  thresholds: Thresholds | None = None) -> None:
         self.world = world
@@ -84,20 +104,16 @@ class EntityTable:
             world.count, algorithm_for_body_kind(kind),
             adaptive=(kind != BodyKind.STATIC) & adaptive,
             candidates=DEFAULT_CANDIDATES if adaptive else (),
-            **self._threshold_args(),
+            **self._threshold_args(), table=world.table,
         )
+        self._dis = world.table.register("dis", _DIS_COLUMNS)
         self.entity_kind = np.where(kind == BodyKind.STATIC, EntityKind.CULTURAL_FEATURE,
                                     EntityKind.PLATFORM)
-        self.marking = np.zeros(world.count, "S11")
         names = {v: k for k, v in world.names.items()}
         for body_id, name in names.items():
             self.marking[world.row(body_id)] = name.encode("ascii", "replace")[:11]
-        self.discontinuous = np.zeros(world.count, bool)
-        #: Rows to publish ahead of the tick's full pass (see :meth:`publish_urgent`).
-        self.urgent = np.zeros(world.count, bool)
-        #: A tracked avatar's head, published as articulated parts (set by the server).
-        self.head = np.zeros(world.count, HEAD)
-        #: Each row's DIS entity number, and the body of each number (-1: none).
+        self.discontinuous = False  # the publisher publishes them first anyway (fresh)
+        #: Each row's DIS entity number (a column), and the body of each number (-1: none).
         self.number = world.id + 1
         first = int(self.number.max(initial=0)) + 1
         if first > MAX_ENTITY_NUMBER + 1:
@@ -151,38 +167,23 @@ class EntityTable:
         except Exception:
             self.numbers.give_back(number, self.world.time)
             raise
-        self.number = np.append(self.number, number)
+        row = self.world.rows(body)  # every group's fill values so far
         self._body_of_number[number] = body
-        self.publisher.add(1, algorithm_for_body_kind(np.array([kind])),
-                           adaptive=self.thresholds.adaptive, **self._threshold_args())
-        self.entity_kind = np.append(self.entity_kind, entity_kind)
-        self.marking = np.append(self.marking, np.array([name.encode("ascii", "replace")[:11]],
-                                                        "S11"))
-        self.discontinuous = np.append(self.discontinuous, True)
-        self.urgent = np.append(self.urgent, False)
-        self.head = np.append(self.head, np.zeros(1, HEAD))
+        self.publisher.configure(row, algorithm_for_body_kind(np.array([kind])),
+                                 adaptive=self.thresholds.adaptive, **self._threshold_args())
+        self.number[row] = number
+        self.entity_kind[row] = entity_kind
+        self.marking[row] = name.encode("ascii", "replace")[:11]
         return body
 
     def remove(self, bodies: list[int]) -> None:
-        """Remove bodies from the world and the publisher alike."""
+        """Remove bodies from the world, and so from the publisher and the metadata alike."""
         if not bodies:
             return
-        rows = self.world.rows(bodies)
-        count = self.world.count
-        numbers = np.unique(self.number[rows])
+        numbers = np.unique(self.number[self.world.rows(bodies)])
         self._body_of_number[numbers] = -1
         for number in numbers[numbers >= self.numbers.first].tolist():
             self.numbers.give_back(number, self.world.time)
-        self.publisher.remove(rows)
-        keep = np.ones(count, bool)
-        keep[rows] = False
-        new_count = count - len(np.unique(rows))
-        holes = np.sort(rows[rows < new_count])
-        movers = np.flatnonzero(keep[new_count:]) + new_count
-        for name in ("entity_kind", "marking", "discontinuous", "urgent", "number", "head"):
-            column = getattr(self, name)
-            column[holes] = column[movers]
-            setattr(self, name, column[:new_count])
         self.world.remove(bodies)
 
     # ------------------------------------------------------------------ state

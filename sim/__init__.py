@@ -21,10 +21,11 @@ from dve.sim.physics.shapes import Shape, ShapeType, box, capsule, mesh, plane, 
 from dve.sim.physics.step import StepConfig, StepResult, step
 from dve.sim.physics.world import BodyKind, World
 from dve.sim.physics.worldfile import LoadedWorld, Portal, Room, load_default_world, load_world
+from dve.sim.table import ColumnGroup, RowTable, TableError
 
 __all__ = [
-    "BodyError", "BodyKind", "CollisionEvents", "LoadedWorld", "MeshError", "Portal", "Room",
-    "Shape", "ShapeError", "ShapeType", "SimError", "StepConfig", "StepResult",
-    "UnknownBodyError", "World", "WorldFileError", "box", "capsule", "load_default_world",
-    "load_world", "mesh", "plane", "sphere", "step",
+    "BodyError", "BodyKind", "CollisionEvents", "ColumnGroup", "LoadedWorld", "MeshError",
+    "Portal", "Room", "RowTable", "Shape", "ShapeError", "ShapeType", "SimError", "StepConfig",
+    "StepResult", "TableError", "UnknownBodyError", "World", "WorldFileError", "box", "capsule",
+    "load_default_world", "load_world", "mesh", "plane", "sphere", "step",
 ]

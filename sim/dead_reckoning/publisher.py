@@ -40,6 +40,7 @@ from dve.sim.dead_reckoning.models import (
 from dve.sim.orientation import half_angle_cos
 from dve.sim.physics.geometry import norm
 from dve.sim.physics.world import BodyKind
+from dve.sim.table import ROWS, Column, ColumnSpec, RowTable
 
 DEFAULT_POSITION_THRESHOLD = 1.0  # m
 DEFAULT_ORIENTATION_THRESHOLD = math.radians(3.0)
@@ -107,12 +108,59 @@ class _Shadow:
     peak: np.ndarray  # (C, N): largest error / threshold seen
 
 
+#: The published state's columns (a :class:`DRState` over the table's rows).
+_PUBLISHED = ("algorithm", "time", "position", "orientation", "velocity", "acceleration",
+              "angular_velocity")
+#: The shadow columns, candidate-major (:class:`_Shadow`).
+_SHADOW = ("shadow_velocity", "shadow_acceleration", "cross_time", "peak")
+
+
+def _columns(candidates: int) -> dict[str, ColumnSpec]:
+    """The publisher's column group; the fills are what a new entity starts with (it
+    publishes on its first tick, its settings are the defaults until :meth:`configure`)."""
+    empty = DRState.empty(1)
+    return {
+        "algorithm": (np.int8, (), DRAlgorithm.FPW),
+        "adaptive": (bool, (), True),
+        "position_threshold": (float, (), DEFAULT_POSITION_THRESHOLD),
+        "orientation_threshold": (float, (), DEFAULT_ORIENTATION_THRESHOLD),
+        "heartbeat": (float, (), DEFAULT_HEARTBEAT),
+        **{f"published_{k}": (v.dtype, v.shape[1:], v[0]) for k, v in empty.fields().items()},
+        "_fresh": (bool, (), True),  # never published: must publish (created)
+        "_published_wall": (float, (), -np.inf),  # wall-clock time of the last publication
+        "_first_beat": (bool, (), True),  # not published since its creation update
+        "_motionless": (bool, (), False),  # published with zero velocities and acceleration
+        "_prev_time": (float, (), np.nan),
+        "_prev_velocity": (float, (3,), 0.0),
+        "accel_history": (float, (3, ROWS, 3), 0.0),
+        "shadow_velocity": (float, (candidates, ROWS, 3), 0.0),
+        "shadow_acceleration": (float, (candidates, ROWS, 3), 0.0),
+        "cross_time": (float, (candidates, ROWS), np.inf),
+        "peak": (float, (candidates, ROWS), _UNSCORED),
+    }
+
+
 class DeadReckoningPublisher:
     """Publication decisions for ``count`` entities whose rows follow the caller's world.
 
-    Thresholds, heartbeat, algorithm and the adaptive flag are public per-entity arrays the
-    caller may set per entity kind.
+    The columns are a group on a :class:`~dve.sim.table.RowTable`: the publisher's own, or
+    the caller's world table (``table=world.table``), whose adds and removes then keep the
+    publisher aligned with the world without the caller doing anything but
+    :meth:`configure` new rows. Thresholds, heartbeat, algorithm and the adaptive flag are
+    public per-entity arrays the caller may set per entity kind.
     """
+
+    algorithm = Column("_dr")
+    adaptive = Column("_dr")
+    position_threshold = Column("_dr")
+    orientation_threshold = Column("_dr")
+    heartbeat = Column("_dr")
+    _fresh = Column("_dr")
+    _published_wall = Column("_dr")
+    _first_beat = Column("_dr")
+    _motionless = Column("_dr")
+    _prev_time = Column("_dr")
+    _prev_velocity = Column("_dr")
 
     def __init__(
         self,
@@ -126,6 +174,7 @@ class DeadReckoningPublisher:
         heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
         shadow_stride: int = DEFAULT_SHADOW_STRIDE,
         shadow_budget: int = DEFAULT_SHADOW_BUDGET,
+        table: RowTable | None = None,
     ) -> None:
         if shadow_stride < 1 or shadow_budget < 1:
             raise DeadReckoningError(f"shadow_stride and shadow_budget must be at least 1, "
@@ -134,32 +183,53 @@ class DeadReckoningPublisher:
         self.shadow_stride = shadow_stride
         self.shadow_budget = shadow_budget
         self._ticks = 0
-        self.count = 0
-        self.algorithm = np.zeros(0, np.int8)
-        self.adaptive = np.zeros(0, bool)
-        self.position_threshold = np.zeros(0)
-        self.orientation_threshold = np.zeros(0)
-        self.heartbeat = np.zeros(0)
-        self.published = DRState.empty(0)
-        self._fresh = np.zeros(0, bool)  # never published: must publish (created)
-        self._published_wall = np.zeros(0)  # wall-clock time of the last publication
-        self._first_beat = np.zeros(0, bool)  # not published since its creation update
-        self._motionless = np.zeros(0, bool)  # published with zero velocities and acceleration
-        self._prev_time = np.zeros(0)
-        self._prev_velocity = np.zeros((0, 3))
-        self._accel_history = np.zeros((3, 0, 3))
-        c = len(self.candidates)
-        self._shadow = _Shadow(
-            np.zeros((c, 0, 3)), np.zeros((c, 0, 3)), np.zeros((c, 0)), np.zeros((c, 0))
-        )
-        self.add(
-            count,
+        if table is None:
+            table = RowTable(max(count, 1))
+            table.add(count)
+        elif table.count != count:
+            raise DeadReckoningError(f"{count} entities for a table of {table.count} rows")
+        self.table = table
+        self._dr = table.register("dead_reckoning", _columns(len(self.candidates)))
+        self._views: tuple[int, DRState, _Shadow] | None = None
+        self.configure(
+            np.arange(count),
             algorithm,
             adaptive=adaptive,
             position_threshold=position_threshold,
             orientation_threshold=orientation_threshold,
             heartbeat=heartbeat,
         )
+
+    @property
+    def count(self) -> int:
+        return self.table.count
+
+    def _state_views(self) -> tuple[int, DRState, _Shadow]:
+        """The published state and the shadows as views of the columns, made again only
+        when the table's rows changed (a tick uses them many times)."""
+        views = self._views
+        if views is None or views[0] != self.table.version:
+            dr = self._dr
+            views = self._views = (
+                self.table.version,
+                DRState(*(dr[f"published_{name}"] for name in _PUBLISHED)),
+                _Shadow(*(dr[name] for name in _SHADOW)),
+            )
+        return views
+
+    @property
+    def published(self) -> DRState:
+        """What receivers extrapolate from, per row (views of the columns)."""
+        return self._state_views()[1]
+
+    @property
+    def _accel_history(self) -> np.ndarray:
+        """(3, N, 3): the ring of the last three accelerations, oldest overwritten first."""
+        return self._dr["accel_history"]
+
+    @property
+    def _shadow(self) -> _Shadow:
+        return self._state_views()[2]
 
     # ------------------------------------------------------------------ rows
     def add(
@@ -173,96 +243,37 @@ class DeadReckoningPublisher:
         heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
     ) -> np.ndarray:
         """Append ``n`` entities (they publish on their first tick); returns their rows."""
-        rows = np.arange(self.count, self.count + n)
-
-        def grow(arr: np.ndarray, value, axis: int = 0) -> np.ndarray:
-            shape = list(arr.shape)
-            shape[axis] = n
-            extra = np.empty(shape, arr.dtype)
-            extra[...] = np.expand_dims(value, 0) if axis == 1 else value
-            return np.concatenate((arr, extra), axis=axis)
-
-        self.algorithm = grow(self.algorithm, np.asarray(algorithm, np.int8))
-        self.adaptive = grow(self.adaptive, adaptive)
-        self.position_threshold = grow(self.position_threshold, position_threshold)
-        self.orientation_threshold = grow(self.orientation_threshold, orientation_threshold)
-        self.heartbeat = grow(self.heartbeat, heartbeat)
-        new = DRState.empty(n)
-        self.published = DRState(
-            **{k: np.concatenate((v, new.fields()[k])) for k, v in self.published.fields().items()}
-        )
-        self._fresh = grow(self._fresh, True)
-        self._published_wall = grow(self._published_wall, -np.inf)
-        self._first_beat = grow(self._first_beat, True)
-        self._motionless = grow(self._motionless, False)
-        self._prev_time = grow(self._prev_time, np.nan)
-        self._prev_velocity = grow(self._prev_velocity, 0.0)
-        self._accel_history = grow(self._accel_history, 0.0, axis=1)
-        s = self._shadow
-        self._shadow = _Shadow(
-            grow(s.velocity, 0.0, axis=1),
-            grow(s.acceleration, 0.0, axis=1),
-            grow(s.cross_time, np.inf, axis=1),
-            grow(s.peak, _UNSCORED, axis=1),
-        )
-        self.count += n
-        validate_algorithms(self.algorithm)
+        rows = self.table.add(n)
+        self.configure(rows, algorithm, adaptive=adaptive,
+                       position_threshold=position_threshold,
+                       orientation_threshold=orientation_threshold, heartbeat=heartbeat)
         return rows
 
-    def remove(self, rows: np.ndarray | Sequence[int]) -> None:
-        """Drop rows the way :meth:`dve.sim.physics.world.World.remove` does: the last
-        surviving rows move into the holes, in order, so the publisher stays aligned with the
-        world."""
-        rows = np.unique(np.asarray(rows, np.intp))
-        keep = np.ones(self.count, bool)
-        keep[rows] = False
-        new_count = self.count - len(rows)
-        holes = rows[rows < new_count]
-        movers = np.flatnonzero(keep[new_count:]) + new_count
-        s = self._shadow
-        per_row = [
-            self.algorithm,
-            self.adaptive,
-            self.position_threshold,
-            self.orientation_threshold,
-            self.heartbeat,
-            self._fresh,
-            self._published_wall,
-            self._first_beat,
-            self._motionless,
-            self._prev_time,
-            self._prev_velocity,
-            *self.published.fields().values(),
-        ]
-        for arr in per_row:
-            arr[holes] = arr[movers]
-        for arr in (self._accel_history, s.velocity, s.acceleration, s.cross_time, s.peak):
-            arr[:, holes] = arr[:, movers]
-        self.count = new_count
-        self._truncate()
+    def configure(
+        self,
+        rows: np.ndarray,
+        algorithm: DRAlgorithm | np.ndarray = DRAlgorithm.FPW,
+        *,
+        adaptive: bool | np.ndarray = True,
+        position_threshold: float | np.ndarray = DEFAULT_POSITION_THRESHOLD,
+        orientation_threshold: float | np.ndarray = DEFAULT_ORIENTATION_THRESHOLD,
+        heartbeat: float | np.ndarray = DEFAULT_HEARTBEAT,
+    ) -> None:
+        """Set the settings of rows just added to the table (by :meth:`add`, or by the
+        world that shares it)."""
+        algorithms = np.asarray(algorithm, np.int8)
+        validate_algorithms(np.atleast_1d(algorithms))
+        self.algorithm[rows] = algorithms
+        self.adaptive[rows] = adaptive
+        self.position_threshold[rows] = position_threshold
+        self.orientation_threshold[rows] = orientation_threshold
+        self.heartbeat[rows] = heartbeat
 
-    def _truncate(self) -> None:
-        n = self.count
-        for name in (
-            "algorithm",
-            "adaptive",
-            "position_threshold",
-            "orientation_threshold",
-            "heartbeat",
-            "_fresh",
-            "_published_wall",
-            "_first_beat",
-            "_motionless",
-            "_prev_time",
-            "_prev_velocity",
-        ):
-            setattr(self, name, getattr(self, name)[:n])
-        self.published = self.published.take(np.arange(n))
-        self._accel_history = self._accel_history[:, :n]
-        s = self._shadow
-        self._shadow = _Shadow(
-            s.velocity[:, :n], s.acceleration[:, :n], s.cross_time[:, :n], s.peak[:, :n]
-        )
+    def remove(self, rows: np.ndarray | Sequence[int]) -> None:
+        """Drop rows from the table (every group on it): the last surviving rows move into
+        the holes, in order, as :meth:`dve.sim.physics.world.World.remove` does. A world
+        sharing the table removes its bodies through :meth:`World.remove` instead."""
+        self.table.remove(rows)
 
     # ------------------------------------------------------------------ the tick
     def decide(
@@ -377,8 +388,8 @@ class DeadReckoningPublisher:
         np.divide(velocity - self._prev_velocity, dt[:, None], out=latest, where=ok[:, None])
         latest[~ok] = 0.0
         hist[:, jump] = 0.0
-        self._prev_velocity = np.array(velocity, dtype=float, copy=True)
-        self._prev_time = np.full(self.count, float(now))
+        self._prev_velocity = velocity
+        self._prev_time = float(now)
         return hist
 
     def _errors(self, now: float, position: np.ndarray, orientation: np.ndarray,

@@ -1,8 +1,11 @@
 """The world: every body as one row of a set of numpy arrays (struct of arrays).
 
-Rows are dense (``0 .. count-1``) so the hot path can slice ``[:count]`` and stay
-vectorized. Entity ids are handed out once and never reused; ``row_of`` maps ids to rows.
-Removing a body moves the last row into the hole, which changes one row index but no id.
+The rows, their ids and the swap-remove are a :class:`~dve.sim.table.RowTable` (``table``)
+on which the physics registers its columns as one group: other subsystems (dead reckoning, a
+server's metadata) register theirs on the same table and stay row-aligned for free. Rows are
+dense (``0 .. count-1``) so the hot path can slice ``[:count]`` and stay vectorized. Entity ids
+are handed out once and never reused. Removing a body moves the last row into the hole, which
+changes one row index but no id.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dve.sim.errors import BodyError, ShapeError, UnknownBodyError
 from dve.sim.physics.mass import mass_properties, scale_to_mass
 from dve.sim.physics.mesh import MeshInstance, TriangleMesh
 from dve.sim.physics.shapes import STATIC_ONLY, Shape, ShapeType
+from dve.sim.table import Column, ColumnSpec, RowTable
 
 
 class BodyKind(IntEnum):
@@ -30,9 +34,8 @@ class BodyKind(IntEnum):
 
 ALL_GROUPS = 0xFFFFFFFF
 
-# name -> (dtype, per-row shape, default fill)
-_FIELDS: dict[str, tuple[Any, tuple[int, ...], Any]] = {
-    "id": (np.int64, (), -1),
+#: The physics column group: name -> (dtype, per-row shape, default fill).
+_FIELDS: dict[str, ColumnSpec] = {
     "shape_type": (np.int8, (), 0),
     "shape_dims": (np.float64, (3,), 0.0),
     "mesh_index": (np.int32, (), -1),
@@ -59,74 +62,61 @@ _FIELDS: dict[str, tuple[Any, tuple[int, ...], Any]] = {
 }
 
 
-class _Column:
-    """Descriptor exposing the live rows ``[:count]`` of one field as a writable view."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, world: World, owner: type | None = None) -> np.ndarray:
-        return world._cols[self.name][: world.count]
-
-    def __set__(self, world: World, value: np.ndarray) -> None:
-        world._cols[self.name][: world.count] = value
-
-
 class World:
     """All bodies of one simulation, plus gravity, time and the solver's warm-start cache."""
 
-    id = _Column()
-    shape_type = _Column()
-    shape_dims = _Column()
-    mesh_index = _Column()
-    position = _Column()
-    orientation = _Column()
-    linear_velocity = _Column()
-    angular_velocity = _Column()
-    mass = _Column()
-    inv_mass = _Column()
-    inertia = _Column()
-    inv_inertia = _Column()
-    restitution = _Column()
-    friction = _Column()
-    rolling_resistance = _Column()
-    kind = _Column()
-    awake = _Column()
-    sleep_time = _Column()
-    group = _Column()
-    mask = _Column()
-    owner = _Column()
-    target_position = _Column()
-    target_orientation = _Column()
-    has_target = _Column()
+    shape_type = Column("_physics")
+    shape_dims = Column("_physics")
+    mesh_index = Column("_physics")
+    position = Column("_physics")
+    orientation = Column("_physics")
+    linear_velocity = Column("_physics")
+    angular_velocity = Column("_physics")
+    mass = Column("_physics")
+    inv_mass = Column("_physics")
+    inertia = Column("_physics")
+    inv_inertia = Column("_physics")
+    restitution = Column("_physics")
+    friction = Column("_physics")
+    rolling_resistance = Column("_physics")
+    kind = Column("_physics")
+    awake = Column("_physics")
+    sleep_time = Column("_physics")
+    group = Column("_physics")
+    mask = Column("_physics")
+    owner = Column("_physics")
+    target_position = Column("_physics")
+    target_orientation = Column("_physics")
+    has_target = Column("_physics")
 
     def __init__(self, capacity: int = 64, gravity: Sequence[float] = (0.0, 0.0, -9.81)) -> None:
-        self.count = 0
-        self.capacity = 0
-        self._cols: dict[str, np.ndarray] = {}
-        self._row_of_id = np.full(0, -1, dtype=np.int64)
-        self._next_id = 0
+        self.table = RowTable(capacity)
+        self._physics = self.table.register("physics", _FIELDS)
         self.gravity = np.asarray(gravity, dtype=float).reshape(3)
         self.time = 0.0
         self.meshes: list[MeshInstance | None] = []
         self.static_version = 0  # bumped whenever static geometry changes
         self.contact_cache: Any = None  # owned by the solver (warm starting, events)
         self.names: dict[str, int] = {}
-        self._grow(max(1, capacity))
 
     # ------------------------------------------------------------------ storage
-    def _grow(self, needed: int) -> None:
-        """Make room for ``needed`` rows, doubling so appends stay amortized O(1)."""
-        if needed <= self.capacity:
-            return
-        new_cap = max(needed, 2 * self.capacity, 1)
-        for name, (dtype, shape, default) in _FIELDS.items():
-            col = np.empty((new_cap, *shape), dtype=dtype)
-            col[...] = default
-            if name in self._cols:
-                col[: self.count] = self._cols[name][: self.count]
-            self._cols[name] = col
-        self.capacity = new_cap
+    @property
+    def count(self) -> int:
+        return self.table.count
+
+    @property
+    def capacity(self) -> int:
+        return self.table.capacity
+
+    @property
+    def id(self) -> np.ndarray:
+        """Entity id of every row."""
+        return self.table.ids
+
+    @property
+    def _cols(self) -> dict[str, np.ndarray]:
+        """Full-capacity storage of every column, ids included (tests take snapshots)."""
+        return {"id": self.table._id, **self._physics.storage}
 
     def __len__(self) -> int:
         return self.count
@@ -134,8 +124,7 @@ class World:
     def rows(self, ids: int | Sequence[int] | np.ndarray) -> np.ndarray:
         """Rows of the given entity ids; raises :class:`UnknownBodyError` for unknown ids."""
         ids = np.atleast_1d(np.asarray(ids, dtype=np.int64))
-        bad = (ids < 0) | (ids >= self._row_of_id.shape[0])
-        rows = np.where(bad, -1, self._row_of_id[np.where(bad, 0, ids)])
+        rows = self.table.find(ids)
         if np.any(rows < 0):
             raise UnknownBodyError(f"no body with id {int(ids[np.argmax(rows < 0)])}")
         return rows
@@ -146,18 +135,15 @@ class World:
 
     def alive(self, ids: np.ndarray) -> np.ndarray:
         """Vectorized membership: which of ``ids`` are bodies of this world."""
-        ids = np.asarray(ids, dtype=np.int64)
-        ok = (ids >= 0) & (ids < self._row_of_id.shape[0])
-        ok[ok] = self._row_of_id[ids[ok]] >= 0
-        return ok
+        return self.table.alive(np.asarray(ids, dtype=np.int64))
 
     @property
     def next_id(self) -> int:
         """The id the next added body gets (ids are never reused)."""
-        return self._next_id
+        return self.table.next_id
 
     def __contains__(self, body_id: int) -> bool:
-        return 0 <= body_id < self._row_of_id.shape[0] and self._row_of_id[body_id] >= 0
+        return body_id in self.table
 
     # ------------------------------------------------------------------ adding
     def add_body(
@@ -252,19 +238,9 @@ class World:
             raise BodyError(f"rolling resistance must be finite and >= 0, got {rolling_resistance}")
         moving_inv = np.where(dynamic, 1.0, 0.0)
 
-        self._grow(self.count + n)
-        rows = np.arange(self.count, self.count + n)
-        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
-        self._next_id += n
-        if self._row_of_id.shape[0] < self._next_id:
-            grown = np.full(max(self._next_id, 2 * self._row_of_id.shape[0]), -1, np.int64)
-            grown[: self._row_of_id.shape[0]] = self._row_of_id
-            self._row_of_id = grown
-        self._row_of_id[ids] = rows
-        c = self._cols
-        for name, (_, _, default) in _FIELDS.items():
-            c[name][rows] = default
-        c["id"][rows] = ids
+        rows = self.table.add(n)  # every group's rows, at their fill values
+        ids = self.table.ids[rows]
+        c = self._physics.storage
         c["shape_type"][rows] = shape_type
         c["shape_dims"][rows] = dims
         c["mesh_index"][rows] = -1 if mesh_index is None else mesh_index
@@ -283,7 +259,6 @@ class World:
         c["group"][rows] = group
         c["mask"][rows] = mask
         c["owner"][rows] = owner
-        self.count += n
         if np.any(kind_arr == BodyKind.STATIC):
             self.static_version += 1
         return ids
@@ -298,17 +273,7 @@ class World:
         for r in self.mesh_index[rows]:
             if r >= 0:
                 self.meshes[r] = None
-        self._row_of_id[ids] = -1
-        keep = np.ones(self.count, dtype=bool)
-        keep[rows] = False
-        # Fill holes below the new count with the surviving rows above it, in order.
-        new_count = self.count - rows.shape[0]
-        holes = np.sort(rows[rows < new_count])
-        movers = np.nonzero(keep[new_count:])[0] + new_count
-        for col in self._cols.values():
-            col[holes] = col[movers]
-        self._row_of_id[self._cols["id"][holes]] = holes
-        self.count = new_count
+        self.table.remove(rows)  # every group registered on the table alike
         self.names = {k: v for k, v in self.names.items() if v in self}
 
     # ------------------------------------------------------------------ driving
