@@ -47,6 +47,7 @@ from dve.protocol.logs import RateLimitedLog, configure
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
 from dve.server.control import ControlHandler
+from dve.server.pipeline import run_tick
 
 TICK_HZ = 30.0
 ENTITIES = 10_000
@@ -116,7 +117,8 @@ def server_alone(entities: int, clients: int, ticks: int, seed: int = 6,
         session = ClientSession(f"b{i}", True, True)
         session.join_datagram()
         address = ("127.0.0.1", 20000 + i)
-        session.accept_welcome(server.join(session.nonce, f"b{i}", address, True, True, 0.0), 0.0)
+        welcome = server.clients.join(session.nonce, f"b{i}", address, True, True, 0.0)
+        session.accept_welcome(welcome, 0.0)
         bots.append((session, address))
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
@@ -146,7 +148,7 @@ def server_alone(entities: int, clients: int, ticks: int, seed: int = 6,
             started = time.process_time()
             for datagram, address in inbound:
                 handler.handle(datagram, address, now)
-            outbox = server.tick()
+            outbox = run_tick(server)
             target = sink.getsockname()
             for datagrams in ([outbox.events] + [d for _, d, _ in outbox.multicast]
                               + [d for _, d in outbox.unicast]):

@@ -41,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dve.client.sessions.replay import Replayer, ReplayOptions
+from dve.client.sessions.replay_cli import ReplayOptions
+from dve.client.sessions.replay_schedule import Replayer
 from dve.protocol.batch import ESPDU_SIZE, EntityStateBatch, encode_entity_states
 from dve.protocol.extension import GroupPlan
 from dve.protocol.session_file import (

@@ -4,9 +4,10 @@ Each case builds an in-process :class:`dve.server.app.Server` over a world of mo
 (zero gravity, so they keep moving; 2 % get a random velocity kick every tick, so dead
 reckoning has real work, with the server's default adaptive algorithm choice on), adds the
 subscribers as joined relay clients (their avatars are interest-management subscribers and
-get their relevant entities by unicast), and times whole
-ticks: intents, physics, collision events, the dead-reckoning publisher, interest management,
-batch encoding, bundling — and the sends, through a real UDP socket to a local sink.
+get their relevant entities by unicast), and times whole ticks through the daemon's own
+entry point, :func:`dve.server.pipeline.run_tick`: intents, physics, collision events, the
+dead-reckoning publisher, interest management, batch encoding, bundling — and the sends,
+through a real UDP socket to a local sink. Physics time is the pipeline's ``step`` stage.
 
 Peer in the same run: the same pipeline publishing every entity every tick (no dead
 reckoning, the "send everything" baseline of game netcode): the PDU ratio is what dead
@@ -34,10 +35,11 @@ from server_haptic import describe as describe_haptic
 from server_haptic import haptic_metrics, measure_haptic
 from server_idle import describe, idle_metrics, measure_idle
 
-from dve.server import app as server_app
 from dve.server.app import Server
 from dve.server.config import ServerSettings
-from dve.sim import LoadedWorld, StepResult, World, sphere, step
+from dve.server.outbound import Outbox
+from dve.server.pipeline import run_tick
+from dve.sim import LoadedWorld, World, sphere
 
 TICK_HZ = 60.0
 BUDGET_MS = 1000.0 / TICK_HZ
@@ -70,23 +72,11 @@ def moving_world(n: int, seed: int) -> LoadedWorld:
     return LoadedWorld(world, f"bench-{n}", "<bench>")
 
 
-class _TimedStep:
-    """Wraps sim.step to separate physics time from the server's own work."""
-
-    def __init__(self) -> None:
-        self.spent = 0.0
-
-    def __call__(self, world: World, dt: float) -> StepResult:
-        started = time.perf_counter()
-        result = step(world, dt)
-        self.spent += time.perf_counter() - started
-        return result
-
-
-def _send_all(sender: socket.socket, target: tuple[str, int], datagrams: list[bytes]) -> None:
-    for datagram in datagrams:
-        with contextlib.suppress(BlockingIOError):  # the sink never reads: the kernel drops
-            sender.sendto(datagram, target)
+def _send_all(sender: socket.socket, target: tuple[str, int], outbox: Outbox) -> None:
+    for datagrams in [d for _, d, _ in outbox.multicast] + [d for _, d in outbox.unicast]:
+        for datagram in datagrams:
+            with contextlib.suppress(BlockingIOError):  # the sink never reads: the kernel drops
+                sender.sendto(datagram, target)
 
 
 def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: bool = True,
@@ -102,7 +92,7 @@ def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: b
     rng = np.random.default_rng(seed + 1)
     side = SPACING_M * np.sqrt(n)
     for i in range(subscribers):
-        server.join(i, f"s{i}", ("127.0.0.1", 40000 + i), True, False, 0.0)
+        server.clients.join(i, f"s{i}", ("127.0.0.1", 40000 + i), True, False, 0.0)
     if subscribers:  # spread the avatars over the field instead of the spawn row
         rows = server.world.rows(server.avatars.body)
         server.world.position[rows, :2] = rng.uniform(-side / 2, side / 2, (subscribers, 2))
@@ -112,28 +102,23 @@ def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: b
     target = sink.getsockname()
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender.setblocking(False)
-    timed = _TimedStep()
-    server_app.step = timed
     totals, physics, pdus = [], [], 0
     dynamic = np.flatnonzero(server.world.kind == 1)
     try:
         for tick in range(ticks + 10):
             kick = rng.choice(dynamic, max(1, int(KICK_FRACTION * len(dynamic))), replace=False)
             server.world.linear_velocity[kick, :2] += rng.normal(0, 1.0, (len(kick), 2))
-            timed.spent = 0.0
             started = time.perf_counter()
-            outbox = server.tick()
-            sent = sum(count for _, _, count in outbox.multicast)
-            for datagrams in [d for _, d, _ in outbox.multicast] + [d for _, d in outbox.unicast]:
-                _send_all(sender, target, datagrams)
-            sent += sum(len(d) // 144 for _, ds in outbox.unicast for d in ds)
+            out = run_tick(server, send=lambda part: _send_all(sender, target, part))
             elapsed = time.perf_counter() - started
+            # multicast PDUs, and the Entity State PDUs relayed by unicast
+            sent = (sum(count for _, _, count in out.multicast)
+                    + out.answers.kinds["EntityStatePdu"] + out.published.kinds["EntityStatePdu"])
             if tick >= 10:  # the first ticks publish everything once (creation)
                 totals.append(elapsed)
-                physics.append(timed.spent)
+                physics.append(out.timings.seconds["step"])
                 pdus += sent
     finally:
-        server_app.step = step
         sink.close()
         sender.close()
     return np.array(totals), np.array(physics), pdus

@@ -1,7 +1,7 @@
 """One haptic client against the idle server: what ``dve haptic`` costs the server's tick.
 
 Two servers on the default world, ticked in turn (so both see the same load on the
-machine), whole :meth:`dve.server.app.Server.tick` calls timed over the same window as the
+machine), whole :func:`dve.server.pipeline.run_tick` calls timed over the same window as the
 idle server of ``server_idle.py`` (the first ``IDLE_WINDOW_S`` after the world is loaded,
 skipping its first second):
 
@@ -29,6 +29,7 @@ from dve.client.devices.haptic_main import pick_crate
 from dve.protocol.codec import decode
 from dve.protocol.extension import HapticStatePdu
 from dve.server.app import Server
+from dve.server.pipeline import run_tick
 
 RATIO_TARGET = 1.3
 PUBLISH_RATE = HapticSettings().publish_rate
@@ -49,7 +50,7 @@ class _HapticClient:
 
     def __init__(self, server: Server) -> None:
         self.server = server
-        server.join(1, "haptic", ("127.0.0.1", 40000), True, True, 0.0)
+        server.clients.join(1, "haptic", ("127.0.0.1", 40000), True, True, 0.0)
         self.session = next(iter(server.sessions))
         self.entity = server.table.entity_id(self.session.avatar)
         crate = pick_crate(server.loaded)
@@ -74,13 +75,13 @@ class _HapticClient:
         started = time.perf_counter()
         for datagram in datagrams:
             server.haptic_state(self.session, decode(datagram))
-        outbox = server.tick()
-        return time.perf_counter() - started, outbox.kinds["ForceFeedbackPdu"]
+        answers = run_tick(server).answers  # ForceFeedback is an answer, sent at once
+        return time.perf_counter() - started, answers.kinds["ForceFeedbackPdu"]
 
 
 def _timed_tick(server: Server) -> float:
     started = time.perf_counter()
-    server.tick()
+    run_tick(server)
     return time.perf_counter() - started
 
 
@@ -91,7 +92,7 @@ def measure_haptic(window_s: float = IDLE_WINDOW_S) -> HapticResult:
     idle = idle_server()
     client = _HapticClient(idle_server())
     for _ in range(WARMUP_TICKS):
-        idle.tick()
+        run_tick(idle)
         client.tick()
     idle_s, haptic_s = np.empty(ticks), np.empty(ticks)
     feedbacks = pushed = 0

@@ -1,6 +1,6 @@
 """The idle server: the default world with no clients, as ``dve server`` runs it.
 
-Two measurements of whole :meth:`dve.server.app.Server.tick` calls (physics, dead reckoning,
+Two measurements of whole :func:`dve.server.pipeline.run_tick` calls (physics, dead reckoning,
 interest management, encoding; no sockets, there is nobody to send to):
 
 * ``idle``: the first minute after the world is loaded (skipping the first second, whose
@@ -24,6 +24,7 @@ import numpy as np
 
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
+from dve.server.pipeline import run_tick
 from dve.sim import BodyKind
 
 TICK_HZ = 60.0
@@ -56,12 +57,12 @@ def all_asleep(server: Server) -> bool:
 
 
 def timed_ticks(server: Server, ticks: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seconds each of ``ticks`` calls of ``server.tick()`` took, and whether some dynamic
+    """Seconds each of ``ticks`` calls of ``run_tick(server)`` took, and whether some dynamic
     body was awake after it."""
     out, awake = np.empty(ticks), np.empty(ticks, bool)
     for k in range(ticks):
         started = time.perf_counter()
-        server.tick()
+        run_tick(server)
         out[k] = time.perf_counter() - started
         awake[k] = not all_asleep(server)
     return out, awake
@@ -73,7 +74,7 @@ def settle(server: Server, limit_s: float = SETTLE_LIMIT_S) -> float:
     for _ in range(int(limit_s * TICK_HZ)):
         if all_asleep(server):
             return server.world.time
-        server.tick()
+        run_tick(server)
     return server.world.time if all_asleep(server) else float("inf")
 
 

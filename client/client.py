@@ -91,10 +91,8 @@ class Client:
         self._groups = GroupSockets(self.config.interface, self._listen,
                                     kernel_stamps=self.config.kernel_stamps)
         self._tasks: set[asyncio.Task[None]] = set()
-        self._welcomed: asyncio.Future[WelcomePdu] | None = None
         self._joining: JoinAttempt | None = None
         self._busy: asyncio.Task[None] | None = None  # a rejoin or a re-sync in progress
-        self._next_heartbeat = 0.0
         self.last_stop_reason = ""
         self.world: LocalWorld | None = None
         self._world_hash = ""
@@ -238,7 +236,6 @@ class Client:
         started = self.clock()
         address = self.config.control_address
         self._joining = JoinAttempt(self.session)
-        self._welcomed = self._joining.welcomed
         welcome = await self._joining.run(lambda datagram: control.send([datagram], address),
                                           address, timeout, self.config.join_retry, self.clock,
                                           None if timeout is not None
@@ -257,7 +254,6 @@ class Client:
         self.membership = CellMembership(welcome.group_plan, self.config.view_radius,
                                          self.config.margin_cells, self.world.building)
         self.probe.stop()
-        self._next_heartbeat = self.clock()
         try:
             if self.session.multicast:
                 await self._join_group(self.config.session_group, self.config.session_port)
@@ -424,11 +420,7 @@ class Client:
             self._on_control(pdu, now)
 
     def _on_control(self, pdu: AnyPdu, now: float) -> None:
-        if isinstance(pdu, WelcomePdu):
-            if (self.session.accept_welcome(pdu, now) and self._welcomed is not None
-                    and not self._welcomed.done()):
-                self._welcomed.set_result(pdu)
-        elif isinstance(pdu, JoinChallengePdu):
+        if isinstance(pdu, WelcomePdu | JoinChallengePdu):
             if self._joining is not None:
                 self._joining.take(pdu, now)
         elif isinstance(pdu, HeartbeatPdu):
@@ -474,10 +466,11 @@ class Client:
             if not self.session.joined:
                 continue
             now = self.clock()
-            if now >= self._next_heartbeat:  # also during a slow late join or resync, or
-                # the server drops the session before its snapshot has arrived
-                self._next_heartbeat = now + self._require_welcome().heartbeat_interval
-                await self._send_raw(self.session.heartbeat_datagram(now))
+            # due also during a slow late join or resync, or the server drops the session
+            # before its snapshot has arrived
+            heartbeat = self.session.heartbeat_datagram_due(now)
+            if heartbeat is not None:
+                await self._send_raw(heartbeat)
             if self._busy is not None and not self._busy.done():
                 continue
             try:

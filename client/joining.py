@@ -3,20 +3,24 @@
 Shared by every process that joins (the client, the recorder): the receive loop that owns
 the control socket hands each Welcome and JoinChallenge to :meth:`JoinAttempt.take`, and
 :meth:`JoinAttempt.run` sends the Join (the challenge's answer at once when one came) until
-a Welcome arrives or the time-out passes. See docs/SESSION_PROTOCOL.md, "Session".
+a Welcome arrives or the time-out passes. The rules (which answer counts, when to resend,
+when to give up) are the protocol's session machine's
+(:class:`~dve.protocol.session.client.ClientSession`,
+:class:`~dve.protocol.session.client.JoinRetry`); this module only waits on the socket's
+answers. See docs/SESSION_PROTOCOL.md, "Session".
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 from collections.abc import Awaitable, Callable
 
 from dve.client.errors import ServerTimeout
 from dve.client.session import Session
 from dve.protocol.codec import AnyPdu
 from dve.protocol.extension import JoinChallengePdu, WelcomePdu
+from dve.protocol.session.client import JoinRetry, SendJoin, Welcomed
 from dve.protocol.transport import Address, TransportError
 
 
@@ -31,17 +35,15 @@ class JoinAttempt:
 
     def take(self, pdu: AnyPdu, now: float) -> bool:
         """Digest a control PDU: True if it was this Join's Welcome or challenge."""
-        if isinstance(pdu, WelcomePdu):
-            if not self.session.accept_welcome(pdu, now):
-                return False
+        if not isinstance(pdu, WelcomePdu | JoinChallengePdu):
+            return False
+        event = self.session.receive(pdu, now)
+        if isinstance(event, Welcomed):
             if not self.welcomed.done():
-                self.welcomed.set_result(pdu)
+                self.welcomed.set_result(event.welcome)
             return True
-        if isinstance(pdu, JoinChallengePdu):
-            answer = self.session.answer_challenge(pdu)
-            if answer is None:
-                return False
-            self.datagram = answer
+        if isinstance(event, SendJoin):
+            self.datagram = event.datagram
             self._answered.set()
             return True
         return False
@@ -50,24 +52,24 @@ class JoinAttempt:
                   timeout: float | None, retry: float, clock: Callable[[], float],
                   backoff_max: float | None = None) -> WelcomePdu:
         """Send until welcomed; raises :class:`ServerTimeout` naming ``address`` after
-        ``timeout`` (None: never). With ``backoff_max`` each unanswered send waits twice
-        as long as the one before, up to ``backoff_max`` (a rejoin that may wait long for a
-        restarted server, without hammering its port meanwhile)."""
-        deadline = math.inf if timeout is None else clock() + timeout
-        wait = retry
+        ``timeout`` (None: never), retrying as :class:`JoinRetry` says."""
+        schedule = JoinRetry(clock(), timeout, retry, backoff_max)
         while not self.welcomed.done():
-            left = deadline - clock()
-            if left <= 0:
+            now = clock()
+            if schedule.expired(now):
                 raise ServerTimeout("Welcome", address, timeout)
-            self._answered.clear()
-            with contextlib.suppress(TransportError):  # ICMP refusals while the server is away
-                await send(self.datagram)
+            if schedule.due(now):
+                schedule.sent(now)
+                self._answered.clear()
+                with contextlib.suppress(TransportError):  # ICMP refusals, server away
+                    await send(self.datagram)
             answered = asyncio.ensure_future(self._answered.wait())
             try:
-                await asyncio.wait((self.welcomed, answered), timeout=min(wait, left),
+                await asyncio.wait((self.welcomed, answered),
+                                   timeout=max(0.0, schedule.wake_at() - clock()),
                                    return_when=asyncio.FIRST_COMPLETED)
             finally:
                 answered.cancel()
-            if backoff_max is not None and not self._answered.is_set():
-                wait = min(backoff_max, 2 * wait)
+            if self._answered.is_set():
+                schedule.answered(clock())
         return self.welcomed.result()

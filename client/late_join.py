@@ -3,8 +3,8 @@
 Framing (docs/SESSION_PROTOCOL.md, "Late join"): 4-byte big-endian length, then the
 payload. The client sends one frame holding its request (the session token; with a shared
 secret the token signed with a fresh counter, ``Session.snapshot_request``); the server
-answers with a header frame, frames of back-to-back 144-byte Entity State PDUs and an empty
-frame (the format: :mod:`dve.protocol.session.late_join`).
+answers with a header frame, frames of back-to-back Entity State PDUs (a tracked avatar's
+with its head) and an empty frame (the format: :mod:`dve.protocol.session.late_join`).
 The parsing is sans-I/O (:class:`SnapshotAssembler`); :func:`fetch_snapshot` does the I/O.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from dve.client.errors import ServerTimeout, SnapshotError
 from dve.client.receiver import concat_batches
-from dve.protocol.batch import EntityStateBatch, decode_entity_states
+from dve.protocol.batch import EntityStateBatch, decode_entity_state_block
 from dve.protocol.errors import ProtocolError
 from dve.protocol.frames import FRAME_LENGTH, frame
 from dve.protocol.session.late_join import LateJoinAssembler, LateJoinFrameError
@@ -69,7 +69,7 @@ class SnapshotAssembler:
             raise SnapshotError(str(exc)) from exc
         if self.frames.blocks and len(self.blocks) < len(self.frames.blocks):
             try:
-                self.blocks.append(decode_entity_states(self.frames.blocks[-1]))
+                self.blocks.append(decode_entity_state_block(self.frames.blocks[-1]))
             except ProtocolError as exc:
                 raise SnapshotError(f"bad Entity State in snapshot: {exc}") from exc
 

@@ -7,6 +7,10 @@ reporting is on, the mouse as xterm's SGR 1006 reports ``ESC [ < b ; column ; ro
 mid-sequence, so :class:`TerminalParser` keeps the unfinished tail for the next bytes.
 :func:`terminal_input` puts the terminal in that mode for a ``with`` body and always
 restores it, whatever the body raises.
+
+This is the one key reader: the console's avatar keys and its q, the haptic tool's keys and
+mouse, and a replay's transport keys each give :class:`KeyReader` their own key map (a
+callback per event) instead of reading and matching the terminal's bytes themselves.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import asyncio
 import contextlib
 import os
 import re
+import sys
 import termios
 import tty
 from collections.abc import Callable, Iterator
@@ -33,6 +38,9 @@ _SGR_MOUSE = re.compile(rb"<(\d+);(\d+);(\d+)([Mm])")
 _CSI_END = re.compile(rb"[\x40-\x7e]")
 _MODIFIERS = re.compile(rb"1;\d+")
 MOTION, WHEEL = 32, 64
+#: Keys that quit every terminal program of dve (Ctrl-C arrives as a byte only where the
+#: terminal does not turn it into SIGINT).
+QUIT_KEYS = frozenset({"q", "\x03"})
 
 
 @dataclass(frozen=True)
@@ -139,3 +147,24 @@ def terminal_input(fd: int, on_bytes: Callable[[bytes], None], mouse: bool = Tru
             with contextlib.suppress(OSError):  # a closed terminal has nothing to reset
                 os.write(out, MOUSE_OFF)
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+class KeyReader:
+    """The terminal's bytes, parsed, to one consumer's ``on_event`` (its key map).
+
+    :meth:`feed` takes bytes (the terminal's reads, or a test's), so a reader can be driven
+    without a terminal; :meth:`attached` reads stdin for a ``with`` body.
+    """
+
+    def __init__(self, on_event: Callable[[InputEvent], None]) -> None:
+        self.parser = TerminalParser()
+        self.on_event = on_event
+
+    def feed(self, data: bytes) -> None:
+        for event in self.parser.feed(data):
+            self.on_event(event)
+
+    def attached(self, fd: int | None = None,
+                 mouse: bool = False) -> contextlib.AbstractContextManager[None]:
+        """Read the terminal on ``fd`` (stdin by default) while the ``with`` body runs."""
+        return terminal_input(sys.stdin.fileno() if fd is None else fd, self.feed, mouse)

@@ -167,15 +167,14 @@ def replay_command(source: str, speed: str, start: str | None, to: tuple[str, ..
     Keys (on a terminal): space pauses/resumes, arrows seek 10 s, + and - change speed,
     q quits. Clients joining the replay get the world as it is at the replay position.
     """
-    from dve.client.sessions.replay import (
-        ReplayError,
+    from dve.client.sessions.replay import run_replay
+    from dve.client.sessions.replay_cli import (
         ReplayOptions,
         is_destination,
-        open_source,
         parse_speed,
         parse_time,
-        run_replay,
     )
+    from dve.client.sessions.replay_sources import ReplayError, open_source
 
     destinations = [t for t in to if is_destination(t)]
     ends = [t for t in to if not is_destination(t)] + ([until] if until else [])

@@ -5,9 +5,12 @@ columns into wire bytes (and back) without a Python loop per entity, which is wh
 the server publish ten thousand entities a tick. Its bytes are identical to the scalar
 codec's (property-tested). An avatar's head travels as two Articulated Part records
 (elevation and rotation, §6.2.94.2) behind its PDU, which is then 176 bytes: such rows are
-encoded here too, and :func:`entity_state_offsets` says where each PDU starts. Decoding
-takes 144-byte PDUs only; those with variable parameter records go through the scalar
-codec (:func:`~dve.protocol.records.head_articulation` reads a head from them).
+encoded here too, and :func:`entity_state_offsets` says where each PDU starts.
+:func:`decode_entity_states` takes 144-byte PDUs only (a datagram's PDUs with variable
+parameter records go through the scalar codec, whose
+:func:`~dve.protocol.records.head_articulation` reads a head from them);
+:func:`decode_entity_state_block` takes a block of PDUs of any size (a late-join answer's),
+finding where each starts from the variable parameter counts, all at once.
 """
 
 from __future__ import annotations
@@ -84,6 +87,9 @@ assert PARAMETER_SIZE == 16
 #: A head is two records, elevation then rotation (its azimuth is the body's heading).
 HEAD_PARAMETERS = (HEAD_ELEVATION, HEAD_ROTATION)
 HEAD_SIZE = len(HEAD_PARAMETERS) * PARAMETER_SIZE
+#: Where an Entity State holds its count of Variable Parameter records (§7.2.2): its size is
+#: ``ESPDU_SIZE + PARAMETER_SIZE * count``.
+VP_COUNT_OFFSET = 19
 _PLAN = WordPlan(ESPDU_DTYPE)
 _ENTITY_TYPE_MAX = np.array([np.iinfo(np.dtype(code)).max for _, code in _ENTITY_TYPE], np.uint16)
 
@@ -250,12 +256,7 @@ def encode_entity_states(batch: EntityStateBatch) -> bytearray:
 def _append_heads(block: bytearray, batch: EntityStateBatch, rows: np.ndarray) -> bytearray:
     """Put each headed row's records after its 144 bytes. The rows between two heads stay
     one contiguous run, so the copies are one per head (per tracked avatar), not per row."""
-    records = np.zeros((len(rows), len(HEAD_PARAMETERS)), ARTICULATED_PART_DTYPE)
-    records["record_type"] = ARTICULATED_PART
-    records["change_indicator"] = np.asarray(batch.head_change)[rows, None]
-    records["parameter_type"] = HEAD_PARAMETERS
-    records["value"] = np.asarray(batch.head)[rows]
-    tails = records.view(np.uint8).reshape(len(rows), HEAD_SIZE)
+    tails = head_parameters(np.asarray(batch.head)[rows], np.asarray(batch.head_change)[rows])
     out = uninitialized_bytearray(len(block) + len(rows) * HEAD_SIZE)  # all written below
     view = memoryview(out)
     source = memoryview(block)
@@ -268,6 +269,17 @@ def _append_heads(block: bytearray, batch: EntityStateBatch, rows: np.ndarray) -
     at = start + len(rows) * HEAD_SIZE
     view[at:] = source[start:]
     return out
+
+
+def head_parameters(head: np.ndarray, change: np.ndarray) -> np.ndarray:
+    """(h, HEAD_SIZE) bytes: each head's two Articulated Part records, as a PDU carries them
+    after its 144 bytes (``head`` (h, 2) elevation and rotation, ``change`` (h,))."""
+    records = np.zeros((len(head), len(HEAD_PARAMETERS)), ARTICULATED_PART_DTYPE)
+    records["record_type"] = ARTICULATED_PART
+    records["change_indicator"] = np.asarray(change)[:, None]
+    records["parameter_type"] = HEAD_PARAMETERS
+    records["value"] = head
+    return records.view(np.uint8).reshape(len(head), HEAD_SIZE)
 
 
 def entity_state_offsets(batch: EntityStateBatch) -> np.ndarray:
@@ -341,6 +353,88 @@ def decode_entity_states(block: bytes | memoryview) -> EntityStateBatch:
     n = len(cols["timestamp"])
     cols["dr_other_parameters"] = cols["dr_other_parameters"].view(np.uint8).reshape(n, 15)
     return EntityStateBatch(**cols)
+
+
+def entity_state_sizes(payload: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The size of the Entity State PDU at each start as its variable parameter count says
+    (int64): what its Length field must hold."""
+    return ESPDU_SIZE + PARAMETER_SIZE * payload[starts + VP_COUNT_OFFSET].astype(np.int64)
+
+
+def read_heads(payload: np.ndarray, starts: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The heads of the (whole, size-checked) Entity State PDUs at ``starts``: has_head (m,),
+    head (m, 2) float32 and change indicator (m,), read as
+    :func:`~dve.protocol.records.head_articulation` reads them (other records are left
+    alone, a missing metric is 0). One pass per record position, not per PDU."""
+    counts = payload[starts + VP_COUNT_OFFSET].astype(np.int64)
+    has = np.zeros(len(starts), bool)
+    head = np.zeros((len(starts), 2), np.float32)
+    change = np.zeros(len(starts), np.uint8)
+    for slot in range(int(counts.max(initial=0))):
+        rows = np.flatnonzero(counts > slot)
+        at = starts[rows] + ESPDU_SIZE + slot * PARAMETER_SIZE
+        records = np.ascontiguousarray(payload[at[:, None] + np.arange(PARAMETER_SIZE)])
+        records = records.view(ARTICULATED_PART_DTYPE)[:, 0]
+        for metric, parameter_type in enumerate(HEAD_PARAMETERS):
+            hit = ((records["record_type"] == ARTICULATED_PART) & (records["attached_to"] == 0)
+                   & (records["parameter_type"] == parameter_type))
+            head[rows[hit], metric] = records["value"][hit]
+            change[rows[hit]] = records["change_indicator"][hit]
+            has[rows[hit]] = True
+    return has, head, change
+
+
+def entity_state_block_offsets(block: bytes | memoryview) -> np.ndarray:
+    """Where each PDU of back-to-back Entity States of any size starts, then the block's
+    end (like :func:`entity_state_offsets`); LengthMismatch when they do not tile it.
+
+    Every size is a whole number of 16-byte granules, so PDUs start on granules, and the
+    next start follows from a granule's count byte: the starts are the path from granule 0,
+    found by pointer doubling (log2 of the granules numpy passes, never a step per PDU).
+    """
+    data = np.frombuffer(block, np.uint8)
+    size = len(data)
+    if size % ESPDU_SIZE == 0 and not data[VP_COUNT_OFFSET::ESPDU_SIZE].any():
+        return np.arange(0, size + 1, ESPDU_SIZE)  # no PDU has records: the usual block
+    if size % PARAMETER_SIZE:
+        raise LengthMismatch(f"{size} bytes is not a whole number of 16-byte granules")
+    granules = size // PARAMETER_SIZE
+    end, beyond = granules, granules + 1
+    here = np.arange(granules)
+    whole = here * PARAMETER_SIZE + ESPDU_SIZE <= size
+    step = np.full(granules, beyond)
+    step[whole] = np.minimum(
+        here[whole] + entity_state_sizes(data, here[whole] * PARAMETER_SIZE) // PARAMETER_SIZE,
+        beyond)
+    jump = np.concatenate((step, [end, beyond]))
+    reached = np.zeros(granules + 2, bool)
+    reached[0] = True
+    for _ in range(granules.bit_length() + 1):
+        reached[jump[reached]] = True
+        jump = jump[jump]
+    if reached[beyond] or not reached[end]:
+        raise LengthMismatch(f"{size} bytes are not whole Entity State PDUs")
+    return np.flatnonzero(reached[: end + 1]) * PARAMETER_SIZE
+
+
+def decode_entity_state_block(block: bytes | memoryview) -> EntityStateBatch:
+    """Struct-of-arrays from back-to-back Entity State PDUs of any size (a tracked avatar's
+    carries its head): every PDU checked at once, heads read into the head columns."""
+    offsets = entity_state_block_offsets(block)
+    if (np.diff(offsets) == ESPDU_SIZE).all():
+        return decode_entity_states(block)
+    data = np.frombuffer(block, np.uint8)
+    starts = offsets[:-1]
+    fixed = data[starts[:, None] + np.arange(ESPDU_SIZE)]
+    if ((fixed[:, 8].astype(np.int64) << 8 | fixed[:, 9]) != np.diff(offsets)).any():
+        raise LengthMismatch("an Entity State's Length field contradicts its records")
+    has, head, change = read_heads(data, starts)
+    fixed[:, 8:10] = ESPDU_SIZE >> 8, ESPDU_SIZE & 0xFF  # the 144 bytes, checked as such
+    fixed[:, VP_COUNT_OFFSET] = 0
+    batch = decode_entity_states(fixed.tobytes())
+    batch.has_head, batch.head, batch.head_change = has, head, change
+    return batch
 
 
 def _check_block(block: bytes | memoryview, cols: dict[str, np.ndarray]) -> None:

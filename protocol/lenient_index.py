@@ -1,6 +1,6 @@
 """The PDU index of a record chunk, read leniently (:mod:`.lenient`): for the capture tools.
 
-:func:`~.session_file.index_pdus` walks every datagram's length fields at once and leaves
+:func:`~.session_file.index.index_pdus` walks every datagram's length fields at once and leaves
 out a datagram whose lengths do not add up. ``dve inspect``, ``dve export`` and
 ``dve replay`` read other software's captures, so they take this index instead: the
 datagrams the strict walk could not frame, and those holding a PDU whose Length field its
@@ -14,16 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from dve.protocol.batch import ESPDU_SIZE
+from dve.protocol.batch import entity_state_sizes
 from dve.protocol.errors import ProtocolError
 from dve.protocol.header import PduType
 from dve.protocol.lenient import Leniency, read_dis
 from dve.protocol.pdus import STANDARD_PDUS
-from dve.protocol.session_file import PduIndex, RecordChunk, index_pdus
-
-#: An Entity State's count of 16-byte Variable Parameter records (§7.2.2).
-_VP_COUNT_OFFSET = 19
-_VP_SIZE = 16
+from dve.protocol.session_file.format import RecordChunk
+from dve.protocol.session_file.index import PduIndex, in_payload_order, index_pdus
 
 
 def _layout_sizes() -> np.ndarray:
@@ -49,8 +46,7 @@ def lenient_index(chunk: RecordChunk, leniency: Leniency,
     types = pdus.types(payload)
     size = _SIZES[types]
     state = types == PduType.ENTITY_STATE
-    counts = payload[pdus.start[state] + _VP_COUNT_OFFSET].astype(np.int64)
-    size[state] = ESPDU_SIZE + _VP_SIZE * counts
+    size[state] = entity_state_sizes(payload, pdus.start[state])
     suspect[pdus.record[(size == 0) | ((size > 0) & (size != pdus.length))]] = True
     redo = np.flatnonzero(suspect)
     if not len(redo):
@@ -67,7 +63,4 @@ def lenient_index(chunk: RecordChunk, leniency: Leniency,
             records.append(np.full(len(good), record, np.int64))
             starts.append(int(begins[record]) + np.array([p.offset for p in good], np.int64))
             lengths.append(np.array([p.size for p in good], np.int64))
-    record = np.concatenate(records)
-    start = np.concatenate(starts)
-    order = np.argsort(start, kind="stable")  # payload order is record order
-    return PduIndex(record[order], start[order], np.concatenate(lengths)[order], valid)
+    return in_payload_order(records, starts, lengths, valid)

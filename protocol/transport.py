@@ -4,6 +4,10 @@ DIS traffic is UDP multicast (port 3000 by convention); a receiver joins the gro
 it is interested in, a sender writes bundled datagrams to a group. Unicast UDP is
 here too, for the few replies that go to one host.
 
+Both ends of a session also share the server's side of it here: the control port's fair,
+bounded datagram reader (:class:`ControlPort`) and the late-join TCP stream's transport
+(:class:`LateJoinService`), used by the server and by a replay's stand-in server alike.
+
 Why plain ``loop.create_datagram_endpoint(sock=...)`` and not asyncio-dgram: multicast
 needs socket options set *before* ``bind`` (SO_REUSEADDR/SO_REUSEPORT, SO_RCVBUF) and
 membership changes on the live socket (IP_ADD/DROP_MEMBERSHIP), so we build the socket
@@ -36,10 +40,14 @@ import socket
 import struct
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
+
+from dve.protocol.fair_queue import FairQueue
+from dve.protocol.frames import FRAME_LENGTH
+from dve.protocol.late_join_request import SnapshotRequestError
 
 #: A socket address as asyncio reports it: (IPv4 address, port).
 Address = tuple[str, int]
@@ -597,6 +605,158 @@ class UdpEndpoint(_Endpoint):
         return await self._send_to(datagrams, (check_interface(host), _check_port(port)))
 
 
+# ------------------------------------------------------------------ the control port
+# Datagrams go straight from the loop's callback into a bounded queue that the reader
+# drains, with no coroutine switch per datagram. The queue is fair between sources
+# (:class:`dve.protocol.fair_queue.FairQueue`): one flooding sender cannot delay the
+# others' heartbeats. ``UdpEndpoint.recv`` costs one await per datagram, which under a
+# flood of 30,000 datagrams a second is a third of a core spent before any datagram is
+# even looked at. The kernel's socket buffer is a single FIFO too, and the loop reads
+# only a few dozen datagrams from it per turn: behind a tick that runs late, a flood
+# fills it (megabytes) and everyone's datagrams wait there, or are dropped, in arrival
+# order. So before each drain the server's tick empties the buffer into the fair queue
+# (:meth:`ControlPort.pull`). The server and a replay's stand-in server both serve on it.
+
+#: Datagrams one source may have waiting (a quarter of the default inbox: a burst that
+#: its session's rate limit refuses is still read and counted there), and sources with
+#: datagrams waiting at once (well above ``max_clients`` plus joiners).
+PER_SOURCE_LIMIT = 4096
+MAX_SOURCES = 2048
+#: Bytes read per datagram: anything larger is truncated and refused later as oversize.
+_RECV_SIZE = 65535
+
+
+class _ControlQueue(asyncio.DatagramProtocol):
+    def __init__(self, limit: int) -> None:
+        self.items = FairQueue(limit, min(limit, PER_SOURCE_LIMIT), MAX_SOURCES)
+        self.errors = 0
+        self.closed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.items.append((data, addr))
+
+    def error_received(self, exc: Exception) -> None:
+        self.errors += 1  # e.g. ICMP port unreachable after a reply to a vanished client
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.closed.done():
+            self.closed.set_result(None)
+
+
+class ControlPort:
+    """Bound UDP socket: ``items`` holds what arrived, ``popleft`` taking one datagram per
+    source in turn; at most ``limit`` wait, the heaviest sender's oldest is dropped
+    (counted in ``dropped``, by reason in ``items.drops``)."""
+
+    def __init__(self, transport: asyncio.DatagramTransport, queue: _ControlQueue,
+                 sock: socket.socket) -> None:
+        self._transport = transport
+        self._queue = queue
+        self._sock = sock
+        self.items = queue.items
+        host, port = transport.get_extra_info("sockname")[:2]
+        self.local_address: Address = (host, port)
+
+    @classmethod
+    async def open(cls, port: int, host: str, recv_buffer: int, limit: int) -> ControlPort:
+        return await cls.on(open_unicast_socket(port, host, recv_buffer), limit)
+
+    @classmethod
+    async def on(cls, sock: socket.socket, limit: int) -> ControlPort:
+        """Serve on a UDP socket bound already (the server binds before it loads the
+        world); the port owns it from here, closed with it or on a failure."""
+        loop = asyncio.get_running_loop()
+        try:
+            transport, queue = await loop.create_datagram_endpoint(
+                lambda: _ControlQueue(limit), sock=sock)
+        except BaseException:
+            sock.close()
+            raise
+        return cls(transport, queue, sock)
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.items.dropped
+
+    @property
+    def errors(self) -> int:
+        return self._queue.errors
+
+    def pull(self, limit: int) -> int:
+        """Move up to ``limit`` datagrams from the kernel's buffer into :attr:`items` (the
+        loop's own reader shares the socket: whoever reads first gets a datagram)."""
+        recv, append = self._sock.recvfrom, self.items.append
+        for pulled in range(limit):
+            try:
+                data, addr = recv(_RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return pulled
+            except OSError:
+                self._queue.errors += 1  # a pending ICMP error, as error_received counts
+                return pulled
+            append((data, addr[:2]))
+        return limit
+
+    def send(self, datagrams: Iterable[bytes], address: Address) -> int:
+        """Queue datagrams to ``address`` (the loop writes them; never blocks the tick)."""
+        count = 0
+        for datagram in datagrams:
+            self._transport.sendto(datagram, address)
+            count += 1
+        return count
+
+    async def aclose(self) -> None:
+        self._transport.close()
+        await self._queue.closed
+
+
+# ------------------------------------------------------------------ the late-join stream
+#: The request frame's largest length (a token, or a token, counter and mac).
+MAX_REQUEST_FRAME = 256
+#: Each read of the request and the whole write of the answer must finish within this.
+REQUEST_TIMEOUT_S = 5.0
+
+
+@dataclass
+class LateJoinService:
+    """The TCP late-join stream (docs/SESSION_PROTOCOL.md): per connection, read one
+    length-prefixed request frame, hand it to ``build`` and write the frames it returns.
+
+    This is only the stream's transport (the request read, the answer written, the
+    time-outs); who may have a snapshot and what it holds is ``build``'s business, so the
+    server and a replay's stand-in server share it. ``build`` answers None for an unknown
+    token and raises :class:`SnapshotRequestError` for a request that does not
+    authenticate; every refusal is counted through ``on_reject`` by reason.
+    """
+
+    build: Callable[[bytes], list[bytes] | None]
+    on_reject: Callable[[str], None]
+
+    async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """One connection (``asyncio.start_server``'s callback); it is closed after."""
+        try:
+            length = FRAME_LENGTH.unpack(await asyncio.wait_for(reader.readexactly(4),
+                                                                REQUEST_TIMEOUT_S))[0]
+            if length > MAX_REQUEST_FRAME:
+                self.on_reject("snapshot_bad_request")
+                return
+            request = await asyncio.wait_for(reader.readexactly(length), REQUEST_TIMEOUT_S)
+            try:
+                frames = self.build(request)
+            except SnapshotRequestError as exc:
+                self.on_reject(exc.reason)
+                return
+            if frames is None:
+                self.on_reject("snapshot_unknown_token")
+                return
+            writer.writelines(frames)
+            await asyncio.wait_for(writer.drain(), REQUEST_TIMEOUT_S)
+        except (TimeoutError, asyncio.IncompleteReadError, ConnectionError):
+            self.on_reject("snapshot_connection")
+        finally:
+            writer.close()
+
+
 __all__ = [
     "DEFAULT_GROUP",
     "DEFAULT_INTERFACE",
@@ -605,7 +765,9 @@ __all__ = [
     "DIS_PORT",
     "LOCAL_SCOPE",
     "Address",
+    "ControlPort",
     "Datagram",
+    "LateJoinService",
     "MulticastConfig",
     "MulticastReceiver",
     "MulticastSender",

@@ -1,80 +1,41 @@
-"""The authoritative server's state and what happens to it: sessions, intents, events, ticks.
+"""The authoritative server's world and what happens to it: intents, events, the tick's parts.
 
-Sans-I/O: every method takes ``now`` and returns or queues datagrams in :class:`Outbox`;
-the daemon's tick loop owns the sockets and the clock. That keeps one tick a plain function
-call, which is what the benchmark and the unit tests drive.
+Sans-I/O: every method takes ``now`` and returns or queues datagrams in the
+:class:`~dve.server.outbound.Mailbox`; the daemon's tick loop owns the sockets and the clock.
+The tick itself is :mod:`.pipeline` (one entry point for the daemon, the tests and the
+benchmark); the sessions are :class:`~dve.server.session_service.SessionService`.
 """
 
 from __future__ import annotations
 
-import collections
 import hashlib
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from dve.interest_mgmt.building import Building, building_from_world
-from dve.protocol.batch import ESPDU_SIZE
 from dve.protocol.codec import AnyPdu
-from dve.protocol.enums import (
-    AcknowledgeFlag,
-    AcknowledgeResponseFlag,
-    CollisionType,
-    EntityKind,
-    StopFreezeReason,
-    TransferRole,
-)
-from dve.protocol.extension import (
-    GonePdu,
-    HapticStatePdu,
-    HeartbeatPdu,
-    NackPdu,
-    StatusReportPdu,
-    TrackerSensor,
-    TrackerStatePdu,
-    WelcomePdu,
-)
-from dve.protocol.header import PduHeader, dis_timestamp, with_timestamp
-from dve.protocol.late_join_request import SnapshotRequestError, parse_snapshot_request
-from dve.protocol.pdus import (
-    AcknowledgePdu,
-    CollisionPdu,
-    CreateEntityPdu,
-    EntityStatePdu,
-    RemoveEntityPdu,
-    SignalPdu,
-    StopFreezePdu,
-    TransferOwnershipPdu,
-)
+from dve.protocol.enums import CollisionType, EntityKind, StopFreezeReason
+from dve.protocol.extension import HapticStatePdu, StatusReportPdu, TrackerSensor, TrackerStatePdu
+from dve.protocol.header import PduHeader, dis_timestamp
+from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu, StopFreezePdu
 from dve.protocol.records import EntityId, EventId, Vector3Float
-from dve.protocol.session.auth import RateLimit, TokenBucket
+from dve.protocol.session.sessions import Session, SessionTable
 from dve.protocol.session_bodies import HAND_RADIUS
-from dve.protocol.transport import Address
 from dve.server.avatars import AvatarTable, heading
 from dve.server.config import ServerSettings
-from dve.server.entities import EntityLimitError, EntityTable, Identity, Thresholds
+from dve.server.entities import EntityTable, Identity, Thresholds
 from dve.server.group_keys import GroupKeySchedule
 from dve.server.haptic_tools import HapticTools
-from dve.server.late_join import late_join_frames
 from dve.server.metrics import ServerMetrics
+from dve.server.outbound import Mailbox, Outbox
 from dve.server.ownership import Ownership
-from dve.server.publishing import Outgoing, Publisher, group_plan, interest_config
+from dve.server.publishing import Publisher, interest_config
 from dve.server.reliability import SESSION_CHANNEL, EventChannel
-from dve.server.sessions import Session, SessionLimitError, SessionTable
-from dve.sim import (
-    BodyKind,
-    LoadedWorld,
-    StepResult,
-    load_default_world,
-    load_world,
-    sphere,
-    step,
-)
-from dve.sim.dead_reckoning.models import DRState
-from dve.sim.dead_reckoning.publisher import PublishDecision
-from dve.sim.orientation import euler_to_quat
+from dve.server.session_service import SessionService
+from dve.server.world_input import WORLD_LIMIT, check_within
+from dve.sim import BodyKind, LoadedWorld, load_default_world, load_world, sphere
 from dve.sim.physics.events import CollisionEvents
 
 #: Where avatars appear: rows of slots along the yard, one slot per site, further rows
@@ -88,69 +49,6 @@ SPAWN_ROWS = 64
 #: (a PDU holds at most 64 sensors; ``dve tracker`` numbers them from 0).
 HAND_SENSORS = (1, 2)
 TRACKER_SENSOR_IDS = range(64)
-#: Metres (or m/s) from the origin beyond which client input is refused, and the speed
-#: past which a body is removed (positions: the world's boundary, ``LoadedWorld.boundary``).
-WORLD_LIMIT = 1.0e5
-
-
-@dataclass
-class Outbox:
-    """Datagrams a tick produced: per multicast group, per unicast address, events."""
-
-    multicast: list[tuple[Address, list[bytes], int]] = field(default_factory=list)
-    unicast: list[tuple[Address, list[bytes]]] = field(default_factory=list)
-    events: list[bytes] = field(default_factory=list)
-    #: PDUs queued outside ``multicast`` by type (events, replies, relayed), for the metrics
-    kinds: collections.Counter[str] = field(default_factory=collections.Counter)
-    #: The DIS timestamp given to replies built without one (the extension PDUs)
-    timestamp: int = 0
-
-    def reply(self, address: Address, *pdus: AnyPdu) -> None:
-        self.unicast.append((address, [b"".join(self._stamped(p) for p in pdus)]))
-        self.kinds.update(type(p).__name__ for p in pdus)
-
-    def _stamped(self, pdu: AnyPdu) -> bytes:
-        encoded = pdu.encode()
-        return encoded if pdu.header.timestamp else with_timestamp(encoded, self.timestamp)
-
-    def event(self, datagram: bytes, pdu: AnyPdu) -> None:
-        self.events.append(datagram)
-        self.kinds[type(pdu).__name__] += 1
-
-    def relay(self, address: Address, datagrams: list[bytes]) -> None:
-        """Entity State bundles (ESPDUs only) by unicast to a relayed client."""
-        if datagrams:
-            self.unicast.append((address, datagrams))
-            self.kinds["EntityStatePdu"] += sum(len(d) for d in datagrams) // ESPDU_SIZE
-
-    def extend(self, other: Outbox) -> None:
-        """Append another outbox's datagrams (sent after this one's)."""
-        self.multicast.extend(other.multicast)
-        self.unicast.extend(other.unicast)
-        self.events.extend(other.events)
-        self.kinds.update(other.kinds)
-
-
-NO_DECISION = PublishDecision(np.zeros(0, np.int64), np.zeros(0, np.uint8), DRState.empty(0))
-
-
-def joined_decisions(a: PublishDecision, b: PublishDecision) -> PublishDecision:
-    """Two decisions of one tick about different rows, as one."""
-    if not len(a.rows):
-        return b
-    state = DRState(**{name: np.concatenate((column, getattr(b.state, name)))
-                       for name, column in a.state.fields().items()})
-    return PublishDecision(np.concatenate((a.rows, b.rows)),
-                           np.concatenate((a.reasons, b.reasons)), state)
-
-
-class OutOfWorld(ValueError):
-    """A client's value lies outside the world's bounds (``WORLD_LIMIT``)."""
-
-
-def _check_within(vector: tuple[float, ...], what: str) -> None:
-    if max(abs(x) for x in vector) > WORLD_LIMIT:
-        raise OutOfWorld(f"{what} {tuple(vector)} beyond {WORLD_LIMIT} m")
 
 
 class InvalidSensor(ValueError):
@@ -189,21 +87,15 @@ class Server:
         self.ownership = Ownership(self.world)
         self.avatars = AvatarTable()
         self.haptics = HapticTools()
-        self.sessions = SessionTable(self.table.thresholds.entity_timeout)
         self.events = EventChannel(SESSION_CHANNEL, settings.recovery_window, settings.exercise,
                                    first_sequence)
-        #: Nack answers of all sessions together (each session has its own bucket too).
-        self.recovery_budget = TokenBucket(settings.recovery_total_bytes_per_s, 0.0)
         building: Building | None = building_from_world(loaded) if loaded.rooms else None
         self.interest = interest_config(settings.cell_size, settings.grid_pool,
                                         settings.room_pool, settings.port)
-        self.publisher = Publisher(self.interest, building)
-        self.relay_bodies = np.zeros(0, np.int64)
-        self.relay_sessions: list[Session] = []  # relayed by their avatar's interest
-        #: The rows :meth:`advance` published early and their datagrams, for :meth:`publish`
-        self._early: tuple[PublishDecision, list[Outgoing]] = (NO_DECISION, [])
-        self.group_relays: list[Session] = []  # relayed by the groups they name (no avatar)
-        self.pending = Outbox(timestamp=self._header().timestamp)
+        #: Interest routes, encoding and bundling of the multicast groups (not the dead
+        #: reckoning publisher: that is ``table.publisher``)
+        self.routes = Publisher(self.interest, building)
+        self.mailbox = Mailbox(self.header().timestamp)
         #: Where the late-join snapshot is served (the daemon sets the bound port).
         self.world_url = f"tcp://{settings.iface}:{settings.snapshot_port}"
         #: ``HOST:PORT`` the multicast leaves from (the daemon sets its sender's address).
@@ -212,109 +104,44 @@ class Server:
         self.group_keys = (GroupKeySchedule(settings.secret.encode(), settings.group_key_rotation)
                            if settings.secret else None)
         self._request_id = 0
-        self._count_entities()
+        self.clients = SessionService(self)
+        self.count_entities()
 
     # ------------------------------------------------------------------ identities
     @property
     def server_id(self) -> EntityId:
         return EntityId(self.identity.site, self.identity.application, 0)
 
-    def client_id(self, session: Session) -> EntityId:
-        return EntityId(session.site, session.application, 0)
+    @property
+    def sessions(self) -> SessionTable:
+        """The session table (:attr:`clients` holds it)."""
+        return self.clients.table
 
-    def _next_request(self) -> int:
+    def next_request(self) -> int:
         self._request_id = (self._request_id + 1) & 0xFFFFFFFF
         return self._request_id
 
-    def _header(self) -> PduHeader:
+    def header(self) -> PduHeader:
         return PduHeader(exercise_id=self.identity.exercise,
                          timestamp=dis_timestamp(self.world.time % 3600.0, absolute=False))
 
     def emit(self, pdu: AnyPdu) -> None:
         """Sequence an event PDU and queue it for the session group."""
-        self.pending.event(self.events.emit(pdu), pdu)
+        self.mailbox.event(self.events.emit(pdu), pdu)
 
-    # ------------------------------------------------------------------ sessions
-    def join(self, nonce: int, name: str, address: Address, wants_avatar: bool, multicast: bool,
-             now: float, previous_token: bytes = b"") -> WelcomePdu:
-        """Welcome a client; a repeated Join (its Welcome was lost) gets the same Welcome.
+    # ------------------------------------------------------------------ session bodies
+    def spawn_avatar(self, site: int, name: str) -> int:
+        """A new avatar body for the session of ``site``, in that site's spawn slot, announced."""
+        slot = (site - 2) % (SPAWN_SLOTS * SPAWN_ROWS)
+        row, column = divmod(slot, SPAWN_SLOTS)
+        spawn = SPAWN_ORIGIN + SPAWN_SPACING * np.array([column, -row, 0.0])
+        body = self.table.add_avatar(spawn, name)
+        self.avatars.add(body)
+        self.announce_created(body)
+        return body
 
-        ``previous_token`` names the session the client held before this rejoin: it ends
-        now (if it was used from the same IP) instead of lingering until its time-out.
-        Raises :class:`SessionLimitError` when the server is full of sessions that are not
-        pending, :class:`EntityLimitError` when no entity number is free for the avatar.
-        """
-        existing = self.sessions.by_nonce(address, nonce)
-        if existing is not None and existing.welcome is not None:
-            return existing.welcome
-        if previous_token:
-            self._end_previous(previous_token, address, now)
-        if wants_avatar and not self.table.can_add():
-            raise EntityLimitError("no DIS entity number is free for an avatar")
-        self._make_room(now)
-        s = self.settings
-        session = self.sessions.create(nonce, name, address, multicast, now,
-                                       RateLimit(s.rate_pdus, s.rate_bytes, now))
-        avatar_entity = None
-        if wants_avatar:
-            slot = (session.site - 2) % (SPAWN_SLOTS * SPAWN_ROWS)
-            row, column = divmod(slot, SPAWN_SLOTS)
-            spawn = SPAWN_ORIGIN + SPAWN_SPACING * np.array([column, -row, 0.0])
-            session.avatar = self.table.add_avatar(spawn, name)
-            self.avatars.add(session.avatar)
-            avatar_entity = self.table.entity_id(session.avatar)
-            self._announce_created(session.avatar)
-        if not multicast and session.avatar is not None:
-            self.relay_sessions.append(session)
-            self._update_relay()
-        elif not multicast:
-            self.group_relays.append(session)
-        session.welcome = WelcomePdu(
-            nonce=nonce, session_token=session.token, site=session.site,
-            application=session.application, avatar=avatar_entity,
-            group_plan=group_plan(self.interest), world_hash=self.world_hash,
-            world_url=self.world_url, simulation_time=self.world.time,
-            heartbeat_interval=s.heartbeat_interval, timeout=s.timeout,
-            event_source=self.event_source, **self._group_key_fields(session.token),
-        )
-        self._count_entities()
-        return session.welcome
-
-    def _make_room(self, now: float) -> None:
-        """Room for one more session: while the server is full or too many sessions are
-        pending, the oldest pending one ends (a Join never followed up holds no slot)."""
-        s = self.settings
-        while len(self.sessions) >= s.max_clients or self.sessions.pending_count >= s.max_pending:
-            oldest = self.sessions.oldest_pending()
-            if oldest is None:
-                raise SessionLimitError(f"{s.max_clients} clients already joined")
-            self.leave(oldest, "pending_evicted", now)
-
-    def _end_previous(self, token: bytes, address: Address, now: float) -> None:
-        """End the session a rejoining client names, if it was used from the same IP."""
-        old = self.sessions.get(token)
-        if old is None:
-            return
-        if old.address[0] != address[0]:
-            self.metrics.reject("previous_token_foreign")
-            return
-        self.leave(old, "rejoined", now)
-
-    def leave(self, session: Session, reason: str, now: float) -> None:
-        """Drop a session and everything it held: give back its objects, remove and announce
-        its hands, its haptic tool and its avatar. A session already gone is left alone."""
-        if self.sessions.get(session.token) is not session:
-            return
-        self.sessions.drop(session, now)
-        for body in sorted(session.owned):
-            if self.ownership.release(body, session.site):
-                self._announce_owner(body, self.server_id)
-        session.owned.clear()
-        if session in self.relay_sessions:
-            self.relay_sessions.remove(session)
-            self._update_relay()
-        if session in self.group_relays:
-            self.group_relays.remove(session)
+    def remove_bodies_of(self, session: Session) -> None:
+        """Remove and announce a session's hands, its haptic tool and its avatar."""
         bodies = list(session.hands.values())
         for body in bodies:
             self.avatars.remove(body)
@@ -324,42 +151,15 @@ class Server:
         if session.avatar is not None:
             self.avatars.remove(session.avatar)
             bodies.append(session.avatar)
-        self._remove_announced(bodies)
-        self.metrics.totals[f"left_{reason}"] += 1
+        self.remove_announced(bodies)
 
-    def expire(self, now: float) -> list[Session]:
-        """End silent sessions, and pending ones past ``pending_timeout``."""
-        s = self.settings
-        expired = self.sessions.expired(now, s.timeout, s.pending_timeout)
-        for session in expired:
-            self.leave(session, "pending_timeout" if session.pending else "timeout", now)
-        return expired
-
-    def heartbeat(self, session: Session, pdu: HeartbeatPdu) -> list[AnyPdu]:
-        """The echo, and the group keys the client's heartbeat shows it lacks."""
-        echo = HeartbeatPdu(session_token=session.token, sequence=pdu.sequence,
-                            sent_time=pdu.sent_time)
-        if self.group_keys is None:
-            return [echo]
-        return [echo, *self.group_keys.updates(session.token, pdu.group_key_id)]
-
-    def _group_key_fields(self, token: bytes) -> dict[str, object]:
-        """The Welcome's group key, wrapped for the session ``token`` (none without a secret)."""
-        if self.group_keys is None:
-            return {}
-        key = self.group_keys.wrapped(token)
-        return {"group_key_id": key.group_key_id, "group_key": key.group_key}
-
-    def _announce_created(self, body: int) -> None:
-        self.emit(CreateEntityPdu(header=self._header(), originating_id=self.server_id,
+    def announce_created(self, body: int) -> None:
+        self.emit(CreateEntityPdu(header=self.header(), originating_id=self.server_id,
                                   receiving_id=self.table.entity_id(body),
-                                  request_id=self._next_request()))
-        self._count_entities()
+                                  request_id=self.next_request()))
+        self.count_entities()
 
-    def _update_relay(self) -> None:
-        self.relay_bodies = np.array([s.avatar for s in self.relay_sessions], np.int64)
-
-    def _count_entities(self) -> None:
+    def count_entities(self) -> None:
         kinds = np.bincount(self.world.kind, minlength=3)
         for name, value in zip(("static", "dynamic", "kinematic"), kinds.tolist(), strict=True):
             self.metrics.entities.labels(name).set(value)
@@ -390,7 +190,7 @@ class Server:
             return False
         used = [sensor for sensor in pdu.sensors if _tracked_sensor(sensor)]
         for sensor in used:  # all checked before any is applied
-            _check_within(sensor.position, "tracker position")
+            check_within(sensor.position, "tracker position")
         for sensor in used:
             orientation = sensor.orientation
             if sensor.sensor == 0:
@@ -408,103 +208,17 @@ class Server:
                                                  f"{session.name[:6]}-hand{sensor.sensor}")
                     session.hands[sensor.sensor] = driven
                     self.avatars.add(driven)
-                    self._announce_created(driven)
+                    self.announce_created(driven)
             self.avatars.track(driven, sensor.position, orientation)
         return True
 
     def haptic_state(self, session: Session, pdu: HapticStatePdu) -> None:
         """The tool pose drives the session's coupled tool body (made on first report)."""
-        _check_within(pdu.tool_position, "tool position")
+        check_within(pdu.tool_position, "tool position")
         created = self.haptics.drive(self.table, session.token, pdu.entity_id,
                                      pdu.tool_position, pdu.tool_orientation)
         if created is not None:
-            self._announce_created(created)
-
-    def chat(self, session: Session, pdu: SignalPdu) -> bool:
-        """Announce a client's Signal (text chat) as an event, if it speaks as its own avatar;
-        stamped with the server's time like every event on the session group."""
-        if session.avatar is None or self.table.body_of(pdu.entity_id) != session.avatar:
-            return False
-        self.emit(pdu.replace(header=self._header()))
-        return True
-
-    def owned_state(self, session: Session, pdu: EntityStatePdu) -> bool:
-        """Apply an Entity State PDU for an object the client owns; False if it does not."""
-        body = self.table.body_of(pdu.entity_id)
-        if body is None or body not in session.owned:
-            return False
-        _check_within(pdu.location, "location")
-        _check_within(pdu.linear_velocity, "velocity")
-        row = self.world.row(body)
-        self.world.position[row] = tuple(pdu.location)
-        self.world.linear_velocity[row] = tuple(pdu.linear_velocity)
-        self.world.orientation[row] = euler_to_quat(np.array(tuple(pdu.orientation)))
-        self.world.wake(body)
-        return True
-
-    def transfer(self, session: Session, pdu: TransferOwnershipPdu) -> AcknowledgePdu:
-        """Grant, refuse or take back ownership (the Mu3D lock)."""
-        body = self.table.body_of(pdu.transfer_entity_id)
-        ok, why = False, "unknown_entity" if body is None else "bad_transfer_type"
-        if (body is not None and pdu.transfer_type == TransferRole.REQUEST
-                and body not in session.owned
-                and len(session.owned) >= self.settings.max_owned_per_session):
-            why = "owned_limit"  # a bound on what one session can lock away from everyone
-        elif body is not None and pdu.transfer_type == TransferRole.REQUEST:
-            grant = self.ownership.request(body, session.site)
-            ok, why = grant.granted, grant.reason
-            if ok and body not in session.owned:
-                session.owned.add(body)
-                self._announce_owner(body, self.client_id(session))
-        elif body is not None and pdu.transfer_type == TransferRole.RELEASE:
-            ok, why = self.ownership.release(body, session.site), "not_the_owner"
-            if ok:
-                session.owned.discard(body)
-                self._announce_owner(body, self.server_id)
-        if not ok:
-            self.metrics.reject(f"ownership_{why}")
-        return AcknowledgePdu(header=self._header(), originating_id=self.server_id,
-                              receiving_id=self.client_id(session),
-                              acknowledge_flag=AcknowledgeFlag.TRANSFER_OWNERSHIP,
-                              response_flag=AcknowledgeResponseFlag.ABLE_TO_COMPLY if ok
-                              else AcknowledgeResponseFlag.UNABLE_TO_COMPLY,
-                              request_id=pdu.request_id)
-
-    def _announce_owner(self, body: int, owner: EntityId) -> None:
-        self.emit(TransferOwnershipPdu(
-            header=self._header(), originating_id=self.server_id, receiving_id=owner,
-            request_id=self._next_request(), required_reliability_service=0,
-            transfer_type=TransferRole.ANNOUNCE, transfer_entity_id=self.table.entity_id(body)))
-
-    def nack(self, session: Session, pdu: NackPdu, now: float) -> None:
-        """Answer a Nack by unicast to the session's own address (never one a PDU names),
-        within the session's recovery budget and the server's: what does not fit now
-        waits for the client's next Nack, a gap too large for one burst gets Gone (the
-        client re-syncs from the snapshot), so a Nack flood cannot amplify."""
-        m = self.metrics
-        m.recovery_requests.inc()
-        if pdu.channel != SESSION_CHANNEL:
-            self.pending.reply(session.address, GonePdu(channel=pdu.channel, first_available=1))
-            return
-        s = self.settings
-        if session.recovery is None:
-            session.recovery = TokenBucket(s.recovery_bytes_per_s, now)
-        budget = min(session.recovery.available(now), self.recovery_budget.available(now))
-        answer = self.events.answer(pdu.ranges, budget, s.recovery_bytes_per_s)
-        sent = sum(map(len, answer.datagrams))
-        session.recovery.take(sent, now)
-        self.recovery_budget.take(sent, now)
-        m.recovery_resent.inc(len(answer.datagrams))
-        m.recovery_bytes.inc(sent)
-        m.recovery_deferred.inc(answer.deferred)
-        if answer.datagrams:
-            self.pending.unicast.append((session.address, answer.datagrams))
-            self.pending.kinds["resent_event"] += len(answer.datagrams)
-        if answer.refused:
-            m.recovery_refused.inc()
-        if answer.gone is not None:
-            m.recovery_gone.inc()
-            self.pending.reply(session.address, answer.gone)
+            self.announce_created(created)
 
     def status(self, nonce: int) -> StatusReportPdu:
         p50, p99 = self.metrics.tick_percentiles()
@@ -519,79 +233,8 @@ class Server:
             stats[f"{key}_per_s"] = m.rates.get(f"{key}_per_s", 0.0)
         return StatusReportPdu(nonce=nonce, stats=stats)
 
-    # ------------------------------------------------------------------ the tick
-    def tick(self, physics_steps: int = 1, wall: float | None = None) -> Outbox:
-        """:meth:`advance` then :meth:`publish`, in one outbox (the daemon sends the two
-        parts as they come, so that answers to intents do not wait for the rest)."""
-        outbox = self.advance(physics_steps, wall)
-        outbox.extend(self.publish(wall))
-        return outbox
-
-    def advance(self, physics_steps: int = 1, wall: float | None = None) -> Outbox:
-        """Intents, ``physics_steps`` fixed steps, collisions, and the Entity State of the
-        avatars whose intents the steps applied (multicast; relayed clients get them with
-        :meth:`publish`). Catch-up steps (``physics_steps > 1``) advance physics but
-        publish once: rendering work is what an overloaded server skips, never simulated
-        time. ``wall`` (the loop's clock) keeps heartbeats on time when simulated time lags.
-        """
-        dt = self.settings.tick_period
-        events = []
-        self.haptics.apply(self.world)  # the latest HapticState of each tool
-        for _ in range(physics_steps):
-            self.avatars.apply(self.world, dt, self.settings.max_avatar_speed)
-            result: StepResult = step(self.world, dt)
-            if len(result.events):
-                events.append(result.events)
-            pushed, feedback = self.haptics.contacts(self.world, result, self.world.time)
-            self.table.discontinuous[pushed] = True
-            for token, pdu in feedback:
-                session = self.sessions.get(token)
-                if session is not None:
-                    self.pending.reply(session.address, pdu)
-        for found in events:
-            self._collisions(found)
-        self._cull()
-        outbox = self.take_pending()
-        urgent = self.table.publish_urgent(wall)
-        early = self.publisher.multicast(
-            self.table, urgent, self.publisher.groups_now(self.table, urgent.rows))
-        for o in early:
-            outbox.multicast.append((o.address, o.datagrams, o.pdus))
-        self._early = (urgent, early)
-        return outbox
-
-    def publish(self, wall: float | None = None) -> Outbox:
-        """Dead reckoning over the whole world, interest management, the multicast groups'
-        Entity State and the relays (with the early rows of :meth:`advance`)."""
-        outbox = Outbox()
-        urgent, early = self._early
-        self._early = (NO_DECISION, [])
-        decision = self.table.decide(wall)
-        self.publisher.set_subscribers(self.world.rows(self.relay_bodies))
-        groups = self.publisher.groups(self.table, decision.rows)
-        outgoing = self.publisher.multicast(self.table, decision, groups)
-        for o in outgoing:
-            outbox.multicast.append((o.address, o.datagrams, o.pdus))
-        self.metrics.groups.set(len({o.group for o in early + outgoing}))
-        self._relay_groups(outbox, early + outgoing)
-        if len(self.relay_sessions):
-            both = joined_decisions(urgent, decision)
-            for session, datagrams in zip(self.relay_sessions,
-                                          self.publisher.relay(self.table, both),
-                                          strict=True):
-                outbox.relay(session.address, datagrams)
-        return outbox
-
-    def _relay_groups(self, outbox: Outbox, outgoing: list[Outgoing]) -> None:
-        """Relayed clients without an avatar (observers, viewers) have no position for
-        interest management to filter by: they get the datagrams of the groups their
-        Interest PDU names, as if they had joined them."""
-        for session in self.group_relays:
-            outbox.relay(session.address, [d for o in outgoing
-                                           if o.group in session.interest_groups
-                                           for d in o.datagrams])
-
-    def _cull(self) -> None:
+    # ------------------------------------------------------------------ the tick's events
+    def cull(self) -> None:
         """Remove server-owned bodies that left the world's boundary (``[boundary]`` of the
         world file, or the box derived from its extent), move faster than ``WORLD_LIMIT`` or
         went non-finite (a sim fault must not stop publishing for everyone).
@@ -615,18 +258,18 @@ class Server:
         if not lost:
             return
         self.metrics.reject("body_left_world", len(lost))
-        self._remove_announced(lost)
+        self.remove_announced(lost)
 
-    def _remove_announced(self, bodies: list[int]) -> None:
+    def remove_announced(self, bodies: list[int]) -> None:
         """Remove bodies from the world and announce each with a Remove Entity PDU."""
         entities = [self.table.entity_id(b) for b in bodies]
         self.table.remove(bodies)
         for entity in entities:
-            self.emit(RemoveEntityPdu(header=self._header(), originating_id=self.server_id,
-                                      receiving_id=entity, request_id=self._next_request()))
-        self._count_entities()
+            self.emit(RemoveEntityPdu(header=self.header(), originating_id=self.server_id,
+                                      receiving_id=entity, request_id=self.next_request()))
+        self.count_entities()
 
-    def _collisions(self, found: CollisionEvents) -> None:
+    def collisions(self, found: CollisionEvents) -> None:
         limit = self.settings.max_collision_events
         n = len(found)
         if n > limit:
@@ -641,36 +284,18 @@ class Server:
                                                found.relative_velocity[:limit].tolist(), mass,
                                                strict=True):
             self.emit(CollisionPdu(
-                header=self._header(), issuing_entity_id=self.table.entity_id(a),
+                header=self.header(), issuing_entity_id=self.table.entity_id(a),
                 colliding_entity_id=self.table.entity_id(b),
                 event_id=EventId(self.identity.site, self.identity.application,
                                  self.events.next_sequence & 0xFFFF),
                 collision_type=CollisionType.ELASTIC, velocity=Vector3Float(*velocity), mass=m,
                 location=Vector3Float(*location)))
 
-    # ------------------------------------------------------------------ snapshots
-    def late_join(self, request: bytes) -> list[bytes] | None:
-        """The snapshot frames for a live session's request; None for an unknown token.
-        With a secret the request must be signed with a fresh counter, so neither the
-        Welcome's token alone nor a captured request fetches the world."""
-        secret = self.settings.secret.encode() if self.settings.secret else None
-        asked = parse_snapshot_request(request, secret)
-        session = self.sessions.get(asked.token)
-        if session is None:
-            return None
-        if secret is not None:
-            if asked.counter <= session.snapshot_counter:
-                raise SnapshotRequestError("snapshot_replay")
-            session.snapshot_counter = asked.counter
-        self.sessions.promote(session)  # a follow-up to its Welcome, like a datagram
-        self.metrics.snapshot_requests.inc()
-        return late_join_frames(self.table, self.world_hash,
-                                {SESSION_CHANNEL: self.events.last_sequence})
-
+    # ------------------------------------------------------------------ what is queued
     def take_pending(self) -> Outbox:
         """The queued datagrams, with the events copied by unicast to every client that
         cannot receive multicast (the relay covers the session group too)."""
-        outbox, self.pending = self.pending, Outbox(timestamp=self._header().timestamp)
+        outbox = self.mailbox.take(self.header().timestamp)
         if outbox.events:
             relayed = [s.address for s in self.sessions if not s.multicast]
             outbox.unicast.extend((address, list(outbox.events)) for address in relayed)
@@ -679,7 +304,7 @@ class Server:
 
     def stop_freeze(self) -> None:
         """Announce shutdown on the session group (an event: sequenced like the others)."""
-        self.emit(StopFreezePdu(header=self._header(), originating_id=self.server_id,
+        self.emit(StopFreezePdu(header=self.header(), originating_id=self.server_id,
                                 receiving_id=EntityId(0xFFFF, 0xFFFF, 0xFFFF),
                                 reason=StopFreezeReason.TERMINATION, frozen_behavior=0,
-                                request_id=self._next_request()))
+                                request_id=self.next_request()))

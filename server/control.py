@@ -36,11 +36,11 @@ from dve.protocol.logs import RateLimitedLog
 from dve.protocol.pdus import EntityStatePdu, SignalPdu, TransferOwnershipPdu
 from dve.protocol.session.auth import AuthRejected, RateLimit
 from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
+from dve.protocol.session.sessions import Session, SessionLimitError
 from dve.protocol.transport import Address
 from dve.server.admission import Cookies, UsedCookies
 from dve.server.app import Server
 from dve.server.entities import EntityLimitError
-from dve.server.sessions import Session, SessionLimitError
 from dve.sim.errors import SimError
 
 #: Shared budgets of datagrams that carry no session, per second: Joins, and StatusRequests
@@ -115,7 +115,7 @@ class ControlHandler:
         if isinstance(pdu, JoinPdu):
             self._join(pdu, size, address, now)
         elif isinstance(pdu, StatusRequestPdu):
-            self.server.pending.reply(address, self.server.status(pdu.nonce))
+            self.server.mailbox.reply(address, self.server.status(pdu.nonce))
         else:
             raise AuthRejected("needs_session")
 
@@ -129,13 +129,13 @@ class ControlHandler:
                                          cookie=self.cookies.issue(address, pdu.nonce, now))
             if len(challenge.encode()) > size:  # never send more than a stranger sent
                 raise AuthRejected("short_join")
-            server.pending.reply(address, challenge)
+            server.mailbox.reply(address, challenge)
             return
         repeated = server.sessions.by_nonce(address, pdu.nonce) is not None
         if not repeated and not self.used_cookies.admissible(pdu.cookie, now):
             raise AuthRejected("cookie_reused")
         try:
-            welcome = server.join(pdu.nonce, pdu.client_name, address, pdu.wants_avatar,
+            welcome = server.clients.join(pdu.nonce, pdu.client_name, address, pdu.wants_avatar,
                                   pdu.multicast, now, pdu.previous_token)
         except SessionLimitError:
             raise AuthRejected("server_full") from None
@@ -147,7 +147,7 @@ class ControlHandler:
             # cannot flood the log); ascii() keeps a hostile name on one line
             self.log.log.info("client_joined", site=welcome.site, name=ascii(pdu.client_name),
                               source=f"{address[0]}:{address[1]}")
-        server.pending.reply(address, welcome)
+        server.mailbox.reply(address, welcome)
 
     def _count_in(self, pdu: AnyPdu) -> None:
         self.server.metrics.received(type(pdu).__name__)
@@ -156,7 +156,7 @@ class ControlHandler:
         server = self.server
         self._count_in(pdu)
         if isinstance(pdu, HeartbeatPdu):
-            server.pending.reply(address, *server.heartbeat(session, pdu))
+            server.mailbox.reply(address, *server.clients.heartbeat(session, pdu))
         elif isinstance(pdu, AvatarControlPdu):
             if not server.avatar_control(session, pdu.entity_id, pdu.velocity, pdu.yaw_rate):
                 self.reject("not_owner", address, now, "AvatarControl for another entity")
@@ -166,19 +166,19 @@ class ControlHandler:
         elif isinstance(pdu, HapticStatePdu):
             server.haptic_state(session, pdu)
         elif isinstance(pdu, EntityStatePdu):
-            if not server.owned_state(session, pdu):
+            if not server.clients.owned_state(session, pdu):
                 self.reject("spoofed_entity_state", address, now, str(pdu.entity_id))
         elif isinstance(pdu, TransferOwnershipPdu):
-            server.pending.reply(address, server.transfer(session, pdu))
+            server.mailbox.reply(address, server.clients.transfer(session, pdu))
         elif isinstance(pdu, NackPdu):
-            server.nack(session, pdu, now)  # answered to session.address, within budget
+            server.clients.nack(session, pdu, now)  # answered to session.address, within budget
         elif isinstance(pdu, SignalPdu):
-            if not server.chat(session, pdu):
+            if not server.clients.chat(session, pdu):
                 self.reject("not_owner", address, now, "Signal from another entity")
         elif isinstance(pdu, LeavePdu):
-            server.leave(session, "leave", now)
+            server.clients.leave(session, "leave", now)
         elif isinstance(pdu, StatusRequestPdu):
-            server.pending.reply(address, server.status(pdu.nonce))
+            server.mailbox.reply(address, server.status(pdu.nonce))
         elif isinstance(pdu, InterestPdu):
             # Clients pick their own groups from the group plan; a relayed client without
             # an avatar gets by unicast the groups it names here.

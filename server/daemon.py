@@ -32,11 +32,16 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dve.protocol.logs import EventLog, RateLimitedLog
-from dve.protocol.transport import MulticastConfig, MulticastSender, new_event_loop
-from dve.server.app import WORLD_LIMIT, Server, load_server_world
+from dve.protocol.transport import (
+    ControlPort,
+    LateJoinService,
+    MulticastConfig,
+    MulticastSender,
+    new_event_loop,
+)
+from dve.server.app import Server, load_server_world
 from dve.server.config import ConfigError, ServerSettings, reloaded
 from dve.server.control import ControlHandler
-from dve.server.control_port import ControlPort
 from dve.server.disk_snapshot import (
     SnapshotError,
     SnapshotScope,
@@ -46,12 +51,12 @@ from dve.server.disk_snapshot import (
     write_atomic,
 )
 from dve.server.entities import EntityLimitError
-from dve.server.late_join import LateJoinService
 from dve.server.listening import ListeningSockets
 from dve.server.metrics import ServerMetrics
 from dve.server.reliability import SESSION_CHANNEL
 from dve.server.start import EXIT_CONFIG, EXIT_FAILURE, EXIT_OK
 from dve.server.tick import TickLoop
+from dve.server.world_input import WORLD_LIMIT
 from dve.sim import World
 from dve.sim.errors import WorldFileError
 
@@ -186,7 +191,7 @@ class Daemon:
         control = await ControlPort.on(self.sockets.control, CONTROL_QUEUE_LIMIT)
         sender = await MulticastSender.open(MulticastConfig(
             group=s.group_base, port=s.port, interface=s.iface, ttl=s.ttl, allow_ttl=s.ttl > 0))
-        service = LateJoinService(server.late_join, server.metrics.reject)
+        service = LateJoinService(server.clients.late_join, server.metrics.reject)
         tcp = await asyncio.start_server(service.handle, sock=self.sockets.snapshots)
         stop_metrics = (await server.metrics.serve(s.iface, s.metrics_port, self.sockets.metrics)
                         if self.sockets.metrics is not None else None)

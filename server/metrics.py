@@ -27,6 +27,10 @@ class ServerMetrics:
         r = self.registry = CollectorRegistry()
         self.tick_seconds = Histogram("dve_tick_seconds", "Duration of one tick's work",
                                       buckets=_TICK_BUCKETS, registry=r)
+        self.stage_seconds = Counter("dve_tick_stage_seconds",
+                                     "Seconds spent in each stage of the tick (drain and the "
+                                     "pipeline's stages, server/pipeline.py)", ["stage"],
+                                     registry=r)
         self.overruns = Counter("dve_tick_overruns", "Ticks whose work exceeded the period",
                                 registry=r)
         self.catchup_steps = Counter("dve_physics_catchup_steps",
@@ -97,7 +101,10 @@ class ServerMetrics:
         self.totals["rejects"] += n
         self.totals[f"rejects_{reason}"] += n
 
-    def tick(self, seconds: float) -> None:
+    def tick(self, seconds: float, stages: dict[str, float] | None = None) -> None:
+        """One tick's duration, and the seconds of each of its stages."""
+        for stage, spent in (stages or {}).items():
+            self.stage_seconds.labels(stage).inc(spent)
         self.tick_seconds.observe(seconds)
         self.tick_times.append(seconds)
         self.totals["ticks"] += 1

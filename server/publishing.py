@@ -15,6 +15,7 @@ import numpy as np
 
 from dve.interest_mgmt.awareness import AwarenessProfile
 from dve.interest_mgmt.building import Building
+from dve.interest_mgmt.csr import Csr
 from dve.interest_mgmt.grid import GridSpec
 from dve.interest_mgmt.groups import GroupPool
 from dve.interest_mgmt.manager import InterestConfig, InterestManager, TickResult
@@ -73,8 +74,8 @@ class Publisher:
         self.subscribers = np.zeros(0, np.int64)
         self.manager = InterestManager(config, building, self.subscribers)
         self._profile: AwarenessProfile | None = None
-        self.last: TickResult | None = None
-        #: The positions and orientations ``last`` was computed from (see :meth:`groups`).
+        self._last: TickResult | None = None
+        #: The positions and orientations ``_last`` was computed from (see :meth:`interest`).
         self._seen: tuple[np.ndarray, np.ndarray] | None = None
         self._endpoints: dict[int, tuple[str, int]] = {}  # group -> (address, port)
 
@@ -97,27 +98,27 @@ class Publisher:
             self._profile = AwarenessProfile.uniform(n, AURA, FOCUS, NIMBUS)
         return self._profile
 
-    def groups(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
-        """The group each of ``rows`` publishes to. The whole world goes through interest
-        management every tick: it is stateful (incremental groups, crowded cells split by
-        counts), so it must see every entity, not only those that publish. When no entity
-        moved or turned since the last tick, the last tick's answer stands (an update with
-        the same input changes no state and finds no group to join or leave)."""
+    def interest(self, table: EntityTable) -> TickResult:
+        """This tick's interest pass: each row's publish group and each subscriber's
+        relevant rows. The whole world goes through interest management every tick: it is
+        stateful (incremental groups, crowded cells split by counts), so it must see every
+        entity, not only those that publish. When no entity moved or turned since the last
+        tick, the last tick's answer stands (an update with the same input changes no state
+        and finds no group to join or leave)."""
         w = table.world
-        seen = self._seen
-        if (seen is not None and self.last is not None and np.array_equal(seen[0], w.position)
+        seen, last = self._seen, self._last
+        if (seen is not None and last is not None and np.array_equal(seen[0], w.position)
                 and np.array_equal(seen[1], w.orientation)):
-            self.last = dataclasses.replace(self.last,
-                                            changes=self.manager.membership.unchanged())
+            self._last = dataclasses.replace(last, changes=self.manager.membership.unchanged())
         else:
-            self.last = self.manager.update(w.position, w.orientation,
-                                            self._profile_for(w.count))
+            self._last = self.manager.update(w.position, w.orientation,
+                                             self._profile_for(w.count))
             self._seen = (w.position.copy(), w.orientation.copy())
-        return self.last.publish_group[rows]
+        return self._last
 
     def groups_now(self, table: EntityTable, rows: np.ndarray) -> np.ndarray:
         """The group each of ``rows`` publishes to, without a whole-world pass: for the
-        few rows published ahead of :meth:`groups` (see ``Server.advance``)."""
+        few rows published ahead of :meth:`interest` (the urgent rows, :mod:`.pipeline`)."""
         if not len(rows):  # the usual case: no intent applied this tick
             return np.zeros(0, np.int64)
         return self.manager.groups_at(table.world.position[rows])
@@ -146,13 +147,14 @@ class Publisher:
                                                      self.bundle_size), end - start, group))
         return out
 
-    def relay(self, table: EntityTable, decision: PublishDecision) -> list[list[bytes]]:
-        """Per subscriber (in ``set_subscribers`` order): the published rows it perceives,
-        plus its own avatar, bundled."""
+    def relay(self, table: EntityTable, decision: PublishDecision, relevant: Csr
+              ) -> list[tuple[list[bytes], int]]:
+        """Per subscriber (in ``set_subscribers`` order): the published rows it perceives
+        (``relevant``: the interest pass's rows per subscriber) plus its own avatar,
+        bundled, and how many Entity State PDUs that is."""
         n_sub = len(self.subscribers)
-        if not n_sub or self.last is None or not len(decision.rows):
-            return [[] for _ in range(n_sub)]
-        relevant = self.last.relevant
+        if not n_sub or not len(decision.rows):
+            return [([], 0)] * n_sub
         owner = np.repeat(np.arange(n_sub), np.diff(relevant.offsets))
         sub = np.concatenate((owner, np.arange(n_sub)))
         ent = np.concatenate((relevant.indices, self.subscribers))
@@ -163,9 +165,10 @@ class Publisher:
         order = np.lexsort((pick, sub))
         sub, pick = sub[order], pick[order]
         if not len(pick):
-            return [[] for _ in range(n_sub)]
+            return [([], 0)] * n_sub
         batch = table.batch(decision.rows[pick], decision.state.take(pick))
         block, at = encode_entity_states(batch), entity_state_offsets(batch)
         bounds = np.searchsorted(sub, np.arange(n_sub + 1))
-        return [bundle_entity_states(block[at[lo]:at[hi]], at[lo:hi + 1] - at[lo], self.bundle_size)
-                if hi > lo else [] for lo, hi in itertools.pairwise(bounds)]
+        return [(bundle_entity_states(block[at[lo]:at[hi]], at[lo:hi + 1] - at[lo],
+                                      self.bundle_size), hi - lo)
+                if hi > lo else ([], 0) for lo, hi in itertools.pairwise(bounds)]

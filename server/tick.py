@@ -1,5 +1,6 @@
-"""The fixed-rate tick on asyncio: drain the control inbox (bounded), advance (physics and
-the avatars answering intents), send that, publish the rest of the world, send that.
+"""The fixed-rate tick on asyncio: drain the control inbox (bounded), then the tick's
+pipeline (:mod:`.pipeline`: physics and the avatars answering intents, sent at once, then
+the rest of the world's publication, sent).
 
 Overruns cannot spiral: a late tick runs the missed physics steps (up to ``MAX_CATCHUP``)
 inside one tick that publishes once, so the expensive part per wall-clock tick stays one
@@ -7,9 +8,9 @@ publication. If the server is further behind than that, the missing wall time is
 (counted): simulated time then runs slower than the wall clock but never jumps, and dt
 never grows.
 
-Each stage of a tick (drain, advance, publish, send) is timed with ``perf_counter``; when the
-tick rate stays below 90 % of its target for 5 s the log says so, naming the stage that took
-the time (:mod:`.tick_watch`).
+Each stage of a tick (drain, then the pipeline's :data:`~dve.server.pipeline.STAGES`) is
+timed with ``perf_counter``; when the tick rate stays below 90 % of its target for 5 s the
+log says so, naming the stage that took the time (:mod:`.tick_watch`).
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from dve.protocol.logs import EventLog
-from dve.protocol.transport import MulticastSender, TransportError
-from dve.server.app import Outbox, Server
+from dve.protocol.transport import ControlPort, MulticastSender, TransportError
+from dve.server.app import Server
 from dve.server.control import ControlHandler
-from dve.server.control_port import ControlPort
+from dve.server.outbound import Outbox
+from dve.server.pipeline import TickTimings, tick_stages
 from dve.server.tick_watch import TickWatch
 
 MAX_CATCHUP = 4
@@ -149,20 +151,17 @@ class TickLoop:
             started = time.perf_counter()
             self.drain(now)
             drained = time.perf_counter()
-            advanced = server.advance(schedule.steps, wall=now)
-            advance_end = time.perf_counter()
-            await self.send(advanced)  # intents answered
-            sent_early = time.perf_counter()
-            published = server.publish(wall=now)
-            publish_end = time.perf_counter()
-            await self.send(published)
+            timings = TickTimings()
+            # the same pipeline as run_tick's, with awaited sends: the answers to intents
+            # leave before the rest of the world is published
+            for part in tick_stages(server, schedule.steps, now, timings):
+                with timings.stage("send"):
+                    await self.send(part)
             ended = time.perf_counter()
             spent = ended - started
-            self._watch_tick(ended, {
-                "drain": drained - started, "advance": advance_end - drained,
-                "publish": publish_end - sent_early,
-                "send": (sent_early - advance_end) + (ended - publish_end)})
-            metrics.tick(spent)
+            stages = {"drain": drained - started, **timings.seconds}
+            self._watch_tick(ended, stages)
+            metrics.tick(spent, stages)
             if schedule.steps > 1:
                 metrics.catchup_steps.inc(schedule.steps - 1)
             if spent > period:
@@ -183,7 +182,7 @@ class TickLoop:
 
     def housekeeping(self, now: float) -> None:
         """Once a second: time-outs, rates, periodic jobs."""
-        for session in self.server.expire(now):
+        for session in self.server.clients.expire(now):
             if not session.pending:  # pending ones are counted only: a flood must not log
                 self.log.info("client_timed_out", site=session.site, name=session.name)
         self.server.metrics.update_rates(now)

@@ -1,7 +1,7 @@
 """Noticing that the tick falls behind, and which stage of the tick took the time.
 
 The tick loop calls :meth:`TickWatch.record` once per tick with the seconds each stage took
-(``perf_counter`` differences: drain, advance, publish, send). The watch counts ticks in
+(``perf_counter`` differences: drain and the pipeline's stages). The watch counts ticks in
 one-second buckets; a bucket whose rate is below ``share`` of the target is *slow*. When
 slow buckets have followed each other for ``hold`` seconds, :meth:`record` returns one
 :class:`FallingBehind` naming the stage that used the most time over that stretch; it
@@ -17,8 +17,10 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-#: The stages of one tick, in order (server/tick.py).
-STAGES = ("drain", "advance", "publish", "send")
+from dve.server.pipeline import STAGES as PIPELINE_STAGES
+
+#: The stages of one tick, in order (server/tick.py: the drain, then the pipeline's).
+STAGES = ("drain", *PIPELINE_STAGES)
 BUCKET_S = 1.0
 SHARE = 0.9
 HOLD_S = 5.0
@@ -88,8 +90,8 @@ class TickWatch:
                                    and now - self._last_warning < self.repeat):
             return None
         self._last_warning = now
-        per_tick = {name: 1e3 * self._slow_stages[name] / self._slow_ticks
-                    for name in (*STAGES, "other")}
+        names = dict.fromkeys((*STAGES, *self._slow_stages, "other"))  # recorded ones too
+        per_tick = {name: 1e3 * self._slow_stages[name] / self._slow_ticks for name in names}
         stage = max(per_tick, key=per_tick.__getitem__)
         return FallingBehind(self._slow_ticks / seconds, self.target, seconds, stage,
                              per_tick[stage], per_tick)

@@ -1,17 +1,18 @@
 """A small in-test server that speaks docs/SESSION_PROTOCOL.md, for the client tests.
 
 It is not dve's server: no physics, entities move in straight lines at constant velocity.
-It answers Join with Welcome (the same one for a repeated nonce), echoes Heartbeats,
-checks every AuthTrailer, serves the TCP snapshot, sequences its events on the session
-group (and can "lose" chosen ones), answers Nacks from its history or with Gone, relays
-chat as an event and publishes Entity State to each entity's cell group.
+Its rules are the protocol's own machines (``dve.protocol.session``: the session table, the
+control receive rules, the Nack answer, the late-join frames). It answers Join with
+Welcome (the same one for a repeated nonce), echoes Heartbeats, checks every AuthTrailer,
+serves the TCP snapshot, sequences its events on the session group (and can "lose" chosen
+ones), answers Nacks from its history or with Gone, relays chat as an event and publishes
+Entity State to each entity's cell group.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import secrets
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
@@ -44,6 +45,7 @@ from dve.protocol.session.auth import RateLimit
 from dve.protocol.session.late_join import LateJoinHeader, late_join_frames
 from dve.protocol.session.nack import MappedWindow, answer_nack
 from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
+from dve.protocol.session.sessions import Session, SessionTable
 from dve.protocol.transport import MulticastConfig, MulticastSender, UdpEndpoint
 
 SITE = 1
@@ -51,19 +53,7 @@ APP = 1
 CELL = 25.0
 PLAN = GroupPlan(cell_size=CELL, group_base="239.255.1.0", group_count=256, port=3000)
 SESSION_GROUP = "239.255.0.1"
-
-
-@dataclass
-class FakeClient:
-    address: tuple[str, int]
-    token: bytes
-    application: int
-    avatar: EntityId | None
-    welcome: WelcomePdu
-    counter: int = 0
-    interest: InterestPdu | None = None
-    last_seen: float = 0.0
-    limit: RateLimit = field(default_factory=lambda: RateLimit(1e9, 1e12, 0.0))  # unlimited
+UNLIMITED = RateLimit(1e9, 1e12, 0.0)
 
 
 @dataclass
@@ -108,8 +98,8 @@ class FakeServer:
 
     def __init__(self) -> None:
         self.world = FakeWorld()
-        self.clients: dict[bytes, FakeClient] = {}
-        self.by_nonce: dict[int, WelcomePdu] = {}
+        #: Its sessions; a session's avatar is its Welcome's (``session.welcome.avatar``).
+        self.sessions = SessionTable()
         self.history: dict[int, bytes] = {}  # sequence -> event + EventSequence bytes
         self.sequence = 0
         self.first_available = 1
@@ -203,7 +193,7 @@ class FakeServer:
     # ---------------------------------------------------------------- control port
     async def _control_loop(self) -> None:
         """The session protocol's own receive rules (ControlReceiver), then dispatch."""
-        receiver = ControlReceiver(self.clients)  # a FakeClient is never pending: no promote
+        receiver = ControlReceiver(self.sessions)
         while True:
             data, address = await self.control.recv()
             verdict = receiver.receive(data, address, 0.0)
@@ -220,15 +210,18 @@ class FakeServer:
                     await self._handle(verdict.session, pdu)
 
     async def _join(self, join: JoinPdu, address: tuple[str, int]) -> None:
-        welcome = self.by_nonce.get(join.nonce)
-        if welcome is None:
+        session = self.sessions.by_nonce(address, join.nonce)
+        if session is None:
             self._next_app += 1
+            session = self.sessions.create(join.nonce, join.client_name, address,
+                                           join.multicast, 0.0, UNLIMITED)
+            session.application = self._next_app
             avatar = None
             if join.wants_avatar:
                 avatar = self.spawn((0.0, 0.0, 0.0), marking=join.client_name.encode()[:11])
-            welcome = WelcomePdu(
+            session.welcome = WelcomePdu(
                 nonce=join.nonce,
-                session_token=secrets.token_bytes(16),
+                session_token=session.token,
                 site=SITE,
                 application=self._next_app,
                 avatar=avatar,
@@ -240,20 +233,19 @@ class FakeServer:
                 timeout=2.0,
                 event_source="{}:{}".format(*self.sender.local_address),
             )
-            self.by_nonce[join.nonce] = welcome
-            self.clients[welcome.session_token] = FakeClient(
-                address, welcome.session_token, self._next_app, avatar, welcome
-            )
-        await self.control.send([welcome.encode()], address)
+        assert session.welcome is not None
+        await self.control.send([session.welcome.encode()], address)
 
-    async def _handle(self, client: FakeClient, pdu: AnyPdu) -> None:
+    async def _handle(self, client: Session, pdu: AnyPdu) -> None:
+        assert client.welcome is not None
+        avatar = client.welcome.avatar
         if isinstance(pdu, HeartbeatPdu):
             await self.control.send([pdu.encode()], client.address)
         elif isinstance(pdu, LeavePdu):
-            del self.clients[client.token]
-            if client.avatar is not None:
-                self.world.remove(client.avatar)
-                await self.announce(RemoveEntityPdu(receiving_id=client.avatar))
+            self.sessions.drop(client, 0.0)
+            if avatar is not None:
+                self.world.remove(avatar)
+                await self.announce(RemoveEntityPdu(receiving_id=avatar))
         elif isinstance(pdu, NackPdu):
             self.nacks.append(pdu)
             window = MappedWindow(self.history, self.first_available, self.sequence)
@@ -261,13 +253,13 @@ class FakeServer:
             replies = answer.datagrams + ([answer.gone.encode()] if answer.gone else [])
             if replies:
                 await self.control.send(replies, client.address)
-        elif isinstance(pdu, AvatarControlPdu) and client.avatar is not None:
-            row = self.world.row(client.avatar)
+        elif isinstance(pdu, AvatarControlPdu) and avatar is not None:
+            row = self.world.row(avatar)
             if row >= 0:
                 self.world.velocity[row] = pdu.velocity
-        elif isinstance(pdu, TrackerStatePdu) and client.avatar is not None:
+        elif isinstance(pdu, TrackerStatePdu) and avatar is not None:
             head = next((s for s in pdu.sensors if s.sensor == 0 and not s.lost), None)
-            row = self.world.row(client.avatar)
+            row = self.world.row(avatar)
             if head is not None and row >= 0:
                 self.world.position[row] = head.position
                 self.world.velocity[row] = head.linear_velocity or (0.0, 0.0, 0.0)
@@ -281,7 +273,7 @@ class FakeServer:
         elif isinstance(pdu, SignalPdu):
             await self.announce(pdu)
         elif isinstance(pdu, InterestPdu):
-            client.interest = pdu
+            client.interest_groups = frozenset(int(c) for c in pdu.cells)
 
     # ---------------------------------------------------------------- snapshot port
     async def _serve_snapshot(
@@ -290,12 +282,12 @@ class FakeServer:
         try:
             (length,) = struct.unpack(">I", await reader.readexactly(4))
             token = await reader.readexactly(length)
-            if token not in self.clients:
+            if self.sessions.get(token) is None:
                 return
             self.snapshot_requests += 1
             await self.hold_snapshot.wait()
-            owners = [[*map(int, c.avatar), SITE, c.application]
-                      for c in self.clients.values() if c.avatar is not None]
+            owners = [[*map(int, s.welcome.avatar), SITE, s.application]
+                      for s in self.sessions if s.welcome and s.welcome.avatar is not None]
             header = LateJoinHeader(0.0, "0" * 64, {0: self.sequence}, len(self.world.ids),
                                     np.array(owners, np.int64).reshape(-1, 5))
             states = encode_entity_states(self.world.batch()) if len(self.world.ids) else b""

@@ -48,14 +48,15 @@ from dve.protocol.pdus import (
     TransferOwnershipPdu,
 )
 from dve.protocol.records import EntityId
+from dve.protocol.session import sessions
 from dve.protocol.session.auth import sign
+from dve.protocol.session.id_pool import IdPool
 from dve.protocol.transport import UdpEndpoint
-from dve.server import entities, sessions
+from dve.server import entities
 from dve.server.admission import COOKIE_LIFETIME_S, COOKIE_SIZE, Cookies, UsedCookies
 from dve.server.app import Server, load_server_world
 from dve.server.config import ConfigError, ServerSettings, load_settings
 from dve.server.control import ControlHandler
-from dve.server.id_pool import IdPool
 
 from test_server_support import CONTROL, TestClient, late_join_snapshot, run_server
 
@@ -253,13 +254,13 @@ def test_the_welcome_token_alone_cannot_fetch_the_snapshot_with_a_secret() -> No
     client = h.client()
     welcome = h.join(client, HOME, 0.0)
     with pytest.raises(SnapshotRequestError, match="snapshot_unsigned"):
-        h.server.late_join(welcome.session_token)
+        h.server.clients.late_join(welcome.session_token)
     request = client.snapshot_request()
-    assert h.server.late_join(request)[-1] == b"\x00\x00\x00\x00"  # served, empty end frame
+    assert h.server.clients.late_join(request)[-1] == b"\x00\x00\x00\x00"  # served, empty end frame
     with pytest.raises(SnapshotRequestError, match="snapshot_replay"):
-        h.server.late_join(request)
-    assert h.server.late_join(client.snapshot_request()) is not None  # a fresh counter
-    assert h.server.late_join(snapshot_request(b"x" * 16, 1, SECRET)) is None  # unknown
+        h.server.clients.late_join(request)
+    assert h.server.clients.late_join(client.snapshot_request()) is not None  # a fresh counter
+    assert h.server.clients.late_join(snapshot_request(b"x" * 16, 1, SECRET)) is None  # unknown
 
 
 def test_pending_sessions_time_out_and_the_oldest_makes_room() -> None:
@@ -270,9 +271,9 @@ def test_pending_sessions_time_out_and_the_oldest_makes_room() -> None:
     assert len(h.server.sessions) == 3  # the two oldest pending ones made room
     assert h.server.sessions.get(clients[0].token) is None
     h.send(clients[4].heartbeat_datagram(0.5), ("127.0.0.1", 41004), 0.5)  # promoted
-    assert [s.name for s in h.server.expire(3.45)] == ["p2", "p3"]
+    assert [s.name for s in h.server.clients.expire(3.45)] == ["p2", "p3"]
     assert [s.name for s in h.server.sessions] == ["p4"]
-    assert h.server.expire(12.0) == [] and len(h.server.sessions) == 1
+    assert h.server.clients.expire(12.0) == [] and len(h.server.sessions) == 1
 
 
 def test_squatting_pending_sessions_does_not_lock_out_real_clients() -> None:
@@ -292,7 +293,7 @@ def test_squatting_pending_sessions_does_not_lock_out_real_clients() -> None:
         if i % 80 == 0:
             for n, client in enumerate(real):
                 h.send(client.heartbeat_datagram(now), ("127.0.0.2", 30001 + n), now)
-            h.server.expire(now)
+            h.server.clients.expire(now)
     assert len(real) == 20
     assert all(h.server.sessions.get(c.token) is not None for c in real)
     assert h.server.sessions.pending_count <= 64 - 20
@@ -423,7 +424,7 @@ def test_site_ids_are_recycled_after_the_dis_timeout_and_exhaustion_is_server_fu
         sites.append(h.join(h.client(f"s{i}", avatar=False), ("127.0.0.1", 45000 + i),
                             i * STEP).site)
     for session in list(h.server.sessions):
-        h.server.leave(session, "leave", 1.0)
+        h.server.clients.leave(session, "leave", 1.0)
     client = h.client("late", avatar=False)
     (challenge,) = h.send(client.join_datagram(), HOME, 5.0)
     assert h.send(client.answer_challenge(challenge), HOME, 5.0) == []  # all resting

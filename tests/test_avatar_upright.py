@@ -13,9 +13,10 @@ from dve.protocol.codec import decode
 from dve.protocol.extension import TrackerSensor, TrackerStatePdu
 from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.records import HEAD_CLASS, ArticulatedPart, head_articulation
-from dve.server.app import Outbox, Server, load_server_world
+from dve.server.app import Server, load_server_world
 from dve.server.avatars import heading
 from dve.server.config import ServerSettings
+from dve.server.pipeline import TickOutput, run_tick
 from dve.sim import quat
 
 X, Y, Z = np.eye(3)
@@ -49,7 +50,7 @@ def test_a_tracked_avatar_stands_upright_and_its_hands_keep_their_pose(
         yaw: float, pitch: float, roll: float) -> None:
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "walker", ("127.0.0.1", 4000), True, True, 0.0)
+    welcome = server.clients.join(1, "walker", ("127.0.0.1", 4000), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     pose = tuple(head(yaw, pitch, roll))
     sensors = (TrackerSensor(sensor=0, position=(2.0, -6.0, 1.7), orientation=pose,
@@ -59,7 +60,7 @@ def test_a_tracked_avatar_stands_upright_and_its_hands_keep_their_pose(
     for _ in range(5):
         assert server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar,
                                                              sensors=sensors))
-        server.tick()
+        run_tick(server)
     body = server.world.orientation[server.world.row(session.avatar)]
     np.testing.assert_allclose(quat.rotate(body, Z), Z, atol=1e-6)
     forward = quat.rotate(body, X)
@@ -68,7 +69,7 @@ def test_a_tracked_avatar_stands_upright_and_its_hands_keep_their_pose(
     assert abs(abs(float(np.dot(hand, pose))) - 1.0) < 1e-4  # a hand turns as tracked
 
 
-def _avatar_states(outbox: Outbox, number: int) -> list[EntityStatePdu]:
+def _avatar_states(outbox: TickOutput, number: int) -> list[EntityStatePdu]:
     """The avatar's Entity State PDUs a tick multicast."""
     pdus = [decode(part) for _, datagrams, _ in outbox.multicast for d in datagrams
             for part in unbundle(d)]
@@ -78,15 +79,15 @@ def _avatar_states(outbox: Outbox, number: int) -> list[EntityStatePdu]:
 def test_a_nod_reaches_the_published_articulated_parts_while_the_body_stays_upright() -> None:
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "nodder", ("127.0.0.1", 4000), True, True, 0.0)
+    welcome = server.clients.join(1, "nodder", ("127.0.0.1", 4000), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
 
-    def report(pitch: float, roll: float) -> Outbox:
+    def report(pitch: float, roll: float) -> TickOutput:
         sensor = TrackerSensor(sensor=0, position=(2.0, -6.0, 1.7),
                                orientation=tuple(head(0.7, pitch, roll)), timestamp=0.0)
         assert server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar,
                                                              sensors=(sensor,)))
-        return server.tick()
+        return run_tick(server)
 
     for _ in range(40):  # walk there and come to rest, head level
         report(0.0, 0.0)

@@ -33,6 +33,7 @@ from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
 from dve.server.haptic_tools import MAX_FORCE as COUPLING_MAX_FORCE
 from dve.server.haptic_tools import PUSH_LINGER
+from dve.server.pipeline import run_tick
 from dve.sim.haptics.device import Material
 from dve.sim.physics.worldfile import load_default_world
 
@@ -199,12 +200,12 @@ def test_default_crate_is_the_light_one_and_the_push_path_shuttles_beside_it() -
 def test_the_server_publishes_a_pushed_crate_every_step_and_a_little_after() -> None:
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "h", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "h", ("127.0.0.1", 9), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     crate = pick_crate(loaded)
     entity = loaded.bodies[crate.name] + 1
     for _ in range(120):  # let the crate settle and fall asleep
-        server.tick()
+        run_tick(server)
     path = push_path(crate.centre, crate.half_extents)
     published, pushed = [], []
     for i in range(180):  # the first push (0 to 1.5 s), back off, lift
@@ -212,7 +213,7 @@ def test_the_server_publishes_a_pushed_crate_every_step_and_a_little_after() -> 
         server.haptic_state(session, HapticStatePdu(
             entity_id=welcome.avatar, tool_position=path(t), tool_orientation=(0, 0, 0, 1),
             tool_velocity=(0, 0, 0), commanded_force=(0, 0, 0), timestamp=t))
-        outbox = server.tick()
+        outbox = run_tick(server)
         ids = [decode_entity_states(d).entity_id[:, 2] for _, ds, _ in outbox.multicast
                for d in ds]
         published.append(entity in np.concatenate(ids).tolist() if ids else False)

@@ -49,7 +49,7 @@ async def test_join_heartbeat_and_trailer(server: FakeServer) -> None:
         assert server.rejects == {}
         await eventually(lambda: any(p.__class__.__name__ == "InterestPdu"
                                      for p in server.received), what="Interest")
-    await eventually(lambda: not server.clients, what="Leave")
+    await eventually(lambda: not server.sessions, what="Leave")
 
 
 async def test_no_server_times_out_naming_the_address(netns: NetNamespace) -> None:
@@ -178,9 +178,8 @@ async def test_cell_groups_follow_the_focus(server: FakeServer) -> None:
         await eventually(lambda: client.frame().find(entity_key(far)) >= 0, what="far entity")
         await asyncio.sleep(0.1)
         assert client.frame().find(entity_key(near)) < 0  # its group was left
-        interest = server.clients[client.welcome.session_token].interest
-        assert interest is not None and set(interest.cells) == set(
-            int(g) for g in client.membership.subscribed())
+        interest = server.sessions.get(client.welcome.session_token).interest_groups
+        assert interest and interest == {int(g) for g in client.membership.subscribed()}
 
 
 async def test_avatar_control_and_chat_between_overlapping_auras(server: FakeServer) -> None:

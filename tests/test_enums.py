@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dve.client.chat import TEXT_ENCODING
-from dve.client.sessions.replay import STOP_REASON_RESTART
+from dve.client.sessions.standin_server import STOP_REASON_RESTART
 from dve.protocol import enums
 from dve.protocol.enums import (
     AcknowledgeFlag,

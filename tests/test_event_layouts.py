@@ -19,7 +19,8 @@ from dve.client.config import ClientConfig
 from dve.client.loadtest.bot import BotRole, LoadBot
 from dve.client.receiver import SequencedEvent, parse_datagram
 from dve.client.sessions.inspect import export_jsonl, summarise
-from dve.client.sessions.replay import Replayer, ReplayOptions
+from dve.client.sessions.replay_cli import ReplayOptions
+from dve.client.sessions.replay_schedule import Replayer
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import decode
 from dve.protocol.event_datagram import event_datagram, is_sequence_tag, tagged_events

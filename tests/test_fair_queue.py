@@ -15,8 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dve.protocol.extension import AvatarControlPdu, HeartbeatPdu
+from dve.protocol.fair_queue import INBOX_FULL, SOURCE_FULL, TOO_MANY_SOURCES, FairQueue
 from dve.protocol.session.auth import sign
-from dve.server.fair_queue import INBOX_FULL, SOURCE_FULL, TOO_MANY_SOURCES, FairQueue
 
 from test_server_support import CONTROL, TestClient, run_server
 

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from dve.client.group_trust import GroupTrust, parse_source
-from dve.client.sessions.replay import without_group_trailers
+from dve.client.sessions.replay_sources import without_group_trailers
 from dve.protocol.auth import compute_mac
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.bundle import unbundle
@@ -244,24 +244,24 @@ def test_welcome_and_heartbeat_hand_out_the_group_key_only_with_a_secret() -> No
     loaded, world_hash = load_server_world(None)
     plain = Server(ServerSettings(), loaded, world_hash)
     plain.event_source = "127.0.0.1:4567"
-    welcome = plain.join(1, "a", ("127.0.0.1", 1), False, True, 0.0)
+    welcome = plain.clients.join(1, "a", ("127.0.0.1", 1), False, True, 0.0)
     assert (welcome.event_source, welcome.group_key_id, welcome.group_key) == (
         "127.0.0.1:4567", 0, b"")
     assert plain.group_keys is None
     beat = HeartbeatPdu(session_token=welcome.session_token, sequence=1, sent_time=0.0)
-    assert [type(p) for p in plain.heartbeat(plain.sessions.get(welcome.session_token), beat)
-            ] == [HeartbeatPdu]
+    session = plain.sessions.get(welcome.session_token)
+    assert [type(p) for p in plain.clients.heartbeat(session, beat)] == [HeartbeatPdu]
 
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(secret=SECRET.decode()), loaded, world_hash)
-    welcome = server.join(1, "a", ("127.0.0.1", 1), False, True, 0.0)
+    welcome = server.clients.join(1, "a", ("127.0.0.1", 1), False, True, 0.0)
     token = welcome.session_token
     key = unwrap_key(SECRET, token, welcome.group_key_id, welcome.group_key)
     assert GroupKey(welcome.group_key_id, key) == server.group_keys.current
     session = server.sessions.get(token)
     fresh = beat.replace(session_token=token, group_key_id=welcome.group_key_id)
-    assert [type(p) for p in server.heartbeat(session, fresh)] == [HeartbeatPdu]
-    stale = server.heartbeat(session, fresh.replace(group_key_id=0))
+    assert [type(p) for p in server.clients.heartbeat(session, fresh)] == [HeartbeatPdu]
+    stale = server.clients.heartbeat(session, fresh.replace(group_key_id=0))
     assert [type(p) for p in stale] == [HeartbeatPdu, GroupKeyPdu]
     assert stale[1].group_key == welcome.group_key
 

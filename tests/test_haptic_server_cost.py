@@ -17,6 +17,7 @@ from dve.client.devices.servo import ServoLoop
 from dve.protocol.extension import HapticStatePdu
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
+from dve.server.pipeline import run_tick
 from dve.sim.haptics.device import DEVICES
 from dve.sim.physics.coupling import table as coupling_table
 
@@ -65,7 +66,7 @@ def test_dve_haptic_realtime_flag_is_documented_and_passed_on(
 def test_haptic_states_between_ticks_cost_one_coupling_write_the_latest_pose() -> None:
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "h", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "h", ("127.0.0.1", 9), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
 
     def send(x: float) -> None:
@@ -77,13 +78,13 @@ def test_haptic_states_between_ticks_cost_one_coupling_write_the_latest_pose() -
     send(1.0)
     coupled = coupling_table(server.world)
     assert coupled.body.tolist() == [server.haptics.tools[session.token].body]
-    server.tick()
+    run_tick(server)
     assert coupled.target_position[0].tolist() == [1.0, 0.0, 2.0]
     for x in (1.5, 2.0, 2.5):  # 100 Hz against a 60 Hz tick: poses arrive faster
         send(x)
     assert coupled.target_position[0].tolist() == [1.0, 0.0, 2.0]  # noted, not yet applied
-    server.tick()
+    run_tick(server)
     assert coupled.target_position[0].tolist() == [2.5, 0.0, 2.0]
     assert np.allclose(coupled.target_orientation[0], [0.0, 0.0, 0.0, 1.0])  # normalised
-    server.leave(session, "left", 1.0)
+    server.clients.leave(session, "left", 1.0)
     assert not server.haptics.tools and not server.haptics.pending

@@ -35,7 +35,7 @@ from dve.client import receiver as receiver_module
 from dve.client.receiver import DatagramReader
 from dve.client.rejects import Rejects
 from dve.client.sessions.record import Recorder, RecordOptions, SessionSink
-from dve.client.sessions.replay import ReplayServer
+from dve.client.sessions.standin_server import ReplayServer
 from dve.client.viewer.http import (
     MAX_COMMAND_DEPTH,
     PageHub,

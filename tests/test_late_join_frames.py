@@ -36,7 +36,8 @@ def payloads(framed: list[bytes]) -> list[bytes]:
 def test_frames_round_trip(time: float, world: str, channels: dict[int, int],
                            owners: list[tuple[int, ...]], n: int) -> None:
     header = LateJoinHeader(time, world, channels, n, np.array(owners, np.int64).reshape(-1, 5))
-    states = bytes(range(144)) * n
+    # 144-byte PDUs: byte 19, the variable parameter count, is 0 (it gives each size)
+    states = (bytes(range(19)) + b"\0" + bytes(range(20, 144))) * n
     framed = late_join_frames(header, states)
     assert len(framed) == 2 + -(-n // FRAME_ENTITIES)
     assembler = LateJoinAssembler()

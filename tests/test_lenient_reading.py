@@ -21,7 +21,7 @@ from test_record_replay import _options, _Sink
 
 from dve.client.receiver import parse_datagram
 from dve.client.sessions.inspect import export_jsonl, export_pcap, summarise
-from dve.client.sessions.replay import Replayer
+from dve.client.sessions.replay_schedule import Replayer
 from dve.protocol import errors
 from dve.protocol.batch import decode_entity_states
 from dve.protocol.codec import decode, decode_datagram, encode

@@ -23,7 +23,8 @@ import pytest
 from dve.client.client import Client
 from dve.client.config import ClientConfig
 from dve.client.remote import entity_key
-from dve.client.sessions.replay import Replayer, ReplayOptions
+from dve.client.sessions.replay_cli import ReplayOptions
+from dve.client.sessions.replay_schedule import Replayer
 from dve.protocol.auth import sign
 from dve.protocol.batch import EntityStateBatch, encode_entity_states
 from dve.protocol.codec import decode_datagram

@@ -109,13 +109,13 @@ def _big_events(server: Server, n: int, size: int) -> None:
 
 def test_a_nack_flood_gets_at_most_the_budget(world_source) -> None:
     server = _server(world_source, recovery_bytes_per_s=20_000.0)
-    welcome = server.join(1, "flood", ("127.0.0.1", 7), False, True, 0.0)
+    welcome = server.clients.join(1, "flood", ("127.0.0.1", 7), False, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     _big_events(server, 16, 1000)  # 16 kB: fits in one burst
     nack = NackPdu(channel=0, ranges=((1, 16),) * 256)
     sent = 0
     for i in range(200):  # 2 s at 100 Nacks/s
-        server.nack(session, nack, 10.0 + i / 100)
+        server.clients.nack(session, nack, 10.0 + i / 100)
         answers = _answers(server)
         assert {address for address, _ in answers} <= {session.address}
         sent += sum(len(d) for _, d in answers)
@@ -127,13 +127,13 @@ def test_a_nack_flood_gets_at_most_the_budget(world_source) -> None:
 def test_answers_go_to_the_session_address_and_budgets_are_per_session(world_source) -> None:
     server = _server(world_source, recovery_bytes_per_s=20_000.0,
                      recovery_total_bytes_per_s=50_000.0)
-    sessions = [server.sessions.get(server.join(i, f"c{i}", ("127.0.0.1", 100 + i), False,
+    sessions = [server.sessions.get(server.clients.join(i, f"c{i}", ("127.0.0.1", 100 + i), False,
                                                 True, 0.0).session_token) for i in range(4)]
     _big_events(server, 16, 1000)
     nack = NackPdu(channel=0, ranges=((1, 16),))
     got = []
     for session in sessions:
-        server.nack(session, nack, 5.0)
+        server.clients.nack(session, nack, 5.0)
         answers = _answers(server)
         assert {address for address, _ in answers} <= {session.address}
         got.append(sum(len(d) for _, d in answers))
@@ -145,10 +145,10 @@ def test_answers_go_to_the_session_address_and_budgets_are_per_session(world_sou
 
 def test_gone_when_the_gap_exceeds_one_burst(world_source) -> None:
     server = _server(world_source, recovery_bytes_per_s=5_000.0)
-    session = server.sessions.get(server.join(1, "c", ("127.0.0.1", 9), False, True,
+    session = server.sessions.get(server.clients.join(1, "c", ("127.0.0.1", 9), False, True,
                                               0.0).session_token)
     _big_events(server, 20, 1000)
-    server.nack(session, NackPdu(channel=0, ranges=((1, 20),)), 1.0)
+    server.clients.nack(session, NackPdu(channel=0, ranges=((1, 20),)), 1.0)
     (answer,) = [p for _, d in _answers(server) for p in decode_datagram(d)]
     assert isinstance(answer, GonePdu) and answer.first_available == 21
     assert server.metrics.registry.get_sample_value("dve_recovery_refused_total") == 1

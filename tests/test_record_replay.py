@@ -25,7 +25,8 @@ from dve.client.client import Client
 from dve.client.config import ClientConfig
 from dve.client.console.bots import Circle, Wander
 from dve.client.sessions.record import GroupTap, selected_groups
-from dve.client.sessions.replay import Replayer, ReplayOptions
+from dve.client.sessions.replay_cli import ReplayOptions
+from dve.client.sessions.replay_schedule import Replayer
 from dve.protocol.session_file import (
     FLAG_UNICAST,
     SessionFileError,
@@ -428,7 +429,8 @@ async def test_loop_replays_the_window_again_until_stopped(tmp_path: Path) -> No
 
 
 def test_entity_states_at_a_time_and_the_time_parsers(tmp_path: Path) -> None:
-    from dve.client.sessions.replay import ReplayError, is_destination, parse_speed, parse_time
+    from dve.client.sessions.replay_cli import is_destination, parse_speed, parse_time
+    from dve.client.sessions.replay_sources import ReplayError
 
     path = tmp_path / "s.dvr"
     _synthetic(path, seconds=2.0)
@@ -519,7 +521,7 @@ def test_inspect_summary_plot_and_jsonl_export(tmp_path: Path) -> None:
 
 
 async def test_captures_on_any_port_and_pcapng_replay(tmp_path: Path) -> None:
-    from dve.client.sessions.replay import ReplayError
+    from dve.client.sessions.replay_sources import ReplayError
     from dve.protocol.pcap import write_pcap
 
     states = [bytes([7, 1, 1, 1]) + bytes(4) + (144).to_bytes(2, "big") + bytes(134)
@@ -556,3 +558,18 @@ async def test_hold_at_end_waits_for_a_seek(tmp_path: Path) -> None:
     replayer.stop()
     stats = await task
     assert stats.records == 25 + 10 == len(sink.take())
+
+
+def test_a_seek_keeps_a_tracked_avatar_and_its_head(tmp_path: Path) -> None:
+    """A tracked avatar's 176-byte Entity States are followed: a seek has the avatar (the
+    144-byte rows a viewer scrubs with) and its head (the state's batch)."""
+    from test_session_file import _tracked_file
+
+    path = tmp_path / "tracked.dvr"
+    path.write_bytes(_tracked_file())
+    replayer = Replayer(path, ReplayOptions(serve=False))
+    assert replayer.entity_states_at(0.3).entity_id[:, 2].tolist() == [1, 2, 3, 4, 9]
+    batch = replayer.state_at(3 * 10**8).entity_states()
+    assert batch.has_head.tolist() == [False] * 4 + [True]
+    np.testing.assert_allclose(batch.head[4], (0.3, -0.25), atol=1e-6)
+    assert batch.location[4, 0] == 3.0

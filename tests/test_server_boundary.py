@@ -8,6 +8,7 @@ from dve.protocol.codec import decode_datagram
 from dve.protocol.pdus import RemoveEntityPdu
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
+from dve.server.pipeline import run_tick
 
 
 @pytest.fixture
@@ -17,7 +18,7 @@ def server() -> Server:
 
 
 def _removed(server: Server) -> list[int]:
-    events = [decode_datagram(e)[0] for e in server.tick().events]
+    events = [decode_datagram(e)[0] for e in run_tick(server).events]
     return [e.receiving_id.entity for e in events if isinstance(e, RemoveEntityPdu)]
 
 
@@ -42,7 +43,7 @@ def test_bodies_inside_the_boundary_stay(server: Server) -> None:
 
 
 def test_an_avatar_beyond_the_boundary_is_the_clients_business(server: Server) -> None:
-    welcome = server.join(1, "walker", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "walker", ("127.0.0.1", 9), True, True, 0.0)
     avatar = welcome.avatar.entity - 1
     far = server.loaded.boundary.max + 5.0
     server.world.position[server.world.row(avatar)] = far

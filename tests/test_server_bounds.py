@@ -36,7 +36,7 @@ def world_source():
 def _server(world_source, **changes):
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(**changes), loaded, world_hash)
-    welcome = server.join(1, "t", ADDRESS, True, True, 0.0)
+    welcome = server.clients.join(1, "t", ADDRESS, True, True, 0.0)
     return server, server.sessions.get(welcome.session_token)
 
 
@@ -97,14 +97,14 @@ def test_a_session_has_one_tool_however_often_it_reports(world_source) -> None:
 def test_owned_objects_are_bounded_per_session(world_source) -> None:
     server, session = _server(world_source, max_owned_per_session=3)
     dynamic = [int(b) for b in server.world.id[server.world.kind == BodyKind.DYNAMIC]]
-    acks = [server.transfer(session, TransferOwnershipPdu(
+    acks = [server.clients.transfer(session, TransferOwnershipPdu(
         transfer_type=TransferRole.REQUEST, request_id=i,
         transfer_entity_id=server.table.entity_id(body)))
         for i, body in enumerate(dynamic[:5])]
     assert [a.response_flag for a in acks] == [1, 1, 1, 2, 2]
     assert len(session.owned) == 3
     assert server.metrics.totals["rejects_ownership_owned_limit"] == 2
-    again = server.transfer(session, TransferOwnershipPdu(  # what it owns stays granted
+    again = server.clients.transfer(session, TransferOwnershipPdu(  # what it owns stays granted
         transfer_type=TransferRole.REQUEST, request_id=9,
         transfer_entity_id=server.table.entity_id(dynamic[0])))
     assert again.response_flag == 1

@@ -7,6 +7,8 @@ import time
 
 import pytest
 
+from dve.server.tick_watch import STAGES
+
 from test_server_support import run_server
 
 pytestmark = pytest.mark.netns
@@ -28,5 +30,5 @@ def test_a_server_below_its_tick_rate_logs_the_stage_that_took_the_time(netns) -
     rate = float(re.search(r"tick_rate=([\d.]+)", line).group(1))
     assert rate < 900.0 and "target_hz=1000.0" in line
     stage = re.search(r"stage=(\w+)", line).group(1)
-    assert stage in ("drain", "advance", "publish", "send", "other")
-    assert all(f"{name}_ms=" in line for name in ("drain", "advance", "publish", "send"))
+    assert stage in (*STAGES, "other")
+    assert all(f"{name}_ms=" in line for name in STAGES)

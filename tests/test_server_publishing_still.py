@@ -40,13 +40,13 @@ def test_an_unchanged_world_is_not_matched_again(monkeypatch: pytest.MonkeyPatch
     publisher = _publisher()
     position, orientation = _world(1)
     rows = np.arange(N)
-    first = publisher.groups(_table(position, orientation), rows)
+    first = publisher.interest(_table(position, orientation)).publish_group[rows]
     for _ in range(3):
-        np.testing.assert_array_equal(publisher.groups(_table(position, orientation), rows),
-                                      first)
+        np.testing.assert_array_equal(
+            publisher.interest(_table(position, orientation)).publish_group[rows], first)
     assert len(calls) == 1
     position[5, 0] += 0.5
-    publisher.groups(_table(position, orientation), rows)
+    publisher.interest(_table(position, orientation))
     assert len(calls) == 2
 
 
@@ -71,13 +71,10 @@ def test_reused_results_are_what_an_update_returns(seed: int) -> None:
     full.set_subscribers(subscribers)
     position, orientation = _world(seed)
     rng = np.random.default_rng(seed)
-    rows = np.arange(N)
     for tick in range(60):
         if tick % 10 > 6:  # three ticks in ten, some entities walk (subscribers too)
             walk = rng.random(N) < 0.3
             position[walk, :2] += rng.normal(0, 8.0, (int(walk.sum()), 2))
-        fast.groups(_table(position, orientation), rows)
+        reused = fast.interest(_table(position, orientation))
         full._seen = None  # always a full update
-        full.groups(_table(position, orientation), rows)
-        assert fast.last is not None and full.last is not None
-        _same(fast.last, full.last)
+        _same(reused, full.interest(_table(position, orientation)))

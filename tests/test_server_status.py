@@ -46,7 +46,8 @@ async def test_status_metrics_pidfile_and_reload(netns, tmp_path) -> None:
                      "dve_pdus_out_total", "dve_bytes_out_total",
                      'dve_rejects_total{reason="replay"}',
                      "dve_multicast_groups", "dve_snapshot_requests_total",
-                     "dve_recovery_requests_total"):
+                     "dve_recovery_requests_total", 'dve_tick_stage_seconds_total{stage="step"}',
+                     'dve_tick_stage_seconds_total{stage="drain"}'):
             assert name in text, name
         config.write_text("[server]\ntick_hz = 30.0\nrate_pdus = 50.0\n")
         os.kill(server.process.pid, signal.SIGHUP)

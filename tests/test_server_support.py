@@ -2,8 +2,10 @@
 
 Not a client library (that is dve.client): just enough of SESSION_PROTOCOL.md to drive the
 server from tests — Join/Welcome, signed datagrams, heartbeats, the event stream with its
-sequence numbers, Entity State per entity, Nack and the late-join snapshot. Every wait is
-bounded.
+sequence numbers, Entity State per entity, Nack and the late-join snapshot. The session's
+rules are the protocol's client machine (:class:`~dve.protocol.session.client.ClientSession`:
+nonce, challenge answer, Welcome, trailer counter); the event log stays a plain record, so a
+test can "lose" events from it and recover them. Every wait is bounded.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import secrets
 import signal
 import subprocess
 import sys
@@ -23,17 +24,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dve.client.session import join_bytes
+from dve.client.membership import room_pool_of
+from dve.interest_mgmt.groups import GroupPool
 from dve.protocol.batch import ESPDU_SIZE, decode_entity_states
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
 from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import (
+    DEFAULT_ROOM_POOL,
     EventSequencePdu,
     GonePdu,
     HeartbeatPdu,
     JoinChallengePdu,
-    JoinPdu,
     NackPdu,
     WelcomePdu,
 )
@@ -41,6 +43,7 @@ from dve.protocol.frames import FRAME_LENGTH, frame
 from dve.protocol.group_auth import strip_trailer
 from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.session.auth import sign
+from dve.protocol.session.client import ClientSession, SendJoin, Welcomed
 from dve.protocol.session.late_join import LateJoinAssembler
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
 from dve.sim.physics.worldfile import load_default_world
@@ -50,11 +53,21 @@ from netns import NetNamespace
 CONTROL = ("127.0.0.1", 3001)
 SNAPSHOT = ("127.0.0.1", 3002)
 SESSION_GROUP = "239.255.0.1"
-#: The default world's rooms publish to these groups (yard, hall, kitchen, study).
-ROOM_GROUPS = ("239.255.2.0", "239.255.2.1", "239.255.2.2", "239.255.2.3")
 START_TIMEOUT_S = 20.0
+_DEFAULT_WORLD = load_default_world()
 #: Bodies of the embedded default world: the server's entities before any client joins.
-DEFAULT_WORLD_ENTITIES = load_default_world().world.count
+DEFAULT_WORLD_ENTITIES = _DEFAULT_WORLD.world.count
+
+
+def room_groups(pool: GroupPool, rooms: int = len(_DEFAULT_WORLD.rooms)) -> list[str]:
+    """The groups the default world's rooms publish to in ``pool`` (room ``i`` uses group
+    ``i`` mod its size)."""
+    return [pool.endpoint(i % pool.size)[0] for i in range(rooms)]
+
+
+#: Listened to before any Welcome (the protocol's default room pool), so nothing published
+#: as a client joins is missed; each Welcome's plan then adds its own room pool's groups.
+DEFAULT_ROOM_GROUPS = tuple(room_groups(GroupPool(DEFAULT_ROOM_POOL)))
 
 
 @dataclass
@@ -153,8 +166,9 @@ class TestClient:
         self.control = control
         self.receiver = receiver
         self.secret = secret
-        self.welcome: WelcomePdu | None = None
-        self.counter = 0
+        self.session = ClientSession(name, wants_avatar=True, multicast=True, secret=secret)
+        #: Join the rooms' groups of each Welcome's plan (``connect`` without ``groups``).
+        self.rooms_from_welcome = False
         self.events = EventLog()
         self.resent: dict[int, AnyPdu] = {}  # events that came back by unicast (recovery)
         self.states: dict[tuple[int, int, int], EntityStatePdu] = {}
@@ -162,16 +176,37 @@ class TestClient:
         self.multicast_datagrams = 0
         self._tasks: list[asyncio.Task[None]] = []
 
+    @property
+    def welcome(self) -> WelcomePdu | None:
+        return self.session.welcome
+
+    @welcome.setter
+    def welcome(self, welcome: WelcomePdu | None) -> None:
+        self.session.welcome = welcome
+
+    @property
+    def counter(self) -> int:
+        """The last AuthTrailer counter sent (a test may set it to replay or skip)."""
+        return self.session.counter
+
+    @counter.setter
+    def counter(self, counter: int) -> None:
+        self.session.counter = counter
+
     @classmethod
     @contextlib.asynccontextmanager
     async def connect(cls, name: str, *, multicast: bool = True, secret: bytes | None = None,
-                      groups: tuple[str, ...] = (SESSION_GROUP, *ROOM_GROUPS),
+                      groups: tuple[str, ...] | None = None,
                       server: tuple[str, int] = CONTROL, port: int = 3000
                       ) -> AsyncIterator[TestClient]:
+        """``groups`` None: the session group and the rooms' groups (those of the default
+        room pool at once, those of each Welcome's plan once welcomed)."""
         control = await UdpEndpoint.open(0)
-        receiver = (await MulticastReceiver.open(MulticastConfig(port=port), groups)
+        receiver = (await MulticastReceiver.open(MulticastConfig(port=port),
+                                                 groups or (SESSION_GROUP, *DEFAULT_ROOM_GROUPS))
                     if multicast else None)
         client = cls(name, control, receiver, secret, server)
+        client.rooms_from_welcome = groups is None
         client._tasks.append(asyncio.create_task(client._read_control()))
         if receiver is not None:
             client._tasks.append(asyncio.create_task(client._read_multicast()))
@@ -233,13 +268,16 @@ class TestClient:
     async def send(self, *pdus: AnyPdu, counter: int | None = None,
                    token: bytes | None = None) -> None:
         """Send PDUs in one datagram with an AuthTrailer (the session's next counter)."""
+        encoded = [p.encode() for p in pdus]
+        if counter is None and token is None:
+            await self.send_raw(self.session.seal(encoded, time.time()))
+            return
         assert self.welcome is not None
         if counter is None:
             self.counter += 1
             counter = self.counter
-        body = b"".join(p.encode() for p in pdus)
-        await self.send_raw(sign(body, token or self.welcome.session_token, counter,
-                                 self.secret))
+        await self.send_raw(sign(b"".join(encoded), token or self.welcome.session_token,
+                                 counter, self.secret))
 
     async def join(self, wants_avatar: bool = True, multicast: bool = True,
                    timeout: float = 5.0, nonce: int | None = None,
@@ -247,27 +285,32 @@ class TestClient:
         """Join, answering the server's JoinChallenge with its cookie (same nonce). With
         ``confirm`` a first Heartbeat follows the Welcome at once, as a real client's does,
         so the session is no longer pending (a pending one ends after 3 s)."""
-        nonce = secrets.randbits(32) if nonce is None else nonce
-        join = JoinPdu(client_name=self.name, nonce=nonce, wants_avatar=wants_avatar,
-                       multicast=multicast, previous_token=previous_token)
+        session = self.session
+        session.wants_avatar, session.multicast = wants_avatar, multicast
+        session.previous_token = previous_token
+        datagram = session.join(time.time(), nonce)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            await self.send_raw(join_bytes(join, self.secret))
+            await self.send_raw(datagram)
             try:
                 reply = await self.reply((WelcomePdu, JoinChallengePdu), 1.0)
             except TimeoutError:
                 continue
-            if reply.nonce != nonce:
-                continue
-            if isinstance(reply, JoinChallengePdu):
-                join = join.replace(cookie=reply.cookie)
-                continue
-            self.welcome = reply
-            if confirm:
-                await self.send(HeartbeatPdu(session_token=reply.session_token, sequence=0,
-                                             sent_time=time.monotonic()))
-            return reply
+            event = session.receive(reply, time.monotonic())
+            if isinstance(event, SendJoin):
+                datagram = event.datagram
+            elif isinstance(event, Welcomed):
+                return await self._welcomed(event.welcome, confirm)
         raise TimeoutError("no Welcome")
+
+    async def _welcomed(self, welcome: WelcomePdu, confirm: bool) -> WelcomePdu:
+        if self.receiver is not None and self.rooms_from_welcome:
+            for group in room_groups(room_pool_of(welcome.group_plan)):
+                self.receiver.join(group)
+        if confirm:
+            await self.send(HeartbeatPdu(session_token=welcome.session_token, sequence=0,
+                                         sent_time=time.monotonic()))
+        return welcome
 
     async def heartbeat(self, sequence: int = 1) -> HeartbeatPdu:
         assert self.welcome is not None

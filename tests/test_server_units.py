@@ -24,11 +24,13 @@ from dve.protocol.extension import (
 from dve.protocol.pdus import CollisionPdu, CreateEntityPdu, RemoveEntityPdu, SignalPdu
 from dve.protocol.records import EntityId
 from dve.protocol.session.auth import AuthRejected, RateLimit, TokenBucket, sign, trailer_of, verify
-from dve.server.app import OutOfWorld, Server, load_server_world
+from dve.protocol.session.sessions import SessionLimitError
+from dve.server.app import Server, load_server_world
 from dve.server.config import ConfigError, ServerSettings, load_settings, reloaded
+from dve.server.pipeline import STAGES, run_tick
 from dve.server.reliability import EventChannel
-from dve.server.sessions import SessionLimitError
 from dve.server.tick import plan
+from dve.server.world_input import OutOfWorld
 
 # --------------------------------------------------------------------------- settings
 
@@ -156,23 +158,23 @@ def _published(outbox) -> np.ndarray:
 def test_first_tick_publishes_every_entity_once_then_dead_reckoning_thins_it(world_source
                                                                            ) -> None:
     server = _server(world_source)
-    first = server.tick()
+    first = run_tick(server)
     ids = _published(first)
     assert sorted(ids.tolist()) == sorted((server.world.id + 1).tolist())
-    counts = [len(_published(server.tick())) for _ in range(30)]
+    counts = [len(_published(run_tick(server))) for _ in range(30)]
     assert max(counts[10:]) < len(ids) / 2  # resting bodies stay silent until a heartbeat
     assert all(len(d) <= 1400 for _, ds, _ in first.multicast for d in ds)
 
 
 def test_join_leave_announce_and_keep_rows_aligned(world_source) -> None:
     server = _server(world_source)
-    a = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    b = server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
-    assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.5) is a
+    a = server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    b = server.clients.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    assert server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.5) is a
     session_a = server.sessions.get(a.session_token)
-    server.tick()
-    server.leave(session_a, "leave", 0.0)
-    outbox = server.tick()
+    run_tick(server)
+    server.clients.leave(session_a, "leave", 0.0)
+    outbox = run_tick(server)
     kinds = [type(decode_datagram(e)[0]) for e in outbox.events]
     assert kinds[-1] is RemoveEntityPdu
     assert server.table.publisher.count == server.world.count == len(server.table.marking)
@@ -183,16 +185,16 @@ def test_join_leave_announce_and_keep_rows_aligned(world_source) -> None:
 
 def test_expired_session_is_removed(world_source) -> None:
     server = _server(world_source, timeout=2.0)
-    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    assert server.expire(1.0) == [] and len(server.sessions) == 1
-    assert len(server.expire(2.5)) == 1 and len(server.sessions) == 0
+    server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    assert server.clients.expire(1.0) == [] and len(server.sessions) == 1
+    assert len(server.clients.expire(2.5)) == 1 and len(server.sessions) == 0
 
 
 def test_collisions_become_sequenced_collision_pdus(world_source) -> None:
     server = _server(world_source)
     events = []
     for _ in range(90):  # crates settle, balls roll down the ramp and hit things
-        events += server.tick().events
+        events += run_tick(server).events
     pdus = [decode_datagram(e) for e in events]
     collisions = [p[0] for p in pdus if isinstance(p[0], CollisionPdu)]
     assert collisions
@@ -202,8 +204,8 @@ def test_collisions_become_sequenced_collision_pdus(world_source) -> None:
 
 def test_avatar_creation_is_an_event(world_source) -> None:
     server = _server(world_source)
-    server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    (event,) = server.tick().events[:1]
+    server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    (event,) = run_tick(server).events[:1]
     assert isinstance(decode_datagram(event)[0], CreateEntityPdu)
 
 
@@ -212,7 +214,7 @@ def test_avatar_creation_is_an_event(world_source) -> None:
 
 def test_haptic_tool_pushes_a_ball_and_gets_force_feedback(world_source) -> None:
     server = _server(world_source)
-    welcome = server.join(1, "h", ("127.0.0.1", 9), False, True, 0.0)
+    welcome = server.clients.join(1, "h", ("127.0.0.1", 9), False, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     ball = server.loaded.bodies["ball-08"]  # r = 0.15 m, resting on the hall floor
     start = server.world.position[server.world.row(ball)].copy()
@@ -222,7 +224,7 @@ def test_haptic_tool_pushes_a_ball_and_gets_force_feedback(world_source) -> None
         server.haptic_state(session, HapticStatePdu(
             entity_id=EntityId(2, 1, 1), tool_position=tip, tool_orientation=(0, 0, 0, 1),
             tool_velocity=(0.6, 0, 0), commanded_force=(0, 0, 0), timestamp=i / 60))
-        for address, datagrams in server.tick().unicast:
+        for address, datagrams in run_tick(server).unicast:
             feedback += [p for d in datagrams for p in decode_datagram(d)
                          if isinstance(p, ForceFeedbackPdu) and address == ("127.0.0.1", 9)]
     assert feedback, "no ForceFeedback while the tool pressed into the ball"
@@ -231,13 +233,13 @@ def test_haptic_tool_pushes_a_ball_and_gets_force_feedback(world_source) -> None
     assert first.contact_normal[0] > 0.5  # from the tool to the ball: +x
     assert all(np.linalg.norm(f.force) <= 40.0 + 1e-6 for f in feedback)
     assert server.world.position[server.world.row(ball)][0] > start[0] + 0.05  # pushed
-    server.leave(session, "leave", 0.0)
+    server.clients.leave(session, "leave", 0.0)
     assert server.table.publisher.count == server.world.count
 
 
 def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
     server = _server(world_source)
-    welcome = server.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     head = tuple(server.world.position[server.world.row(welcome.avatar.entity - 1)])
     sensors = tuple(TrackerSensor(sensor=k, position=(head[0] + 0.3 * k, head[1] + 0.2,
@@ -246,16 +248,16 @@ def test_tracked_head_and_hands_drive_bodies(world_source) -> None:
     pdu = TrackerStatePdu(entity_id=welcome.avatar, sensors=sensors)
     assert server.tracker_state(session, pdu)
     assert not server.tracker_state(session, pdu.replace(entity_id=EntityId(1, 1, 1)))
-    creates = [decode_datagram(e)[0] for e in server.tick().events]
+    creates = [decode_datagram(e)[0] for e in run_tick(server).events]
     assert sum(isinstance(c, CreateEntityPdu) for c in creates) == 3  # avatar + two hands
     for _ in range(10):
         server.tracker_state(session, pdu)
-        server.tick()
+        run_tick(server)
     for k, body in [(0, welcome.avatar.entity - 1), *session.hands.items()]:
         position = server.world.position[server.world.row(body)]
         assert np.allclose(position, sensors[k].position, atol=1e-6)
-    server.leave(session, "leave", 0.0)
-    removes = [decode_datagram(e)[0] for e in server.tick().events]
+    server.clients.leave(session, "leave", 0.0)
+    removes = [decode_datagram(e)[0] for e in run_tick(server).events]
     assert sum(isinstance(r, RemoveEntityPdu) for r in removes) == 3
 
 
@@ -263,7 +265,7 @@ def test_bodies_that_leave_the_world_are_removed_and_announced(world_source) -> 
     server = _server(world_source)
     crate = server.loaded.bodies["crate-03"]
     server.world.position[server.world.row(crate)] = (2.0e5, 0.0, 0.0)
-    removed = [decode_datagram(e)[0] for e in server.tick().events]
+    removed = [decode_datagram(e)[0] for e in run_tick(server).events]
     assert [r.receiving_id.entity for r in removed if isinstance(r, RemoveEntityPdu)] == [
         crate + 1]
     assert crate not in server.world and server.table.publisher.count == server.world.count
@@ -272,7 +274,7 @@ def test_bodies_that_leave_the_world_are_removed_and_announced(world_source) -> 
 
 def test_client_input_beyond_the_world_is_refused(world_source) -> None:
     server = _server(world_source)
-    welcome = server.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "t", ("127.0.0.1", 9), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     far = TrackerSensor(sensor=0, position=(1e9, 0, 0), orientation=(0, 0, 0, 1), timestamp=0.0)
     with pytest.raises(OutOfWorld):
@@ -288,22 +290,23 @@ def test_status_lines_put_the_known_stats_first() -> None:
 def test_joins_beyond_max_clients_are_refused(world_source) -> None:
     server = _server(world_source, max_clients=2)
     for nonce in (1, 2):  # both answered their Welcome (a pending one would make room)
-        welcome = server.join(nonce, "ab"[nonce - 1], ("127.0.0.1", nonce), True, True, 0.0)
+        welcome = server.clients.join(nonce, "ab"[nonce - 1], ("127.0.0.1", nonce), True, True, 0.0)
         server.sessions.promote(server.sessions.get(welcome.session_token))
     with pytest.raises(SessionLimitError):
-        server.join(3, "c", ("127.0.0.1", 3), True, True, 0.0)
-    assert server.join(1, "a", ("127.0.0.1", 1), True, True, 0.1).nonce == 1  # a repeat is fine
+        server.clients.join(3, "c", ("127.0.0.1", 3), True, True, 0.0)
+    repeat = server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.1)
+    assert repeat.nonce == 1  # a repeat is fine
 
 
 def test_chat_signal_is_announced_unchanged_only_from_the_own_avatar(world_source) -> None:
     server = _server(world_source)
-    a = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    b = server.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
+    a = server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    b = server.clients.join(2, "b", ("127.0.0.1", 2), True, True, 0.0)
     session = server.sessions.get(a.session_token)
     line = SignalPdu(entity_id=a.avatar, encoding_scheme=0x4000, data=b"hallo")
-    assert server.chat(session, line)
-    assert not server.chat(session, line.replace(entity_id=b.avatar))
-    events = [decode_datagram(e)[0] for e in server.tick().events]
+    assert server.clients.chat(session, line)
+    assert not server.clients.chat(session, line.replace(entity_id=b.avatar))
+    events = [decode_datagram(e)[0] for e in run_tick(server).events]
     assert [e for e in events if isinstance(e, SignalPdu)] == [line]
 
 
@@ -311,16 +314,16 @@ def test_the_group_answering_an_intent_is_sent_first(world_source) -> None:
     """An avatar's new velocity is news a client waits for: its group leads the tick's
     multicast sends, ahead of groups that only carry dead-reckoning updates."""
     server = _server(world_source)
-    welcome = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    welcome = server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
     for _ in range(3):
-        server.tick()
+        run_tick(server)
     session = server.sessions.by_nonce(("127.0.0.1", 1), 1)
     first = None
     for _ in range(40):  # until some other group also publishes in the tick of the intent
         assert server.avatar_control(session, welcome.avatar, (1.2, 0.0, 0.0), 0.0)
-        outbox = server.tick()
+        outbox = run_tick(server)
         server.avatar_control(session, welcome.avatar, (0.0, 0.0, 0.0), 0.0)
-        server.tick()
+        run_tick(server)
         if len(outbox.multicast) > 1:
             first = outbox.multicast[0]
             break
@@ -329,27 +332,63 @@ def test_the_group_answering_an_intent_is_sent_first(world_source) -> None:
     assert welcome.avatar.entity in ids.tolist()
 
 
-def test_advance_answers_an_intent_before_the_worlds_publication(world_source) -> None:
-    """The daemon sends ``advance``'s outbox before ``publish`` runs: an avatar whose intent
-    the step applied is in it with its new velocity, and the full pass does not repeat it;
-    a relayed client still gets it, with the full pass's unicast."""
+def test_the_tick_answers_an_intent_before_the_worlds_publication(world_source) -> None:
+    """The tick's answers are sent before the rest is published: an avatar whose intent
+    the step applied is in them with its new velocity, and the full pass does not repeat
+    it; a relayed client still gets it, with the full pass's unicast."""
     server = _server(world_source)
-    welcome = server.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
-    relayed = server.join(2, "r", ("127.0.0.1", 2), True, False, 0.0)
+    welcome = server.clients.join(1, "a", ("127.0.0.1", 1), True, True, 0.0)
+    relayed = server.clients.join(2, "r", ("127.0.0.1", 2), True, False, 0.0)
     for _ in range(3):
-        server.tick()
+        run_tick(server)
     session = server.sessions.by_nonce(("127.0.0.1", 1), 1)
     assert server.avatar_control(session, welcome.avatar, (1.25, 0.0, 0.0), 0.0)
-    early = server.advance()
+    sent = []
+    tick = run_tick(server, send=lambda part: sent.append(len(part.multicast)))
+    early, rest = tick.answers, tick.published
+    assert sent == [len(early.multicast), len(rest.multicast)]  # handed over in that order
     states = [decode_entity_states(d) for _, ds, _ in early.multicast for d in ds]
     ids = np.concatenate([s.entity_id[:, 2] for s in states]).tolist()
     assert ids.count(welcome.avatar.entity) == 1
     mine = next(s for s in states if welcome.avatar.entity in s.entity_id[:, 2].tolist())
     row = mine.entity_id[:, 2].tolist().index(welcome.avatar.entity)
     assert mine.linear_velocity[row].tolist() == pytest.approx([1.25, 0.0, 0.0])
-    rest = server.publish()
     assert welcome.avatar.entity not in _published(rest).tolist()
     relay = [decode_entity_states(d).entity_id[:, 2] for a, ds in rest.unicast
              if a == ("127.0.0.1", 2) for d in ds]
     assert relayed.avatar is not None
     assert welcome.avatar.entity in np.concatenate(relay).tolist()
+
+
+def test_relayed_entity_states_are_counted_as_pdus_with_tracked_heads(world_source) -> None:
+    """A tracked head makes an avatar's Entity State 176 bytes, not 144: the relay's
+    EntityStatePdu count is the PDUs it bundled, whatever their sizes."""
+    server = _server(world_source)
+    welcomes = [server.clients.join(i, f"r{i}", ("127.0.0.1", 100 + i), True, False, 0.0)
+                for i in range(8)]
+    nod = (float(np.sin(0.15)), 0.0, 0.0, float(np.cos(0.15)))  # 17 degrees about x
+    for welcome in welcomes:
+        session = server.sessions.get(welcome.session_token)
+        spot = server.world.position[server.world.row(session.avatar)]
+        sensor = TrackerSensor(sensor=0, position=tuple(spot.tolist()), orientation=nod,
+                               timestamp=0.0)
+        assert server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar,
+                                                             sensors=(sensor,)))
+    out = run_tick(server)
+    relayed = [d for part in (out.answers, out.published) for _, ds in part.unicast
+               for d in ds if d[2] == 1]  # bundles of Entity State PDUs
+    pdus = sum(len(unbundle(d)) for d in relayed)
+    assert any(len(p) == 176 for d in relayed for p in unbundle(d))
+    assert sum(len(d) // 144 for d in relayed) != pdus  # what counting by bytes got wrong
+    assert out.answers.kinds["EntityStatePdu"] + out.published.kinds["EntityStatePdu"] == pdus
+
+
+def test_every_stage_of_the_tick_is_timed(world_source) -> None:
+    """The timings the tick watch, the metrics and the benchmark read: one per stage,
+    physics apart from the rest, the sends included when there is a ``send``."""
+    server = _server(world_source)
+    sent = []
+    out = run_tick(server, 2, send=sent.append)
+    assert sent == [out.answers, out.published]
+    assert set(out.timings.seconds) == set(STAGES)
+    assert out.timings.seconds["step"] > 0.0 and out.timings.seconds["send"] > 0.0

@@ -243,3 +243,70 @@ def test_state_merges_as_it_goes_so_a_long_session_stays_small() -> None:
     for _ in range(MERGE_ROWS // 4 + 10):
         state.add_states(keys, rows)
     assert len(state._pending) < 20 and len(state.keys) == 4
+
+
+# --------------------------------------------------------------------------- tracked heads
+
+
+def _avatar(x: float, pitch: float, change: int) -> EntityStateBatch:
+    """Entity 1:1:9, a tracked avatar: its PDU is 176 bytes, the head behind its 144."""
+    batch = EntityStateBatch.zeros(1)
+    batch.entity_id[:] = (1, 1, 9)
+    batch.location[:, 0] = x
+    batch.has_head[:] = True
+    batch.head[:] = (pitch, -0.25)
+    batch.head_change[:] = change
+    return batch
+
+
+def _tracked_file() -> bytes:
+    """A session whose bundles mix the start state's 144-byte PDUs with a headed one."""
+    encoder = SessionEncoder()
+    out = bytearray(encoder.start(_header()))
+    for tick in range(6):
+        others = np.frombuffer(_states(4, x=float(tick)), np.uint8)
+        datagram = others.tobytes() + bytes(encode_entity_states(_avatar(tick, 0.1 * tick, tick)))
+        encoder.add(tick * 10**8, 1, 3000, 2, 3000, datagram)
+        if tick % 2:
+            out += encoder.flush()
+    return bytes(out + encoder.close())
+
+
+def _state_at(data: bytes, time_ns: int) -> SessionState:
+    found = scan(data)
+    state = SessionState(found.header.start_state)
+    for offset in found.chunks["offset"].tolist():
+        chunk = load_records(data, offset)
+        state.update(chunk.take(chunk.time_ns.astype(np.int64) <= time_ns))
+    return state
+
+
+def test_a_tracked_avatar_and_its_head_are_in_the_state_at_any_time() -> None:
+    """176-byte Entity States (a tracked head) are indexed like 144-byte ones: the avatar
+    is in the seek state with the head of its last PDU, not missing until the next one."""
+    state = _state_at(_tracked_file(), 3 * 10**8)
+    batch = state.entity_states()
+    assert batch.entity_id[:, 2].tolist() == [1, 2, 3, 4, 9]
+    assert batch.has_head.tolist() == [False] * 4 + [True]
+    np.testing.assert_allclose(batch.head[4], (0.3, -0.25), atol=1e-6)
+    assert batch.head_change[4] == 3 and batch.location[4, 0] == 3.0
+    _, rows = state.entity_rows()  # the 144-byte parts, what a batch decoder takes
+    assert rows.shape == (5, 144) and not rows[:, 19].any() and (rows[:, 9] == 144).all()
+
+
+def test_a_start_state_with_a_head_round_trips_through_the_header() -> None:
+    """A rotated recording's next part starts from the state, head included."""
+    start = _state_at(_tracked_file(), 10**9).start_state(20.0)
+    assert start.entities == 5 and len(start.states) == 4 * 144 + 176
+    header, _ = decode_header(encode_header(SessionHeader(
+        exercise=3, group_plan=PLAN, world_hash="", start_time_ns=0, start_state=start)))
+    batch = SessionState(header.start_state).entity_states()
+    assert batch.has_head.tolist() == [False] * 4 + [True]
+    np.testing.assert_allclose(batch.head[4], (0.5, -0.25), atol=1e-6)
+
+
+def test_a_start_state_that_is_not_whole_pdus_is_a_damaged_header() -> None:
+    start = StartState(0.0, {}, np.zeros((0, 5), np.int64), _states(2)[:-16])
+    with pytest.raises(DamagedHeader):
+        decode_header(encode_header(SessionHeader(exercise=1, group_plan=PLAN, world_hash="",
+                                                  start_time_ns=0, start_state=start)))

@@ -3,7 +3,7 @@ recording's kept events may have holes, and the one cap bounds every answer."""
 
 from __future__ import annotations
 
-from dve.client.sessions.replay import replay_window
+from dve.client.sessions.standin_server import replay_window
 from dve.protocol.session.nack import MAX_RESEND_PER_NACK, MappedWindow, answer_nack
 
 

@@ -44,6 +44,7 @@ from dve.server.disk_snapshot import (
     snapshot_files,
     write_atomic,
 )
+from dve.server.pipeline import run_tick
 from dve.sim import World
 
 from test_server_support import DEFAULT_WORLD_ENTITIES, TestClient, late_join_snapshot, run_server
@@ -106,19 +107,19 @@ def test_a_snapshot_taken_with_session_bodies_restores_without_them(tmp_path) ->
     loaded, world_hash = load_server_world(None)
     scope = SnapshotScope.of(loaded.world, world_hash, WORLD_LIMIT)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "walker", ("127.0.0.1", 9), True, True, 0.0)
+    welcome = server.clients.join(1, "walker", ("127.0.0.1", 9), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     sensors = tuple(TrackerSensor(sensor=i, position=(2.0, -6.0, 1.0 + i / 10),
                                   orientation=(0, 0, 0, 1), timestamp=0.0) for i in range(3))
     assert server.tracker_state(session, TrackerStatePdu(entity_id=welcome.avatar,
                                                          sensors=sensors))
-    tool = server.join(2, "tool", ("127.0.0.1", 10), False, True, 0.0)
+    tool = server.clients.join(2, "tool", ("127.0.0.1", 10), False, True, 0.0)
     server.haptic_state(server.sessions.get(tool.session_token), HapticStatePdu(
         entity_id=EntityId(tool.site, 1, 1), tool_position=(3.0, 3.0, 0.5),
         tool_orientation=(0, 0, 0, 1), tool_velocity=(0, 0, 0), commanded_force=(0, 0, 0),
         timestamp=0.0))
     for _ in range(30):
-        server.tick()
+        run_tick(server)
     assert server.world.count >= DEFAULT_WORLD_ENTITIES + 4  # avatar, 2 hands, tool
     path = _write(tmp_path, NEW, server.world)
     restored, world, skipped = _restore(tmp_path)

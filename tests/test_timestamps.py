@@ -59,11 +59,11 @@ def test_a_client_stamps_everything_it_sends_with_its_wall_clock() -> None:
 def test_the_server_restamps_relayed_chat_with_its_simulation_time() -> None:
     loaded, world_hash = load_server_world(None)
     server = Server(ServerSettings(), loaded, world_hash)
-    welcome = server.join(1, "t", ("127.0.0.1", 40000), True, True, 0.0)
+    welcome = server.clients.join(1, "t", ("127.0.0.1", 40000), True, True, 0.0)
     session = server.sessions.get(welcome.session_token)
     server.world.time = 754.5
     said = chat_pdu(welcome.avatar, "hello")  # timestamp 0, as a foreign client may send
-    assert said.header.timestamp == 0 and server.chat(session, said)
+    assert said.header.timestamp == 0 and server.clients.chat(session, said)
     relayed = [decode(part) for datagram in server.take_pending().events
                for part in unbundle(datagram)]
     signal = next(pdu for pdu in relayed if isinstance(pdu, SignalPdu))

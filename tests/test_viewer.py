@@ -586,7 +586,8 @@ def _avatars_and_ids(positions: dict[str, dict[str, Any]]) -> tuple[set[str], se
 async def test_replay_seeks_show_the_entities_of_that_time(netns: NetNamespace,
                                                            tmp_path: Path) -> None:
     from dve.client.remote import key_to_id
-    from dve.client.sessions.replay import Replayer, ReplayOptions
+    from dve.client.sessions.replay_cli import ReplayOptions
+    from dve.client.sessions.replay_schedule import Replayer
 
     recording = tmp_path / "session.dvr"
     with _processes(tmp_path) as start:

@@ -1,7 +1,8 @@
-"""Steering an avatar from the terminal: arrows or WASD, space to stop.
+"""Steering an avatar from the terminal: arrows or WASD, space to stop; q quits.
 
-The terminal is put in cbreak mode (keys arrive one by one, no echo) for the client's
-lifetime and restored afterwards; the event loop reads stdin when it is readable.
+The keys come from the shared reader (:class:`dve.client.terminal_input.KeyReader`: cbreak
+mode for the client's lifetime, restored afterwards, the event loop reading stdin); this
+module is only the key map.
 """
 
 from __future__ import annotations
@@ -10,22 +11,20 @@ import asyncio
 import contextlib
 import os
 import sys
-import termios
-import tty
-from collections.abc import Iterator
 
 import numpy as np
 
 from dve.client.console.bots import DEFAULT_SPEED
 from dve.client.remote import Frame
+from dve.client.terminal_input import QUIT_KEYS, InputEvent, Key, KeyReader
 
-#: Key bytes to a unit direction (x east, y north) or None for stop.
-KEYS: dict[bytes, tuple[float, float] | None] = {
-    b"w": (0.0, 1.0), b"\x1b[A": (0.0, 1.0),
-    b"s": (0.0, -1.0), b"\x1b[B": (0.0, -1.0),
-    b"d": (1.0, 0.0), b"\x1b[C": (1.0, 0.0),
-    b"a": (-1.0, 0.0), b"\x1b[D": (-1.0, 0.0),
-    b" ": None,
+#: Key names to a unit direction (x east, y north) or None for stop.
+KEYS: dict[str, tuple[float, float] | None] = {
+    "w": (0.0, 1.0), "up": (0.0, 1.0),
+    "s": (0.0, -1.0), "down": (0.0, -1.0),
+    "d": (1.0, 0.0), "right": (1.0, 0.0),
+    "a": (-1.0, 0.0), "left": (-1.0, 0.0),
+    " ": None,
 }
 
 
@@ -45,24 +44,19 @@ class QuitKeys:
 
     def __init__(self) -> None:
         self.quit = asyncio.Event()
+        self.reader = KeyReader(self.on_event)
 
     def press(self, data: bytes) -> None:
-        if b"q" in data or b"\x03" in data:
+        """The terminal's bytes (escape sequences for arrows included)."""
+        self.reader.feed(data)
+
+    def on_event(self, event: InputEvent) -> None:
+        if isinstance(event, Key) and event.name in QUIT_KEYS:
             self.quit.set()
 
-    @contextlib.contextmanager
-    def attached(self) -> Iterator[None]:
+    def attached(self) -> contextlib.AbstractContextManager[None]:
         """Read keys from the terminal on stdin while the ``with`` body runs."""
-        fd = sys.stdin.fileno()
-        saved = termios.tcgetattr(fd)
-        loop = asyncio.get_running_loop()
-        tty.setcbreak(fd)
-        loop.add_reader(fd, lambda: self.press(os.read(fd, 16)))
-        try:
-            yield
-        finally:
-            loop.remove_reader(fd)
-            termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+        return self.reader.attached()
 
 
 class Keyboard(QuitKeys):
@@ -73,12 +67,11 @@ class Keyboard(QuitKeys):
         self.speed = speed
         self.direction = np.zeros(3)
 
-    def press(self, data: bytes) -> None:
-        """Apply the keys in ``data`` (escape sequences for arrows included)."""
-        for key, direction in KEYS.items():
-            if key in data:
-                self.direction = np.zeros(3) if direction is None else np.array([*direction, 0.0])
-        super().press(data)
+    def on_event(self, event: InputEvent) -> None:
+        if isinstance(event, Key) and event.name.lower() in KEYS:
+            direction = KEYS[event.name.lower()]
+            self.direction = np.zeros(3) if direction is None else np.array([*direction, 0.0])
+        super().on_event(event)
 
     def steer(self, now: float, me: np.ndarray | None, frame: Frame) -> tuple[np.ndarray, float]:
         return self.speed * self.direction, 0.0

@@ -6,10 +6,12 @@ device button; q quits. Mouse (xterm SGR reporting, where the terminal has it): 
 the left button to move in the horizontal plane, the wheel moves up and down, the right
 button is the device button while held.
 
-The terminal is read by the client's event loop (:func:`terminal_input`), but the servo runs
-in a forked process (:mod:`.servo_process`), so the target crosses over in a small shared
-array made before the fork. The servo glides the tool toward it at ``max_speed``. The tool
-never jumps when a key is pressed, and a burst of key repeats cannot kick the device.
+The terminal is read by the client's event loop through the shared
+:class:`~dve.client.terminal_input.KeyReader` (this module is only the key and mouse map),
+but the servo runs in a forked process (:mod:`.servo_process`), so the target crosses over
+in a small shared array made before the fork. The servo glides the tool toward it at
+``max_speed``. The tool never jumps when a key is pressed, and a burst of key repeats
+cannot kick the device.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dve.client.devices.haptic_drivers import ToolState
-from dve.client.terminal_input import WHEEL, InputEvent, Key, Mouse, TerminalParser
+from dve.client.terminal_input import QUIT_KEYS, WHEEL, InputEvent, Key, KeyReader, Mouse
 
 Vec3 = tuple[float, float, float]
 HELP = ("arrows/WASD move, R/F or PgUp/PgDn up/down, space toggles the button, "
@@ -35,7 +37,6 @@ KEY_MOVES: dict[str, Vec3] = {
     "pageup": (0.0, 0.0, 1.0), "r": (0.0, 0.0, 1.0),
     "pagedown": (0.0, 0.0, -1.0), "f": (0.0, 0.0, -1.0),
 }
-QUIT_KEYS = frozenset({"q", "\x03"})
 LEFT, RIGHT = 0, 2
 #: A character cell is about twice as tall as it is wide: a row moves the tool twice as far.
 ROW_ASPECT = 2.0
@@ -102,7 +103,7 @@ class TerminalDevice:
 
     def __init__(self, start: Vec3, max_speed: float = 0.5, step: float = 0.01) -> None:
         self.control = ToolControl(start, step=step)
-        self.parser = TerminalParser()
+        self.reader = KeyReader(self.control.apply)
         self.max_speed = max_speed
         self.quit = asyncio.Event()
         self._shared = mp.get_context("fork").RawArray("d", 4)  # target x, y, z; button
@@ -113,8 +114,7 @@ class TerminalDevice:
 
     # ------------------------------------------------------------------ client side
     def feed(self, data: bytes) -> None:
-        for event in self.parser.feed(data):
-            self.control.apply(event)
+        self.reader.feed(data)
         self._publish()
         if self.control.quit:
             self.quit.set()

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import sys
 import threading
 import time
@@ -31,6 +30,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+
+from dve.client.realtime import RealtimeError, fifo_priority
 
 DEFAULT_RATE = 1000.0
 DEFAULT_SPIN = 0.0004  # s spun before each deadline (covers sleep's overshoot)
@@ -100,9 +101,9 @@ class ServoLoop:
 
     def _go_realtime(self) -> None:
         """SCHED_FIFO for this thread (pid 0 = the calling thread on Linux), if permitted."""
-        if self.want_realtime and hasattr(os, "sched_setscheduler"):
-            with contextlib.suppress(OSError):
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(_FIFO_PRIORITY))
+        if self.want_realtime:
+            with contextlib.suppress(RealtimeError):
+                fifo_priority(_FIFO_PRIORITY)
                 self.realtime = True
 
     def _run(self) -> None:

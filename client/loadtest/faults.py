@@ -9,7 +9,10 @@ dropping each datagram with the given probability and holding it for the delay. 
 to the relay's control port and listen on the mirror port; the relay rewrites the port in
 the Welcome's group plan, so the bots' cell memberships follow the mirror unchanged, and its
 event source, so the bots take the relay's multicast as the server's (with a secret the
-group trailers still verify: the relay forwards the bytes unchanged).
+group trailers still verify: the relay forwards the bytes unchanged). Which groups to mirror
+comes from that plan too (its grid and room pools, whatever the server was started with):
+the first Welcome opens their mirrors before it is passed on, so no bot listens on a group
+the relay does not mirror yet.
 """
 
 from __future__ import annotations
@@ -25,9 +28,11 @@ import subprocess
 from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Any
 
+from dve.client.errors import GroupPlanError
+from dve.client.membership import pool_of, room_pool_of
 from dve.protocol.codec import decode_datagram
 from dve.protocol.errors import ProtocolError
-from dve.protocol.extension import WelcomePdu
+from dve.protocol.extension import GroupPlan, WelcomePdu
 from dve.protocol.transport import (
     Address,
     MulticastConfig,
@@ -37,9 +42,6 @@ from dve.protocol.transport import (
     UdpEndpoint,
     free_port,
 )
-
-GRID_POOL = "239.255.1.0/24"
-ROOM_POOL = "239.255.2.0/24"
 
 
 def private_netns_name(registry: str = "/run/netns") -> str | None:
@@ -102,28 +104,46 @@ def rewrite_welcome(datagram: bytes, port: int, source: str) -> bytes:
     return b"".join(p.encode() for p in out)
 
 
-def pool_groups(*pools: str) -> list[str]:
-    return [str(a) for pool in pools for a in ipaddress.IPv4Network(pool)]
+def welcome_plan(datagram: bytes) -> GroupPlan | None:
+    """The group plan of a Welcome in the datagram; None for anything else."""
+    try:
+        pdus = decode_datagram(datagram)
+    except ProtocolError:
+        return None
+    return next((p.group_plan for p in pdus if isinstance(p, WelcomePdu)), None)
+
+
+def plan_groups(plan: GroupPlan) -> list[str]:
+    """Every group a plan's server publishes on: its grid pool, then its room pool."""
+    return [str(a) for pool in (pool_of(plan), room_pool_of(plan))
+            for a in ipaddress.IPv4Network(pool.network)]
 
 
 class LossyRelay:
     """User-space loss and delay between bots and one server (see the module docstring)."""
 
     def __init__(self, server: Address, session_group: str, multicast_port: int,
-                 loss_pct: float, delay_ms: float, seed: int = 6,
-                 pools: tuple[str, ...] = (GRID_POOL, ROOM_POOL)) -> None:
+                 loss_pct: float, delay_ms: float, seed: int = 6) -> None:
         self.server = server
         self.session_group = session_group
         self.multicast_port = multicast_port
         self.loss = loss_pct / 100.0
         self.delay = delay_ms / 1000.0
         self.random = random.Random(seed)
-        self.groups = [session_group, *pool_groups(*pools)]
+        #: Mirrored groups: the session group, then the pools of the first Welcome's plan.
+        self.groups: list[str] = []
         self.dropped = self.passed = 0
         self.front_port = 0
         self.mirror_port = 0
         self.mirror_source = ""  # HOST:PORT the mirror multicasts from
         self._pending: set[asyncio.Task[Any]] = set()
+        self._mirroring = asyncio.Lock()
+        self._mirrored: set[str] = set()
+        self._plans: set[GroupPlan] = set()
+        self._receivers: list[MulticastReceiver] = []
+        self._tasks: list[asyncio.Task[None]] = []
+        self._sender: MulticastSender | None = None
+        self._listen: MulticastConfig | None = None
 
     def _keep(self) -> bool:
         if self.random.random() < self.loss:
@@ -154,20 +174,44 @@ class LossyRelay:
             data, _ = await receiver.recv()
             self._forward(lambda d=data: sender.send([d], group))
 
-    async def _upstream(self, front: UdpEndpoint, backs: dict[Address, UdpEndpoint],
-                        tasks: list[asyncio.Task[None]]) -> None:
+    async def _mirror_plan(self, plan: GroupPlan) -> None:
+        """Mirror every group of ``plan`` (once per plan: every bot's Welcome has the same)."""
+        if plan in self._plans:
+            return
+        with contextlib.suppress(GroupPlanError):  # the bot refuses such a plan itself
+            await self._mirror_groups(plan_groups(plan))
+        self._plans.add(plan)
+
+    async def _mirror_groups(self, groups: list[str]) -> None:
+        """Start mirroring each of ``groups`` not mirrored yet (one caller at a time: a
+        Welcome waits until its plan's groups all are)."""
+        assert self._sender is not None and self._listen is not None
+        async with self._mirroring:
+            for group in groups:
+                if group in self._mirrored:
+                    continue
+                self._mirrored.add(group)
+                self._receivers.append(await MulticastReceiver.open(self._listen, [group]))
+                self.groups.append(group)
+                self._tasks.append(asyncio.create_task(
+                    self._mirror(self._receivers[-1], self._sender, group)))
+
+    async def _upstream(self, front: UdpEndpoint, backs: dict[Address, UdpEndpoint]) -> None:
         """Bot -> server; each bot gets its own back socket, so answers find their way."""
         while True:
             data, bot = await front.recv()
             back = backs.get(bot)
             if back is None:
                 back = backs[bot] = await UdpEndpoint.open(0, front.local_address[0])
-                tasks.append(asyncio.create_task(self._downstream(front, back, bot)))
+                self._tasks.append(asyncio.create_task(self._downstream(front, back, bot)))
             self._forward(lambda d=data, b=back: b.send([d], self.server))
 
     async def _downstream(self, front: UdpEndpoint, back: UdpEndpoint, bot: Address) -> None:
         while True:
             data, _ = await back.recv()
+            plan = welcome_plan(data)
+            if plan is not None:
+                await self._mirror_plan(plan)
             data = rewrite_welcome(data, self.mirror_port, self.mirror_source)
             self._forward(lambda d=data: front.send([d], bot))
 
@@ -177,23 +221,19 @@ class LossyRelay:
         front = await UdpEndpoint.open(0, host)
         self.front_port = front.local_address[1]
         self.mirror_port = free_port()
-        sender = await MulticastSender.open(MulticastConfig(interface=host,
-                                                            port=self.mirror_port))
+        self._sender = sender = await MulticastSender.open(
+            MulticastConfig(interface=host, port=self.mirror_port))
         self.mirror_source = "{}:{}".format(*sender.local_address)
-        config = MulticastConfig(group=self.session_group, port=self.multicast_port,
-                                 interface=host)
-        receivers = []
+        self._listen = MulticastConfig(group=self.session_group, port=self.multicast_port,
+                                       interface=host)
         backs: dict[Address, UdpEndpoint] = {}
-        tasks: list[asyncio.Task[None]] = []
         try:
-            for group in self.groups:
-                receivers.append(await MulticastReceiver.open(config, [group]))
-                tasks.append(asyncio.create_task(self._mirror(receivers[-1], sender, group)))
-            tasks.append(asyncio.create_task(self._upstream(front, backs, tasks)))
+            await self._mirror_groups([self.session_group])
+            self._tasks.append(asyncio.create_task(self._upstream(front, backs)))
             yield self
         finally:
-            for task in [*tasks, *self._pending]:
+            for task in [*self._tasks, *self._pending]:
                 task.cancel()
-            await asyncio.gather(*tasks, *self._pending, return_exceptions=True)
-            for endpoint in (front, sender, *receivers, *backs.values()):
+            await asyncio.gather(*self._tasks, *self._pending, return_exceptions=True)
+            for endpoint in (front, sender, *self._receivers, *backs.values()):
                 await endpoint.aclose()

@@ -17,20 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
-from dve.client.sessions.replay import SessionSource, open_source
+from dve.client.sessions.replay_sources import SessionSource, open_source
 from dve.extras import require
-from dve.protocol.batch import ESPDU_SIZE, decode_entity_states
+from dve.protocol.batch import decode_entity_states
 from dve.protocol.codec import pdu_class
 from dve.protocol.errors import ProtocolError
 from dve.protocol.jsonio import pdu_name, pdu_to_json
 from dve.protocol.lenient import Leniency, Part, UnknownPdu, read_dis, unknown_name
 from dve.protocol.lenient_index import lenient_index
 from dve.protocol.pcap import write_pcap
-from dve.protocol.session_file import (
-    entity_state_rows,
-    ipv4_str,
-    packed_entity_keys,
-)
+from dve.protocol.session_file.format import ipv4_str
+from dve.protocol.session_file.index import entity_state_rows, packed_entity_keys
+from dve.protocol.session_file.world_state import SessionState
 
 #: A silence longer than this between records is reported as a gap.
 GAP_S = 1.0
@@ -123,7 +121,7 @@ def summarise(path: str | Path, port: int | None = None, tracks: bool = False,
     heard: list[np.ndarray] = []  # (second, key) pairs
     start_keys = np.zeros(0, np.int64)
     if start is not None and start.entities:
-        rows = np.frombuffer(start.states, np.uint8).reshape(-1, ESPDU_SIZE)
+        _, rows = SessionState(start).entity_rows()  # fixed parts: heads do not matter here
         summary.start_entities = len(rows)
         start_keys = np.unique(packed_entity_keys(rows))
         if tracks:  # every track begins where the start state has the entity

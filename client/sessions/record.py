@@ -43,7 +43,7 @@ from dve.protocol.batch import encode_entity_states
 from dve.protocol.codec import AnyPdu, decode_datagram
 from dve.protocol.errors import ProtocolError
 from dve.protocol.extension import GroupPlan, WelcomePdu
-from dve.protocol.session_file import (
+from dve.protocol.session_file.format import (
     CHUNK_HEAD_SIZE,
     FLAG_UNICAST,
     INDEX_DTYPE,
@@ -52,12 +52,12 @@ from dve.protocol.session_file import (
     SessionEncoder,
     SessionFileError,
     SessionHeader,
-    SessionState,
     StartState,
     ipv4_int,
     load_records,
-    repaired,
 )
+from dve.protocol.session_file.scan import repaired
+from dve.protocol.session_file.world_state import SessionState
 from dve.protocol.transport import (
     MulticastConfig,
     TransportError,

@@ -20,7 +20,9 @@ from dataclasses import replace
 from typing import Any
 
 from dve.client.config import ClientConfig
-from dve.client.sessions.replay import Replayer, ReplayError, ReplayOptions
+from dve.client.sessions.replay_cli import ReplayOptions
+from dve.client.sessions.replay_schedule import Replayer
+from dve.client.sessions.replay_sources import ReplayError
 from dve.client.viewer.http import ViewerCommandError, finite_number
 
 #: A replay may stay paused for as long as the user likes: entities never time out.

@@ -3,6 +3,9 @@ state machines that take bytes and times and give back events and bytes, with no
 and no clock of their own. The server, the replayer's stand-in server, the client and the
 test fakes all drive these, so each rule of docs/SESSION_PROTOCOL.md is written once.
 
+- :mod:`.sessions`: the server's session table (Join nonce, pending sessions, time-outs),
+  its site ids recycled by :mod:`.id_pool`; :mod:`.client` the client's side (Join until
+  Welcome, challenge, AuthTrailer counter, heartbeats, join retries as deadlines).
 - :mod:`.receive`: the control port's receive rules (trailer, token, verify, rate limit,
   decode) as one verdict per datagram; :mod:`.auth` the trailer check and token buckets.
 - :mod:`.nack`: answering a Nack (merged ranges, budget, one cap, Gone);

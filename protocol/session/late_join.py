@@ -2,7 +2,8 @@
 versioned, sans-I/O.
 
 The answer to a snapshot request is a header frame (a msgpack map, ``"v"`` its version),
-frames of back-to-back 144-byte Entity State PDUs and an empty frame, each behind the
+frames of back-to-back Entity State PDUs (144 bytes; a tracked avatar's 176, its head's two
+Articulated Part records behind them) and an empty frame, each behind the
 4-byte length of :mod:`..frames`. :class:`LateJoinHeader` is the header, encoded and
 checked here only; :func:`late_join_frames` builds an answer and :class:`LateJoinAssembler`
 takes one apart, frame by frame, so the server, the replayer, the client and the test fakes
@@ -12,13 +13,14 @@ share one reading of the format.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import pairwise
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from dve.protocol.batch import ESPDU_SIZE
-from dve.protocol.errors import ProtocolError
+from dve.protocol.batch import entity_state_block_offsets
+from dve.protocol.errors import LengthMismatch, ProtocolError
 from dve.protocol.frames import frame
 
 #: The header's ``"v"``: bump it when the header's fields change meaning.
@@ -92,22 +94,27 @@ class LateJoinHeader:
 
 
 def late_join_frames(header: LateJoinHeader, states: bytes) -> list[bytes]:
-    """Every framed piece of one answer: header, ``states`` (whole 144-byte Entity State
-    PDUs, ``header.entities`` of them) in frames of :data:`FRAME_ENTITIES`, the end."""
-    size = FRAME_ENTITIES * ESPDU_SIZE
+    """Every framed piece of one answer: header, ``states`` (whole Entity State PDUs of any
+    size, ``header.entities`` of them) in frames of :data:`FRAME_ENTITIES`, the end."""
+    cuts = entity_state_block_offsets(states)[::FRAME_ENTITIES].tolist()
+    if cuts[-1] != len(states):
+        cuts.append(len(states))
     return ([frame(header.encode())]
-            + [frame(states[i:i + size]) for i in range(0, len(states), size)] + [frame(b"")])
+            + [frame(states[a:b]) for a, b in pairwise(cuts)]
+            + [frame(b"")])
 
 
 class LateJoinAssembler:
     """Takes an answer's frame payloads in order; :meth:`result` once the end frame came.
 
-    State frames stay bytes (whole Entity State PDUs, checked for size only): a client
-    decodes them as one batch, a test as single PDUs."""
+    State frames stay bytes (whole Entity State PDUs, checked for their sizes only: each
+    the 144 bytes and 16 per record its count says): a client decodes them as one batch,
+    a test as single PDUs."""
 
     def __init__(self) -> None:
         self.header: LateJoinHeader | None = None
         self.blocks: list[bytes] = []
+        self.entities = 0
         self.done = False
 
     def add(self, payload: bytes) -> None:
@@ -117,17 +124,19 @@ class LateJoinAssembler:
             self.header = LateJoinHeader.decode(payload)
         elif not payload:
             self.done = True
-        elif len(payload) % ESPDU_SIZE:
-            raise LateJoinFrameError(f"state frame of {len(payload)} bytes is not whole ESPDUs")
         else:
+            try:
+                self.entities += len(entity_state_block_offsets(payload)) - 1
+            except LengthMismatch as exc:
+                raise LateJoinFrameError(f"state frame of {len(payload)} bytes is not whole "
+                                         f"ESPDUs: {exc}") from exc
             self.blocks.append(bytes(payload))
 
     def result(self) -> tuple[LateJoinHeader, bytes]:
         """The header and every Entity State PDU's bytes, their count as announced."""
         if not self.done or self.header is None:
             raise LateJoinFrameError("snapshot stream ended before its empty end frame")
-        states = b"".join(self.blocks)
-        if self.header.entities != len(states) // ESPDU_SIZE:
+        if self.header.entities != self.entities:
             raise LateJoinFrameError(f"snapshot header announces {self.header.entities} "
-                                     f"entities, {len(states) // ESPDU_SIZE} came")
-        return self.header, states
+                                     f"entities, {self.entities} came")
+        return self.header, b"".join(self.blocks)
