@@ -50,7 +50,12 @@ def test_a_rolling_ball_stops_after_the_distance_rolling_resistance_gives(
     expected = 0.7 * speed**2 / (coefficient * G)
     _run_until_still(w, row, 3.0 * 1.4 * speed / (coefficient * G) + 1.0)
     travelled = w.position[row] - [0.0, 0.0, radius]
-    assert np.linalg.norm(travelled) == pytest.approx(expected, rel=0.05, abs=0.01)
+    # The fixed step lags the continuous law by up to a step's travel: a step moves the ball
+    # before that step's resistance acts, and in the last steps friction turns the slide
+    # left after the spin stopped back into roll (5/7 of the speed per step), a short tail.
+    # Found by hypothesis: v 1 m/s, mu_r 0.3 rolls 0.252 m against 0.240 m.
+    assert np.linalg.norm(travelled) == pytest.approx(expected, rel=0.05,
+                                                      abs=max(0.01, 1.5 * speed * DT))
     assert abs(float(np.dot(travelled, [-direction[1], direction[0], 0.0]))) < 1e-6
     assert w.position[row, 2] == pytest.approx(radius, abs=2e-3)
 

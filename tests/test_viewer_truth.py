@@ -6,7 +6,6 @@ frames the world's bounds. A real server, a tracker fed a pitched head over UDP 
 
 from __future__ import annotations
 
-import asyncio
 import socket
 from pathlib import Path
 
@@ -49,12 +48,16 @@ async def test_the_page_stands_a_tracked_avatar_up_and_names_bodies_in_full(
 
             avatar = await _until("the tracked avatar near its head's position", walker,
                                   60.0, every=0.1)
-            for _ in range(10):  # it stays upright while the pitched head keeps coming
-                feed.sendto(LINE, ("127.0.0.1", TRACKER_PORT))
-                await asyncio.sleep(0.05)
-            avatar = await walker() or avatar
-            assert float(np.dot(avatar["up"], Z)) > 0.999, avatar
-            assert abs(avatar["head"][3]) > 0.999  # the server sent no nod: the head is level
+
+            async def nodding():
+                """The avatar once its head shows the nod (the server sends the head's
+                pitch and roll as Articulated Parts; the tracker's filter converges)."""
+                found = await walker()
+                looks = quat.rotate(np.array(found["head"]), X) if found else np.zeros(3)
+                return found if looks[2] < -0.8 else None  # pitched 1 rad: looks down
+
+            avatar = await _until("the pitched head on the page", nodding, 30.0, every=0.05)
+            assert float(np.dot(avatar["up"], Z)) > 0.999, avatar  # the body stands
 
             # a pose sent from elsewhere (another source, an older recording): the body
             # keeps its heading and stands, the head takes the nod and the tilt
