@@ -573,3 +573,24 @@ def test_a_seek_keeps_a_tracked_avatar_and_its_head(tmp_path: Path) -> None:
     assert batch.has_head.tolist() == [False] * 4 + [True]
     np.testing.assert_allclose(batch.head[4], (0.3, -0.25), atol=1e-6)
     assert batch.location[4, 0] == 3.0
+    assert replayer.entity_states_at(0.3).has_head.tolist() == [False] * 4 + [True]
+
+
+def test_a_replay_late_joiner_gets_a_tracked_avatar_with_its_head(tmp_path: Path) -> None:
+    """The stand-in server's late-join answer holds the whole 176-byte PDU of a tracked
+    avatar, rewritten like the stream (exercise, timestamps)."""
+    from test_session_file import _tracked_file
+
+    from dve.client.sessions.standin_server import snapshot_states
+    from dve.protocol.batch import decode_entity_state_block
+
+    path = tmp_path / "tracked.dvr"
+    path.write_bytes(_tracked_file())
+    replayer = Replayer(path, ReplayOptions(serve=False, exercise=7))
+    replayer.state = replayer.state_at(3 * 10**8)
+    states, count = snapshot_states(replayer)
+    batch = decode_entity_state_block(states)
+    assert count == len(batch.entity_id) == 5 and len(states) == 4 * 144 + 176
+    assert batch.has_head.tolist() == [False] * 4 + [True]
+    np.testing.assert_allclose(batch.head[4], (0.3, -0.25), atol=1e-6)
+    assert set(np.frombuffer(states, np.uint8)[[0 * 144 + 1, 4 * 144 + 1]]) == {7}

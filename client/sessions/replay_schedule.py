@@ -33,7 +33,7 @@ from dve.client.sessions.replay_cli import ReplayOptions
 from dve.client.sessions.replay_keys import replay_keys
 from dve.client.sessions.replay_sources import ReplayError, open_source, without_group_trailers
 from dve.client.sessions.standin_server import ReplayServer
-from dve.protocol.batch import EntityStateBatch, decode_entity_states
+from dve.protocol.batch import EntityStateBatch
 from dve.protocol.header import dis_timestamps
 from dve.protocol.lenient import Leniency
 from dve.protocol.lenient_index import lenient_index
@@ -184,9 +184,9 @@ class Replayer:
 
     def entity_states_at(self, seconds: float) -> EntityStateBatch:
         """Every entity's last Entity State at ``seconds`` (start state plus the recorded
-        states up to then), for a late joiner or a viewer's scrubbing."""
-        _, rows = self.state_at(round(seconds * 1e9)).entity_rows()
-        return decode_entity_states(rows.tobytes())
+        states up to then, tracked heads included), for a late joiner or a viewer's
+        scrubbing."""
+        return self.state_at(round(seconds * 1e9)).entity_states()
 
     def state_at(self, time_ns: int) -> SessionState:
         """The session state after every record up to ``time_ns`` (scans from the start)."""

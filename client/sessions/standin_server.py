@@ -21,7 +21,6 @@ import numpy as np
 
 from dve.client.rejects import Rejects
 from dve.client.sessions.replay_sources import ReplayError
-from dve.protocol.batch import ESPDU_SIZE
 from dve.protocol.enums import StopFreezeReason
 from dve.protocol.extension import (
     HeartbeatPdu,
@@ -210,10 +209,10 @@ class ReplayServer:
         if self.sessions.get(bytes(request[:TOKEN_SIZE])) is None:
             return None
         state = self.replayer.state
-        rows = snapshot_rows(self.replayer)
+        states, count = snapshot_states(self.replayer)
         header = LateJoinHeader(self.simulation_time, self.replayer.header.world_hash,
-                                dict(state.channels), len(rows), owner_rows(state.owners))
-        return late_join_frames(header, rows.tobytes())
+                                dict(state.channels), count, owner_rows(state.owners))
+        return late_join_frames(header, states)
 
     def announce_restart(self) -> None:
         """After a jump back: Stop/Freeze on the session group, so clients rejoin and fetch
@@ -242,14 +241,16 @@ def replay_window(events: dict[tuple[int, int], bytes], channel: int, last: int
     return MappedWindow(kept, min(kept) if kept else last + 1, max([last, *kept]))
 
 
-def snapshot_rows(replayer: Replayer) -> np.ndarray:
-    """The late-join Entity State rows at the replay's position, rewritten like the stream."""
-    _, rows = replayer.state.entity_rows()
-    rows = rows.copy()
+def snapshot_states(replayer: Replayer) -> tuple[bytes, int]:
+    """The late-join Entity States at the replay's position, tracked avatars' heads
+    included, rewritten like the stream (exercise, timestamps): the PDUs back to back,
+    and how many."""
+    pdus, offsets = replayer.state.entity_pdus()
+    out = np.frombuffer(pdus, np.uint8).copy()
+    starts = offsets[:-1]
     if replayer.options.exercise is not None:
-        rows[:, 1] = replayer.options.exercise
-    if len(rows) and replayer.options.rewrite_timestamps:
-        stamps = dis_timestamps(time.time() % 3600.0, rows[:, 7] & 1).astype(">u4")
-        rows[:, 4:8] = stamps.view(np.uint8).reshape(-1, 4)
-    assert rows.shape[1] == ESPDU_SIZE
-    return rows
+        out[starts + 1] = replayer.options.exercise
+    if len(starts) and replayer.options.rewrite_timestamps:
+        stamps = dis_timestamps(time.time() % 3600.0, out[starts + 7] & 1).astype(">u4")
+        out[starts[:, None] + np.arange(4, 8)] = stamps.view(np.uint8).reshape(-1, 4)
+    return out.tobytes(), len(starts)
