@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import struct
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -39,9 +38,11 @@ from dve.protocol.extension import (
     TrackerStatePdu,
     WelcomePdu,
 )
+from dve.protocol.frames import FRAME_LENGTH
 from dve.protocol.pdus import RemoveEntityPdu, SignalPdu, StopFreezePdu
 from dve.protocol.records import EntityId
 from dve.protocol.session.auth import RateLimit
+from dve.protocol.session.keys import entity_key, owner_rows
 from dve.protocol.session.late_join import LateJoinHeader, late_join_frames
 from dve.protocol.session.nack import MappedWindow, answer_nack
 from dve.protocol.session.receive import Anonymous, ControlReceiver, Rejected
@@ -280,16 +281,17 @@ class FakeServer:
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
         try:
-            (length,) = struct.unpack(">I", await reader.readexactly(4))
+            (length,) = FRAME_LENGTH.unpack(await reader.readexactly(FRAME_LENGTH.size))
             token = await reader.readexactly(length)
             if self.sessions.get(token) is None:
                 return
             self.snapshot_requests += 1
             await self.hold_snapshot.wait()
-            owners = [[*map(int, s.welcome.avatar), SITE, s.application]
-                      for s in self.sessions if s.welcome and s.welcome.avatar is not None]
+            owners = owner_rows({entity_key(s.welcome.avatar): (SITE, s.application)
+                                 for s in self.sessions
+                                 if s.welcome and s.welcome.avatar is not None})
             header = LateJoinHeader(0.0, "0" * 64, {0: self.sequence}, len(self.world.ids),
-                                    np.array(owners, np.int64).reshape(-1, 5))
+                                    owners)
             states = encode_entity_states(self.world.batch()) if len(self.world.ids) else b""
             writer.writelines(late_join_frames(header, states))
             await writer.drain()

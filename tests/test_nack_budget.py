@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from dve.protocol.codec import decode_datagram
 from dve.protocol.extension import GonePdu, NackPdu
-from dve.protocol.pdus import RemoveEntityPdu, SignalPdu
+from dve.protocol.pdus import CreateEntityPdu, RemoveEntityPdu, SignalPdu
 from dve.server.app import Server, load_server_world
 from dve.server.config import ServerSettings
 from dve.server.reliability import MAX_RESEND_PER_NACK, EventChannel, merged_ranges
@@ -182,11 +182,17 @@ async def test_a_nack_flood_is_not_amplified_and_recovery_still_works(netns) -> 
         async with TestClient.connect("talker") as talker, \
                 TestClient.connect("flood") as flood:
             await talker.join()
-            await flood.join()
+            flooding = await flood.join()
+            await talker.wait_for(lambda: any(tuple(c.receiving_id) == tuple(flooding.avatar)
+                                              for c in talker.of_type(CreateEntityPdu)),
+                                  what="the flood client's Create Entity")
+            # the talker loses six of its chat events on the group (the later ones show the gap)
+            base = talker.last_event
+            talker.drop(range(base + CHATS - 10, base + CHATS - 4))
             await _chat(talker, CHATS)
-            await flood.wait_for(lambda: len(flood.events.by_sequence) >= CHATS,
+            await flood.wait_for(lambda: flood.last_event >= base + CHATS,
                                  what="the chat events")
-            last = max(flood.events.by_sequence)
+            last = flood.last_event
             # 20 Nacks of ~2 kB at once (the 50 MB), then 100 per second for 2 s:
             # 256 overlapping ranges, each over every event
             nack = NackPdu(channel=0, ranges=((1, last),) * 256)
@@ -202,9 +208,9 @@ async def test_a_nack_flood_is_not_amplified_and_recovery_still_works(netns) -> 
             await asyncio.sleep(0.5)
             out = await asyncio.to_thread(_metric, "dve_bytes_out_total") - out0
             # a client that really lost events still gets them back
-            for s in range(last - 5, last + 1):
-                talker.events.by_sequence.pop(s, None)
+            assert talker.missing(last)
             await talker.recover(last)
+            assert not talker.missing(last)
     flood_in = 220 * size
     print(f"Nack flood: {flood_in} B in, {out:.0f} B out in {elapsed:.1f} s: "
           f"{out / flood_in:.1f}x")

@@ -152,11 +152,13 @@ async def test_events_recovered_and_positions_heal_under_20_percent_loss(netns) 
             relay = LossyRelay(seed=6)
             async with relay.running(groups), TestClient.connect(
                     "lossy", groups=(EVENT_MIRROR, STATE_MIRROR),
-                    server=("127.0.0.1", RELAY_PORT), port=MIRROR_PORT) as lossy:
+                    server=("127.0.0.1", RELAY_PORT), port=MIRROR_PORT,
+                    snapshot=True) as lossy:
                 welcome = await lossy.join(timeout=20.0)
                 header, states = await late_join_snapshot(welcome.session_token)
                 lossy.states.update({tuple(s.entity_id): s for s in states})
                 seen_from = header["channels"][0]
+                lossy.start_events(header["channels"])  # the snapshot covers what went before
                 # events: clients come and go, the truth client's avatar walks and stops
                 await truth.send(AvatarControlPdu(entity_id=truth_welcome.avatar,
                                                   velocity=(3.0, 0.0, 0.0)))
@@ -168,11 +170,9 @@ async def test_events_recovered_and_positions_heal_under_20_percent_loss(netns) 
                                                   velocity=(0.0, 0.0, 0.0)))
                 last = await _event_sequence()
                 assert last >= seen_from + 30
-                lossy.events.by_sequence.update(
-                    {s: None for s in range(1, seen_from + 1)})  # covered by the snapshot
-                assert lossy.events.missing(last), "no loss happened: the relay is not lossy"
+                assert lossy.missing(last), "no loss happened: the relay is not lossy"
                 await lossy.recover(last, timeout=15.0)
-                assert not lossy.events.missing(last)
+                assert not lossy.missing(last)
                 assert lossy.resent  # some events came only through recovery
                 await lossy.heartbeat_for(3.5)  # several DR heartbeats heal lost states
                 _, truth_states = await late_join_snapshot(truth_welcome.session_token)

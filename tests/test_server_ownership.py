@@ -23,7 +23,7 @@ def _request(entity: EntityId, transfer_type: TransferType,
 
 
 def _owner_events(client: TestClient, entity: EntityId) -> list[tuple[int, int, int]]:
-    announced = [p for p in client.events.of_type(TransferOwnershipPdu)
+    announced = [p for p in client.of_type(TransferOwnershipPdu)
                  if p.transfer_entity_id == entity]
     assert all(p.transfer_type == TransferType.PUSH_TRANSFER_ENTITY for p in announced)
     return [tuple(p.receiving_id) for p in announced]

@@ -49,10 +49,10 @@ async def test_sigterm_snapshot_and_restore(netns, tmp_path) -> None:
             await mover.wait_for(lambda: len(snapshot_files(folder)) >= 2, timeout=6.0,
                                  what="periodic snapshots")
             code, took = first.stop()
-            await mover.wait_for(lambda: mover.events.of_type(StopFreezePdu), what="Stop/Freeze")
+            await mover.wait_for(lambda: mover.of_type(StopFreezePdu), what="Stop/Freeze")
         assert code == 0 and took < 2.0, first.log()[-2000:]
-        last_sequence = max(mover.events.by_sequence)
-        assert max(mover.events.by_sequence.items())[1].__class__ is StopFreezePdu
+        last_sequence = mover.last_event
+        assert isinstance(mover.events[last_sequence], StopFreezePdu)
     (newest, *_) = snapshot_files(folder)
     assert len(snapshot_files(folder)) <= 3 and not list(folder.glob(".*"))  # keeps 3
     loaded, world_hash = load_server_world(None)

@@ -49,15 +49,15 @@ async def test_join_move_leave_and_timeout(netns) -> None:
             await alice.send(AvatarControlPdu(entity_id=bob_welcome.avatar, velocity=(0, 5, 0)))
             await alice.send(LeavePdu(session_token=welcome.session_token))
             await bob.wait_for(lambda: any(tuple(r.receiving_id) == me
-                                           for r in bob.events.of_type(RemoveEntityPdu)),
+                                           for r in bob.of_type(RemoveEntityPdu)),
                                what="Remove Entity for alice")
-            creates = {tuple(c.receiving_id) for c in bob.events.of_type(CreateEntityPdu)}
+            creates = {tuple(c.receiving_id) for c in bob.of_type(CreateEntityPdu)}
             assert them in creates
             # bob stays silent: he times out
             await bob.wait_for(lambda: any(tuple(r.receiving_id) == them
-                                           for r in bob.events.of_type(RemoveEntityPdu)),
+                                           for r in bob.of_type(RemoveEntityPdu)),
                                timeout=6.0, what="bob's time-out")
-            assert not bob.events.missing(max(bob.events.by_sequence))
+            assert min(bob.events) == 1 and not bob.recovery.held()  # every event, none in a gap
             await bob.send_raw(StatusRequestPdu(nonce=5).encode())
         code, took = server.stop()
         assert code == 0 and took < 2.0
@@ -77,5 +77,5 @@ async def test_unicast_relay_for_a_client_without_multicast(netns) -> None:
             assert relay.receiver is None
             # the session group's events come by unicast as well
             await relay.wait_for(lambda: theirs in {tuple(p.receiving_id) for p in
-                                                    relay.events.of_type(CreateEntityPdu)},
+                                                    relay.of_type(CreateEntityPdu)},
                                  what="the watcher's Create Entity, relayed")

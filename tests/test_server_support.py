@@ -4,8 +4,11 @@ Not a client library (that is dve.client): just enough of SESSION_PROTOCOL.md to
 server from tests — Join/Welcome, signed datagrams, heartbeats, the event stream with its
 sequence numbers, Entity State per entity, Nack and the late-join snapshot. The session's
 rules are the protocol's client machine (:class:`~dve.protocol.session.client.ClientSession`:
-nonce, challenge answer, Welcome, trailer counter); the event log stays a plain record, so a
-test can "lose" events from it and recover them. Every wait is bounded.
+nonce, challenge answer, Welcome, trailer counter) and the sequenced events go through the
+client's recovery machine (:class:`~dve.protocol.session.recovery.EventRecovery`: in-order
+release, duplicates, gaps). A test "loses" events with :meth:`TestClient.drop` (their
+multicast copies are discarded on receipt, so the machine sees a real gap) and asks for
+them back with :meth:`TestClient.recover`. Every wait is bounded.
 """
 
 from __future__ import annotations
@@ -19,8 +22,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
-from dataclasses import dataclass, field
+from collections.abc import AsyncIterator, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +48,7 @@ from dve.protocol.pdus import EntityStatePdu
 from dve.protocol.session.auth import sign
 from dve.protocol.session.client import ClientSession, SendJoin, Welcomed
 from dve.protocol.session.late_join import LateJoinAssembler
+from dve.protocol.session.recovery import EventRecovery
 from dve.protocol.transport import MulticastConfig, MulticastReceiver, UdpEndpoint
 from dve.sim.physics.worldfile import load_default_world
 
@@ -120,28 +124,9 @@ def run_server(ns: NetNamespace, *args: str, env: dict[str, str] | None = None
         log.unlink(missing_ok=True)
 
 
-@dataclass
-class EventLog:
-    """Event PDUs received on the session group, by sequence number."""
-
-    by_sequence: dict[int, AnyPdu] = field(default_factory=dict)
-    duplicates: int = 0
-
-    def add(self, sequence: int, pdu: AnyPdu) -> None:
-        if sequence in self.by_sequence:
-            self.duplicates += 1
-        self.by_sequence[sequence] = pdu
-
-    def missing(self, up_to: int) -> list[int]:
-        return [s for s in range(1, up_to + 1) if s not in self.by_sequence]
-
-    def of_type(self, cls: type) -> list[AnyPdu]:
-        return [p for _, p in sorted(self.by_sequence.items()) if isinstance(p, cls)]
-
-
-def parse_event(data: bytes) -> tuple[int, AnyPdu] | None:
-    """(sequence, event PDU) of a session-group datagram, None if it is not one: the event
-    PDU first and its EventSequence after it, the only layout the server sends."""
+def parse_event(data: bytes) -> tuple[EventSequencePdu, AnyPdu] | None:
+    """(tag, event PDU) of a session-group datagram, None if it is not one: the event PDU
+    first and its EventSequence after it, the only layout the server sends."""
     try:
         parts = unbundle(data)
         if len(parts) != 2:
@@ -151,16 +136,24 @@ def parse_event(data: bytes) -> tuple[int, AnyPdu] | None:
         return None
     if not isinstance(tag, EventSequencePdu):
         return None
-    return tag.sequence, event
+    return tag, event
 
 
 class TestClient:
-    """One client session over real sockets (control endpoint + one multicast receiver)."""
+    """One client session over real sockets (control endpoint + one multicast receiver).
+
+    ``events`` holds what the recovery machine released, by sequence and in order (an event
+    after a gap waits in the machine until the gap is filled). The machine starts from the
+    first event heard, or with ``snapshot`` from :meth:`start_events` (a snapshot's
+    channel positions), as a real client's does. Nothing is Nacked unless a test asks
+    (:meth:`nack`, :meth:`recover`), so a test controls every Nack the server sees.
+    """
 
     __test__ = False  # not a pytest class
 
     def __init__(self, name: str, control: UdpEndpoint, receiver: MulticastReceiver | None,
-                 secret: bytes | None, server: tuple[str, int] = CONTROL) -> None:
+                 secret: bytes | None, server: tuple[str, int] = CONTROL,
+                 snapshot: bool = False) -> None:
         self.name = name
         self.server = server
         self.control = control
@@ -169,7 +162,11 @@ class TestClient:
         self.session = ClientSession(name, wants_avatar=True, multicast=True, secret=secret)
         #: Join the rooms' groups of each Welcome's plan (``connect`` without ``groups``).
         self.rooms_from_welcome = False
-        self.events = EventLog()
+        self.recovery = EventRecovery()
+        self._started = False
+        self._auto_start = not snapshot
+        self._dropping: set[int] = set()  # sequences whose multicast copy is "lost"
+        self.events: dict[int, AnyPdu] = {}  # released by the recovery machine, in order
         self.resent: dict[int, AnyPdu] = {}  # events that came back by unicast (recovery)
         self.states: dict[tuple[int, int, int], EntityStatePdu] = {}
         self.replies: asyncio.Queue[AnyPdu] = asyncio.Queue()
@@ -197,15 +194,16 @@ class TestClient:
     @contextlib.asynccontextmanager
     async def connect(cls, name: str, *, multicast: bool = True, secret: bytes | None = None,
                       groups: tuple[str, ...] | None = None,
-                      server: tuple[str, int] = CONTROL, port: int = 3000
-                      ) -> AsyncIterator[TestClient]:
+                      server: tuple[str, int] = CONTROL, port: int = 3000,
+                      snapshot: bool = False) -> AsyncIterator[TestClient]:
         """``groups`` None: the session group and the rooms' groups (those of the default
-        room pool at once, those of each Welcome's plan once welcomed)."""
+        room pool at once, those of each Welcome's plan once welcomed). ``snapshot``: hold
+        the events until :meth:`start_events`."""
         control = await UdpEndpoint.open(0)
         receiver = (await MulticastReceiver.open(MulticastConfig(port=port),
                                                  groups or (SESSION_GROUP, *DEFAULT_ROOM_GROUPS))
                     if multicast else None)
-        client = cls(name, control, receiver, secret, server)
+        client = cls(name, control, receiver, secret, server, snapshot)
         client.rooms_from_welcome = groups is None
         client._tasks.append(asyncio.create_task(client._read_control()))
         if receiver is not None:
@@ -219,13 +217,50 @@ class TestClient:
             if receiver is not None:
                 await receiver.aclose()
 
+    # ------------------------------------------------------------------ events
+    def drop(self, sequences: Iterable[int]) -> None:
+        """Lose these events on the group: the next multicast copy of each is discarded on
+        receipt, so the machine sees a real gap (a resend by unicast still gets through)."""
+        self._dropping.update(sequences)
+
+    def start_events(self, channels: dict[int, int]) -> None:
+        """A snapshot covers each channel up to ``channels[c]``: release what follows."""
+        self.events.update(event for _, event in self.recovery.start(channels))
+        self._started = True
+
+    @property
+    def last_event(self) -> int:
+        """The highest sequence released (0 before any)."""
+        return max(self.events, default=0)
+
+    def missing(self, up_to: int, channel: int = 0) -> list[tuple[int, int]]:
+        """Inclusive ranges not released up to ``up_to``: the machine's gaps and what lies
+        above everything it holds (a loss at the tail shows no gap; the test knows ``up_to``)."""
+        state = self.recovery.channels.get(channel)
+        if state is None or state.released is None:
+            return [(1, up_to)] if up_to >= 1 else []
+        top = max(state.held, default=state.released)
+        tail = [(top + 1, up_to)] if top < up_to else []
+        return [(a, min(b, up_to)) for a, b in state.missing() if a <= up_to] + tail
+
+    def of_type(self, cls: type) -> list[AnyPdu]:
+        """The released events of type ``cls``, in sequence order."""
+        return [p for p in self.events.values() if isinstance(p, cls)]
+
     # ------------------------------------------------------------------ receiving
     def _take(self, data: bytes, unicast: bool) -> None:
         event = parse_event(data)
         if event is not None:
+            tag, pdu = event
             if unicast:
-                self.resent[event[0]] = event[1]
-            self.events.add(*event)
+                self.resent[tag.sequence] = pdu
+            elif tag.sequence in self._dropping:
+                self._dropping.discard(tag.sequence)
+                return
+            self.events.update(self.recovery.receive(tag.channel, tag.sequence,
+                                                     (tag.sequence, pdu), time.monotonic()))
+            if not self._started and self._auto_start:
+                self.start_events({})  # from the first event heard
             return
         try:
             parts = unbundle(data)
@@ -326,10 +361,12 @@ class TestClient:
         await self.send(NackPdu(channel=0, ranges=ranges))
 
     async def recover(self, up_to: int, timeout: float = 10.0) -> None:
-        """Nack the gaps below ``up_to`` until none is left (bounded); Gone raises."""
+        """Nack what is missing up to ``up_to`` every 0.2 s until nothing is (bounded: the
+        caller asserts on :meth:`missing`); a Gone raises. The test's own impatient
+        schedule, not the machine's back-off: a lossy path may need many rounds."""
         deadline = time.monotonic() + timeout
-        while (missing := self.events.missing(up_to)) and time.monotonic() < deadline:
-            await self.nack(tuple((s, s) for s in missing[:200]))
+        while (missing := self.missing(up_to)) and time.monotonic() < deadline:
+            await self.nack(tuple(missing[:200]))
             await asyncio.sleep(0.2)
             while not self.replies.empty():
                 reply = self.replies.get_nowait()

@@ -55,7 +55,7 @@ async def test_tshark_reads_every_event_pdu_of_a_live_server_at_offset_0(
                 await watch.join(wants_avatar=False)
                 welcome = await walker.join()  # its avatar: a Create Entity
                 await walker.send(LeavePdu(session_token=welcome.session_token))
-                await watch.wait_for(lambda: watch.events.of_type(RemoveEntityPdu),
+                await watch.wait_for(lambda: watch.of_type(RemoveEntityPdu),
                                      timeout=10.0, what="the avatar's Remove Entity")
                 # balls roll down the ramp into crates in the first seconds of the world
                 await watch.wait_for(lambda: time.monotonic() - started > 4.0, timeout=10.0)
