@@ -21,13 +21,15 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
+from functools import partial
 
 import numpy as np
 
 from dve.sim import BodyKind, StepConfig, World, step
 from dve.sim import quat as q
 from dve.sim.physics import shapes
+from dve.sim.physics.backend import choose_backend
 from dve.sim.physics.shapes import ShapeType
 from dve.sim.physics.sleep import SleepConfig
 from dve.sim.physics.solver import SolverConfig
@@ -158,13 +160,14 @@ def timed(steps: int, warmup: int, advance: Callable[[], None],
                (e1 - e0) / abs(e0) if e0 else 0.0)
 
 
-def run_dve(scene: Scene, pos: np.ndarray, quat: np.ndarray, steps: int, warmup: int) -> Run:
+def run_dve(scene: Scene, pos: np.ndarray, quat: np.ndarray, steps: int, warmup: int,
+            config: StepConfig = DVE_CONFIG) -> Run:
     w = dve_world(scene, pos, quat)
     dyn = np.nonzero(w.kind == BodyKind.DYNAMIC)[0]
     last: dict[str, object] = {}
 
     def advance() -> None:
-        last["r"] = step(w, DT, DVE_CONFIG)
+        last["r"] = step(w, DT, config)
 
     def touching() -> tuple[int, float]:
         r = last.get("r")
@@ -281,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--scenes", nargs="*", help="subset of scene names")
     ap.add_argument("--no-peers", action="store_true", help="time dve only")
+    ap.add_argument("--backend", choices=("numpy", "opencl", "auto"), default="numpy",
+                    help="dve's physics backend, resolved per scene as `dve server` does "
+                         "(auto: the faster on a few steps; opencl: numpy where none runs)")
     args = ap.parse_args(argv)
     if args.quick:
         scenes = [Scene("spheres_200", "sphere", 200), Scene("boxes_100", "box", 100)]
@@ -292,13 +298,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenes:
         scenes = [s for s in scenes if s.name in args.scenes]
     metrics: dict[str, float] = {}
+    backends: dict[str, dict[str, object]] = {}
     targets: dict[str, dict[str, float | str]] = {}
     print(f"{'scene':<15}{'engine':<10}{'ms/step':>10}{'contacts':>10}{'max pen mm':>12}"
           f"{'E drift':>10}{'dve/peer':>10}")
     for scene in scenes:
         pos, quat, settle_wall = settle(scene, settle_s)
         metrics[f"{scene.name}.settle_wall_s"] = round(settle_wall, 2)
-        engines = {"dve": run_dve} | ({} if args.no_peers else PEERS)
+        choice = choose_backend(args.backend, dve_world(scene, pos, quat), DT,
+                                time.perf_counter, config=DVE_CONFIG)
+        backends[scene.name] = asdict(choice)
+        print(f"  {scene.name}: physics backend {choice.name} (asked {choice.requested}"
+              + "".join(f", {n} {ms:.1f} ms/step" for n, ms in choice.step_ms.items())
+              + (f"; fallback: {choice.fallback}" if choice.fallback else "") + ")",
+              file=sys.stderr, flush=True)
+        dve = partial(run_dve, config=replace(DVE_CONFIG, backend=choice.name))
+        engines = {"dve": dve} | ({} if args.no_peers else PEERS)
         results = {}
         for name, fn in engines.items():
             began = time.perf_counter()
@@ -331,8 +346,8 @@ def main(argv: list[str] | None = None) -> int:
                 "target": 0.01}
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"benchmark": "physics", "metrics": metrics, "targets": targets}, fh,
-                      indent=2)
+            json.dump({"benchmark": "physics", "backend": backends, "metrics": metrics,
+                       "targets": targets}, fh, indent=2)
     return 0
 
 

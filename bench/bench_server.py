@@ -17,7 +17,11 @@ The idle server (the default world with no clients, while it settles and once ev
 dynamic body sleeps) is measured too: see ``server_idle.py``; and the same world with one
 haptic client pushing the crate against it, tick by tick in turn: see ``server_haptic.py``.
 
-    python bench/bench_server.py [--quick] [--json PATH]
+``--backend`` picks the physics backend of the moving-sphere cases as ``dve server``'s
+``physics_backend`` does (per world size, for ``auto``); the idle and haptic parts stay
+on numpy, the reference.
+
+    python bench/bench_server.py [--quick] [--json PATH] [--backend numpy|opencl|auto]
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from dve.server.config import ServerSettings
 from dve.server.outbound import Outbox
 from dve.server.pipeline import run_tick
 from dve.sim import LoadedWorld, World, sphere
+from dve.sim.physics.backend import choose_backend
 
 TICK_HZ = 60.0
 BUDGET_MS = 1000.0 / TICK_HZ
@@ -59,6 +64,7 @@ class CaseResult:
     pdus_per_s: float
     every_tick_pdus_per_s: float
     every_tick_p50_ms: float
+    backend: str  # the physics backend the cases ran on
 
 
 def moving_world(n: int, seed: int) -> LoadedWorld:
@@ -80,7 +86,7 @@ def _send_all(sender: socket.socket, target: tuple[str, int], outbox: Outbox) ->
 
 
 def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: bool = True,
-             seed: int = 6) -> tuple[np.ndarray, np.ndarray, int]:
+             seed: int = 6, backend: str = "numpy") -> tuple[np.ndarray, np.ndarray, int]:
     """Per-tick total and physics seconds, and PDUs published, over ``ticks`` ticks."""
     loaded = moving_world(n, seed)
     settings = ServerSettings(tick_hz=TICK_HZ, rate_pdus=1e9, rate_bytes=1e12,
@@ -88,7 +94,7 @@ def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: b
                               dr_position_threshold=1e-9 if every_tick else 1.0,
                               dr_orientation_threshold=1e-9 if every_tick else 3.0,
                               dr_adaptive=adaptive)
-    server = Server(settings, loaded, "0" * 64)
+    server = Server(settings, loaded, "0" * 64, physics_backend=backend)
     rng = np.random.default_rng(seed + 1)
     side = SPACING_M * np.sqrt(n)
     for i in range(subscribers):
@@ -124,9 +130,21 @@ def run_case(n: int, subscribers: int, ticks: int, every_tick: bool, adaptive: b
     return np.array(totals), np.array(physics), pdus
 
 
-def measure(n: int, subscribers: int, ticks: int) -> CaseResult:
-    total, physics, pdus = run_case(n, subscribers, ticks, every_tick=False)
-    total_all, _, pdus_all = run_case(n, subscribers, max(ticks // 3, 10), every_tick=True)
+def resolve_backend(requested: str, n: int) -> str:
+    """``requested`` resolved for the world of ``n`` moving spheres, as the daemon does."""
+    choice = choose_backend(requested, moving_world(n, 6).world, 1.0 / TICK_HZ,
+                            time.perf_counter)
+    timed = "".join(f", {name} {ms:.2f} ms/step" for name, ms in choice.step_ms.items())
+    fallback = f"; fallback: {choice.fallback}" if choice.fallback else ""
+    print(f"... {n} entities: physics backend {choice.name} (asked {requested}{timed}"
+          f"{fallback})", file=sys.stderr, flush=True)
+    return choice.name
+
+
+def measure(n: int, subscribers: int, ticks: int, backend: str = "numpy") -> CaseResult:
+    total, physics, pdus = run_case(n, subscribers, ticks, every_tick=False, backend=backend)
+    total_all, _, pdus_all = run_case(n, subscribers, max(ticks // 3, 10), every_tick=True,
+                                      backend=backend)
     own = total - physics
     seconds = len(total) / TICK_HZ  # simulated seconds at the nominal rate
     seconds_all = len(total_all) / TICK_HZ
@@ -135,32 +153,36 @@ def measure(n: int, subscribers: int, ticks: int) -> CaseResult:
         n, subscribers, float(np.percentile(total, 50) * ms), float(np.percentile(total, 99) * ms),
         float(np.percentile(physics, 50) * ms), float(np.percentile(own, 50) * ms),
         float(np.percentile(own, 99) * ms), pdus / seconds, pdus_all / seconds_all,
-        float(np.percentile(total_all, 50) * ms))
+        float(np.percentile(total_all, 50) * ms), backend)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, a few seconds")
     parser.add_argument("--json", dest="json_path", help="write the results here")
+    parser.add_argument("--backend", choices=("numpy", "opencl", "auto"), default="numpy",
+                        help="physics backend of the moving-sphere cases (default numpy)")
     args = parser.parse_args()
     sizes = (200, 1000) if args.quick else (1000, 10000)
     ticks = 30 if args.quick else 600  # p99 of 600 ticks: the 6th-worst, not the 2nd
     results = []
     for n in sizes:
+        backend = resolve_backend(args.backend, n)
         for subs in (0, 100):
             print(f"... {n} entities, {subs} subscribers, {ticks} ticks", file=sys.stderr,
                   flush=True)
-            results.append(measure(n, subs, ticks))
+            results.append(measure(n, subs, ticks, backend))
     header = (f"{'entities':>8} {'subs':>4} {'tick p50':>9} {'tick p99':>9} {'physics':>8} "
               f"{'server p50':>10} {'server p99':>10} {'PDUs/s':>9} {'every-tick PDUs/s':>17} "
-              f"{'ratio':>6}")
+              f"{'ratio':>6} {'backend':>7}")
     print(header)
     metrics: dict[str, float] = {}
     for r in results:
         ratio = r.every_tick_pdus_per_s / max(r.pdus_per_s, 1.0)
         print(f"{r.entities:>8} {r.subscribers:>4} {r.tick_p50_ms:>8.2f}m {r.tick_p99_ms:>8.2f}m "
               f"{r.physics_p50_ms:>7.2f}m {r.server_p50_ms:>9.2f}m {r.server_p99_ms:>9.2f}m "
-              f"{r.pdus_per_s:>9.0f} {r.every_tick_pdus_per_s:>17.0f} {ratio:>5.1f}x")
+              f"{r.pdus_per_s:>9.0f} {r.every_tick_pdus_per_s:>17.0f} {ratio:>5.1f}x "
+              f"{r.backend:>7}")
         key = f"{r.entities}e_{r.subscribers}s"
         metrics.update({
             f"tick_p50_ms_{key}": r.tick_p50_ms, f"tick_p99_ms_{key}": r.tick_p99_ms,
@@ -190,7 +212,8 @@ def main() -> int:
     print(describe_haptic(haptic))
     if args.json_path:
         with open(args.json_path, "w") as handle:
-            json.dump({"benchmark": "server", "metrics": metrics, "targets": targets}, handle,
+            json.dump({"benchmark": "server", "metrics": metrics, "targets": targets,
+                       "backend": {f"{r.entities}e": r.backend for r in results}}, handle,
                       indent=2)
     return 0
 

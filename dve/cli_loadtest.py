@@ -46,6 +46,9 @@ import click
               show_default=True, help="With --server: its session group port.")
 @click.option("--props", "prop_kind", type=click.Choice(["static", "dynamic"]),
               default="static", show_default=True, help="Kind of the generated world's props.")
+@click.option("--physics-backend", type=click.Choice(["numpy", "opencl", "auto"]),
+              default="numpy", show_default=True,
+              help="The spawned server's physics backend (see dve server --help).")
 @click.option("--server-arg", "server_args", multiple=True,
               help="Extra argument for the spawned `dve server` (repeat; e.g. "
                    "--server-arg=--no-dr-adaptive).")

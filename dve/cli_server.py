@@ -32,6 +32,10 @@ import click
 @click.option("--dr-heartbeat", type=float, help="Seconds between updates of an idle entity.")
 @click.option("--dr-adaptive/--no-dr-adaptive", default=None,
               help="Shadow-model choice of dead-reckoning algorithm per entity.")
+@click.option("--physics-backend", type=click.Choice(["numpy", "opencl", "auto"]),
+              help="Physics on numpy (default: the reference, bit-reproducible), OpenCL "
+                   "(numpy with a warning where no device can run it) or auto (the faster "
+                   "of the two on a few steps of the world, timed at start-up).")
 @click.option("--secret", help="Shared secret: client datagrams must carry a valid HMAC.")
 @click.option("--snapshot-dir", type=click.Path(file_okay=False), help="Disk snapshots here.")
 @click.option("--snapshot-interval", type=float, help="Seconds between disk snapshots.")

@@ -35,7 +35,7 @@ from dve.server.publishing import Publisher, interest_config
 from dve.server.reliability import SESSION_CHANNEL, EventChannel
 from dve.server.session_service import SessionService
 from dve.server.world_input import WORLD_LIMIT, check_within
-from dve.sim import BodyKind, LoadedWorld, load_default_world, load_world, sphere
+from dve.sim import BodyKind, LoadedWorld, StepConfig, load_default_world, load_world, sphere
 from dve.sim.physics.events import CollisionEvents
 
 #: Where avatars appear: rows of slots along the yard, one slot per site, further rows
@@ -74,10 +74,14 @@ class Server:
     """Everything the server knows, driven by inbound PDUs and ticks."""
 
     def __init__(self, settings: ServerSettings, loaded: LoadedWorld, world_hash: str,
-                 metrics: ServerMetrics | None = None, first_sequence: int = 1) -> None:
+                 metrics: ServerMetrics | None = None, first_sequence: int = 1,
+                 physics_backend: str = "numpy") -> None:
         self.settings = settings
         self.loaded = loaded
         self.world = loaded.world
+        #: The resolved backend ("numpy" or "opencl"): the daemon resolves the setting
+        #: (``auto``'s calibration, the fallback from a device that cannot run) first.
+        self.step_config = StepConfig(backend=physics_backend)
         self.world_hash = world_hash
         self.metrics = metrics or ServerMetrics()
         self.identity = Identity(settings.site, settings.application, settings.exercise)

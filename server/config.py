@@ -65,6 +65,10 @@ class ServerSettings:
     max_datagram: int = 8192
     max_collision_events: int = 64  # Collision PDUs per tick; the rest are counted
     max_avatar_speed: float = 6.0
+    #: "numpy" (the reference: bit-reproducible, replays agree), "opencl" (the kernels on a
+    #: device; numpy with one warning where none can run them) or "auto" (whichever ran a
+    #: few steps of the loaded world faster at start-up).
+    physics_backend: str = "numpy"
     dr_position_threshold: float = 1.0  # m (DIS default)
     dr_orientation_threshold: float = 3.0  # degrees (DIS default)
     dr_heartbeat: float = 5.0  # s between Entity State updates of an unchanged entity
@@ -108,11 +112,19 @@ RELOADABLE = frozenset(
 )
 
 _LOG_LEVELS = ("debug", "info", "warning", "error")
+PHYSICS_BACKENDS = ("numpy", "opencl", "auto")
+#: Settings that take one of a few words; checked per layer too, so the error names the
+#: file, variable or flag that holds the bad word.
+_CHOICES = {"log_level": _LOG_LEVELS, "physics_backend": PHYSICS_BACKENDS}
 
 
 def _check(ok: bool, name: str, problem: str) -> None:
     if not ok:
         raise ConfigError(f"{name}: {problem}")
+
+
+def _check_choice(name: str, value: Any, choices: tuple[str, ...], where: str) -> None:
+    _check(value in choices, where, f"must be one of {', '.join(choices)}, got {value!r}")
 
 
 def _validate(s: ServerSettings) -> None:
@@ -159,8 +171,8 @@ def _validate(s: ServerSettings) -> None:
     _check(s.max_collision_events >= 0, "max_collision_events", "must not be negative")
     _check(64 <= s.max_datagram <= 65507, "max_datagram",
            f"must be 64..65507, got {s.max_datagram}")
-    _check(s.log_level in _LOG_LEVELS, "log_level",
-           f"must be one of {', '.join(_LOG_LEVELS)}, got {s.log_level!r}")
+    for name, choices in _CHOICES.items():
+        _check_choice(name, getattr(s, name), choices, name)
     _check(not s.restore or s.snapshot_dir is not None, "restore", "needs snapshot_dir")
     _check(s.secret is None or len(s.secret) >= 8, "secret", "must be at least 8 characters")
     _check(s.group_key_rotation > GROUP_KEY_LEAD_S, "group_key_rotation",
@@ -210,6 +222,8 @@ def _layer(values: Mapping[str, Any], source: str) -> dict[str, Any]:
         if name not in _TYPES:
             raise ConfigError(f"{source}: unknown setting {name!r}")
         out[name] = _coerce(name, value, source)
+        if name in _CHOICES:
+            _check_choice(name, out[name], _CHOICES[name], f"{source}: {name}")
     return out
 
 

@@ -59,6 +59,7 @@ from dve.server.tick import TickLoop
 from dve.server.world_input import WORLD_LIMIT
 from dve.sim import World
 from dve.sim.errors import WorldFileError
+from dve.sim.physics.backend import BackendChoice, choose_backend
 
 #: How long shutdown waits for a periodic snapshot still being written.
 SHUTDOWN_WRITE_WAIT_S = 1.0
@@ -89,6 +90,18 @@ def _write_pidfile(path: Path) -> None:
     os.replace(temp, path)
 
 
+def log_physics_backend(log: EventLog, choice: BackendChoice) -> None:
+    """One line: a warning where OpenCL was asked for and cannot run (the server goes on
+    with numpy), else the backend chosen, with what ``auto`` measured."""
+    if choice.requested == "opencl" and choice.fallback is not None:
+        log.warning("physics_backend_fallback", reason=choice.fallback, chosen=choice.name)
+        return
+    measured = {f"{name}_ms": round(ms, 3) for name, ms in choice.step_ms.items()}
+    why = {} if choice.fallback is None else {"reason": choice.fallback}
+    log.info("physics_backend", requested=choice.requested, chosen=choice.name,
+             **measured, **why)
+
+
 class Daemon:
     """One server process: builds the server, opens sockets, runs until a signal."""
 
@@ -106,7 +119,11 @@ class Daemon:
             if settings.restore and folder is not None:
                 first_sequence = self._restore(loaded.world, folder)
             self.series = SnapshotSeries(folder) if folder is not None else None
-            self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence)
+            physics = choose_backend(settings.physics_backend, loaded.world,
+                                     settings.tick_period, time.perf_counter)
+            log_physics_backend(log, physics)
+            self.server = Server(settings, loaded, world_hash, ServerMetrics(), first_sequence,
+                                 physics.name)
         except BaseException:
             self.sockets.close()
             raise

@@ -134,7 +134,7 @@ def step_world(server: Server, steps: int) -> Stepped:
     events, pushed, feedback = [], [], []
     for _ in range(steps):
         server.avatars.apply(world, dt, server.settings.max_avatar_speed)
-        result = step(world, dt)
+        result = step(world, dt, server.step_config)
         if len(result.events):
             events.append(result.events)
         rows, replies = server.haptics.contacts(world, result, world.time)

@@ -86,6 +86,7 @@ class LoadTestOptions:
     frame_hz: float = 10.0
     prop_kind: str = "static"
     server_args: tuple[str, ...] = ()
+    physics_backend: str = "numpy"  # the spawned server's --physics-backend
     requirements: tuple[Requirement, ...] = ()
     profile_server: bool = False  # run the spawned server under pyinstrument
     quiet: bool = False
@@ -102,6 +103,10 @@ class LoadTestOptions:
             (0 <= self.loss_pct <= 100, "--loss must be 0..100 %"),
             (self.delay_ms >= 0, "--delay must not be negative"),
             (self.frame_hz > 0, "--frame-hz must be positive"),
+            (self.physics_backend in ("numpy", "opencl", "auto"),
+             "--physics-backend must be numpy, opencl or auto"),
+            (self.server is None or self.physics_backend == "numpy",
+             "--physics-backend applies to a spawned server, not --server"),
         ) if not ok]
         if problems:
             raise ValueError("; ".join(problems))
@@ -174,7 +179,7 @@ class LoadTest:
         self.world_hash = file_hash(world)
         profile = o.out / "server-profile.txt" if o.profile_server else None
         with spawn_server(world, o.tick_hz, o.clients + SPARE_SESSIONS, o.out / "server.log",
-                          o.server_args, profile) as spawned:
+                          o.server_args, profile, o.physics_backend) as spawned:
             yield spawned.address, spawned.process.pid
 
     @contextlib.asynccontextmanager

@@ -78,8 +78,8 @@ class SpawnedServer:
 
 @contextlib.contextmanager
 def spawn_server(world: Path, tick_hz: float, max_clients: int, log_path: Path,
-                 extra_args: tuple[str, ...] = (), profile: Path | None = None
-                 ) -> Iterator[SpawnedServer]:
+                 extra_args: tuple[str, ...] = (), profile: Path | None = None,
+                 physics_backend: str = "numpy") -> Iterator[SpawnedServer]:
     """Start ``dve server`` on free ports with ``world``; stops it on exit. Its log lines
     (info: start, joins, time-outs, warnings, stop) go to ``log_path``. With ``profile``,
     the server runs under pyinstrument, which writes its text report there when the
@@ -91,7 +91,8 @@ def spawn_server(world: Path, tick_hz: float, max_clients: int, log_path: Path,
             "--tick-hz", str(tick_hz), "--control-port", str(address.control_port),
             "--snapshot-port", str(free_port(socket.SOCK_STREAM)),
             "--metrics-port", str(address.metrics_port), "--port", str(address.multicast_port),
-            "--max-clients", str(max_clients), "--log-level", "info", *extra_args]
+            "--max-clients", str(max_clients), "--physics-backend", physics_backend,
+            "--log-level", "info", *extra_args]
     with open(log_path, "w") as log:
         process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=log, text=True)
     server = SpawnedServer(process, address, log_path)
