@@ -124,6 +124,8 @@ class InterestManager:
         self._radii: tuple[AwarenessProfile, tuple[np.ndarray, ...]] | None = None
         self._publish: tuple[tuple[np.ndarray, np.ndarray], np.ndarray] | None = None
         self._order: np.ndarray | None = None  # last tick's cell-table order (a sort hint)
+        self._located: tuple[np.ndarray, np.ndarray] | None = None  # positions, their rooms
+        self._nothing: tuple[AwarenessProfile, tuple[Csr, np.ndarray]] | None = None
         self._span_cache = SpanCache(config.span_skin, config.span_turn)
 
     def endpoint(self, group: int) -> tuple[str, int]:
@@ -147,11 +149,26 @@ class InterestManager:
             raise ShapeMismatchError(f"positions {positions.shape}, orientations "
                                      f"{np.shape(orientations)}, profile of {profile.n} entities")
         radii = self._subscriber_radii(profile)
-        rooms = self.locate(positions)
+        rooms = self._rooms(positions)
         publish = self._publish_groups(positions, rooms)
         relevant, aura = self._match(positions, orientations, profile, rooms, radii)
         changes = self._groups(positions[self.subscribers], rooms[self.subscribers])
         return TickResult(relevant, aura, changes, publish, rooms)
+
+    def _rooms(self, positions: np.ndarray) -> np.ndarray:
+        """The room of every entity, located again only where its position changed since the
+        last update: the room is a function of the position, and in a world where little
+        moves most rows are where they were (whichever entity a row now holds)."""
+        last = self._located
+        if last is None or len(last[0]) != len(positions):
+            rooms = self.locate(positions)
+        else:
+            rooms = last[1].copy()
+            moved = np.flatnonzero((positions != last[0]).any(axis=1))
+            if moved.shape[0]:
+                rooms[moved] = self.locate(positions[moved])
+        self._located = (positions.copy(), rooms.copy())
+        return rooms
 
     def _subscriber_radii(self, profile: AwarenessProfile) -> tuple[np.ndarray, ...]:
         """Gate radii and view cones of the subscribers; kept while the profile is the same
@@ -247,10 +264,7 @@ class InterestManager:
                rooms: np.ndarray, radii: tuple[np.ndarray, ...]) -> tuple[Csr, np.ndarray]:
         subs = self.subscribers
         if not len(subs):  # nobody perceives: no cell table of the whole world to build
-            none = np.zeros(0, np.int64)
-            level, aura = awareness_levels(np.zeros(0, np.float32), np.zeros(0), profile,
-                                           none, none)
-            return csr_from_sorted_rows(none, none, 0, level), aura
+            return self._nothing_relevant(profile)
         cell = self.config.match_cell or max(float(profile.focus.max()), 1e-3) / 16
         grid = fit_grid(positions[:, :2], rooms < 0, cell, cell * self.config.match_row_aspect,
                         self._span_cache.grid)
@@ -273,6 +287,17 @@ class InterestManager:
                  for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(count)], strict=True)]
         row, ent, level, aura = (np.concatenate(c) for c in zip(*parts, strict=True))
         return csr_from_sorted_rows(row, ent, len(subs), level), aura
+
+    def _nothing_relevant(self, profile: AwarenessProfile) -> tuple[Csr, np.ndarray]:
+        """The empty match of a manager without subscribers, built once per profile: a
+        server nobody has joined runs it every tick, and its arrays (of length 0) cannot
+        be changed in place."""
+        if self._nothing is None or self._nothing[0] is not profile:
+            none = np.zeros(0, np.int64)
+            level, aura = awareness_levels(np.zeros(0, np.float32), np.zeros(0), profile,
+                                           none, none)
+            self._nothing = (profile, (csr_from_sorted_rows(none, none, 0, level), aura))
+        return self._nothing[1]
 
     def _match_chunk(self, positions: np.ndarray, rooms: np.ndarray, profile: AwarenessProfile,
                      table: CellTable, columns: list[np.ndarray], observer_pos: np.ndarray,
@@ -320,6 +345,8 @@ class InterestManager:
         the join and the leave radius, its room and the sampled rooms), so only subscribers
         whose integers changed since the last tick are recomputed.
         """
+        if not len(sub_pos):  # no subscriber: no group to join or leave, ever
+            return self.membership.unchanged()
         cfg = self.config
         units = cfg.grid.to_cell_units(sub_pos)
         r, big = cfg.radius_cells, cfg.radius_cells + cfg.margin_cells

@@ -451,22 +451,24 @@ class DeadReckoningPublisher:
             if not rows.shape[0]:
                 return
         c, k = len(self.candidates), rows.shape[0]
-        pub = self.published.take(rows)
-
-        def each(values: np.ndarray) -> np.ndarray:  # the k rows once per candidate
-            return np.tile(values, (c,) + (1,) * (values.ndim - 1))
+        pub = self.published
 
         # every candidate in one extrapolation (candidate-major rows): one call's fixed
         # cost instead of one per candidate, most of the cost at a few hundred rows
-        p, q = DRState(np.repeat(self.candidates, k), each(pub.time), each(pub.position),
-                       each(pub.orientation), s.velocity[:, rows].reshape(c * k, 3),
+        p, q = DRState(np.repeat(self.candidates, k), _each(pub.time[rows], c),
+                       _each(pub.position[rows], c), _each(pub.orientation[rows], c),
+                       s.velocity[:, rows].reshape(c * k, 3),
                        s.acceleration[:, rows].reshape(c * k, 3),
-                       each(pub.angular_velocity)).at(now)
+                       _each(pub.angular_velocity[rows], c)).at(now)
+        # the true states broadcast over the candidates (the same differences and ratios as
+        # against copies of them, without the copies)
+        moved = (p.reshape(c, k, 3) - position[rows]).reshape(c * k, 3)
         err = np.maximum(
-            norm(p - each(position[rows])) / each(self.position_threshold[rows]),
-            2.0 * np.arccos(np.minimum(half_angle_cos(q, each(orientation[rows])), 1.0))
-            / each(self.orientation_threshold[rows]),
-        ).reshape(c, k)
+            norm(moved).reshape(c, k) / self.position_threshold[rows],
+            2.0 * np.arccos(np.minimum(
+                half_angle_cos(q, _each(orientation[rows], c)), 1.0)).reshape(c, k)
+            / self.orientation_threshold[rows],
+        )
         cross = s.cross_time[:, rows]
         crossed = (err > 1.0) & np.isinf(cross)
         s.cross_time[:, rows] = np.where(crossed, age[rows], cross)
@@ -509,13 +511,18 @@ class DeadReckoningPublisher:
         s = self._shadow
         c, k = len(self.candidates), len(rows)
         if c:  # every candidate's parameters in one call (candidate-major rows)
-            cv, ca, _ = dr_parameters(np.repeat(self.candidates, k), np.tile(q, (c, 1)),
-                                      np.tile(v_world, (c, 1)), np.tile(a_world, (c, 1)),
-                                      np.tile(w_world, (c, 1)))
+            cv, ca, _ = dr_parameters(np.repeat(self.candidates, k), _each(q, c),
+                                      _each(v_world, c), _each(a_world, c), _each(w_world, c))
             s.velocity[:, rows] = cv.reshape(c, k, 3)
             s.acceleration[:, rows] = ca.reshape(c, k, 3)
         s.cross_time[:, rows] = np.inf
         s.peak[:, rows] = _UNSCORED
+
+
+def _each(values: np.ndarray, copies: int) -> np.ndarray:
+    """The rows of ``values`` once per candidate, candidate-major: ``np.tile`` along the first
+    axis, without its fixed cost (several times a concatenation's on a tick's few rows)."""
+    return np.concatenate((values,) * copies)
 
 
 def _median_of_three(values: np.ndarray) -> np.ndarray:

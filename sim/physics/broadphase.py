@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dve.sim.physics.shapes import ShapeType
+from dve.sim.physics.shapes import BOX, CAPSULE, SPHERE
 
 _OFF = 1 << 20
 _LARGE_STATIC_CELLS = 4096
@@ -161,12 +161,12 @@ def shape_aabbs(shape_type: np.ndarray, dims: np.ndarray, pos: np.ndarray,
                 rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World boxes of spheres, capsules and boxes (planes and meshes get +-inf)."""
     # one pass for the spheres; the other kinds only where a world has them
-    radius = np.where(shape_type == ShapeType.SPHERE, dims[:, 0], np.inf)
+    radius = np.where(shape_type == SPHERE, dims[:, 0], np.inf)
     ext = np.repeat(radius[:, None], pos.shape[1], axis=1)
-    c = shape_type == ShapeType.CAPSULE
+    c = shape_type == CAPSULE
     if c.any():
         ext[c] = np.abs(rot[c, :, 2]) * dims[c, 1:2] + dims[c, 0:1]
-    b = shape_type == ShapeType.BOX
+    b = shape_type == BOX
     if b.any():
         ext[b] = np.einsum("mij,mj->mi", np.abs(rot[b]), dims[b])
     return pos - ext, pos + ext

@@ -17,11 +17,10 @@ from dve.sim.physics.geometry import norm
 from dve.sim.physics.narrow_box import box_box, box_closest, box_plane
 from dve.sim.physics.narrow_mesh import box_triangle, round_triangle
 from dve.sim.physics.narrow_round import core_segments, round_plane, round_round, round_vs_convex
-from dve.sim.physics.shapes import ShapeType, bounding_radius
-from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.shapes import BOX, CAPSULE, MESH, PLANE, SPHERE, bounding_radius
+from dve.sim.physics.world import DYNAMIC, KINEMATIC, STATIC, World
 
-S, C, B, P, M = (ShapeType.SPHERE, ShapeType.CAPSULE, ShapeType.BOX, ShapeType.PLANE,
-                 ShapeType.MESH)
+S, C, B, P, M = SPHERE, CAPSULE, BOX, PLANE, MESH
 
 
 @dataclass(frozen=True)
@@ -47,7 +46,7 @@ class Snapshot:
         core segment has no length), and 10,000 rotation matrices cost half a millisecond
         a step in a world of balls."""
         shape = world.shape_type.astype(np.int64)
-        turned = shape != ShapeType.SPHERE
+        turned = shape != S
         if turned.all():
             rot = quat.to_matrix(world.orientation)
         else:
@@ -101,9 +100,9 @@ def _candidate_pairs(world: World, snap: Snapshot, dt: float, config: CollisionC
     motion = world.linear_velocity * dt
     lo_m = lo + np.minimum(motion, 0.0) - config.margin
     hi_m = hi + np.maximum(motion, 0.0) + config.margin
-    asleep = (kind == BodyKind.DYNAMIC) & ~world.awake
-    movers = np.nonzero(finite & (kind != BodyKind.STATIC) & ~asleep)[0]
-    statics = np.nonzero(finite & ((kind == BodyKind.STATIC) | asleep))[0]
+    asleep = (kind == DYNAMIC) & ~world.awake
+    movers = np.nonzero(finite & (kind != STATIC) & ~asleep)[0]
+    statics = np.nonzero(finite & ((kind == STATIC) | asleep))[0]
     sleepers = asleep[statics][:, None]
     lo_s = np.where(sleepers, lo_m[statics], lo[statics])
     hi_s = np.where(sleepers, hi_m[statics], hi[statics])
@@ -157,9 +156,9 @@ def _filter(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     g, m = world.group, world.mask
     ok = ((g[a] & m[b]) != 0) & ((g[b] & m[a]) != 0)
     kind, awake = world.kind, world.awake
-    dyn_a, dyn_b = kind[a] == BodyKind.DYNAMIC, kind[b] == BodyKind.DYNAMIC
+    dyn_a, dyn_b = kind[a] == DYNAMIC, kind[b] == DYNAMIC
     active = (dyn_a & awake[a]) | (dyn_b & awake[b])
-    active |= (dyn_a & (kind[b] == BodyKind.KINEMATIC)) | (dyn_b & (kind[a] == BodyKind.KINEMATIC))
+    active |= (dyn_a & (kind[b] == KINEMATIC)) | (dyn_b & (kind[a] == KINEMATIC))
     return ok & active
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from dve.sim import quat
-from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.world import DYNAMIC, KINEMATIC, World
 
 
 def rotation_vector(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
@@ -23,7 +23,7 @@ def rotation_vector(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
 
 def kinematic_velocities(world: World, dt: float) -> np.ndarray:
     """Give kinematic bodies with a pose target the velocity that reaches it in ``dt``."""
-    rows = np.nonzero(world.has_target & (world.kind == BodyKind.KINEMATIC))[0]
+    rows = np.nonzero(world.has_target & (world.kind == KINEMATIC))[0]
     world.linear_velocity[rows] = (world.target_position[rows] - world.position[rows]) / dt
     world.angular_velocity[rows] = rotation_vector(world.orientation[rows],
                                                    world.target_orientation[rows]) / dt
@@ -33,7 +33,7 @@ def kinematic_velocities(world: World, dt: float) -> np.ndarray:
 def integrate_positions(world: World, dt: float, displacement: np.ndarray,
                         rotation: np.ndarray, targets: np.ndarray, backend: Any = None) -> None:
     """Move bodies by the solver's displacement and rotation; targets land exactly."""
-    moving = ((world.kind == BodyKind.DYNAMIC) & world.awake) | (world.kind == BodyKind.KINEMATIC)
+    moving = ((world.kind == DYNAMIC) & world.awake) | (world.kind == KINEMATIC)
     rows = np.nonzero(moving)[0]
     if backend is not None and backend.name == "opencl":
         backend.integrate(world.position, world.orientation, displacement, rotation, rows)

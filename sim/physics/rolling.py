@@ -38,12 +38,16 @@ from dve.sim.physics.world import World
 _TINY = 1e-30  # N m s: angular impulses below this count as zero (no overflow in 1/mag)
 
 
+#: Whether a shape code is round, as a lookup table: one gather per contact side instead of
+#: four comparisons with IntEnum members (each several times a plain comparison's cost).
+_ROUND = np.isin(np.arange(max(ShapeType) + 1), [ShapeType.SPHERE, ShapeType.CAPSULE])
+
+
 def pair_coefficients(world: World, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``mu_r`` of each contact between world rows ``a`` and ``b``: the larger of the two
     bodies' values where one of them is round, else 0."""
     shape = world.shape_type
-    round_ = ((shape[a] == ShapeType.SPHERE) | (shape[a] == ShapeType.CAPSULE)
-              | (shape[b] == ShapeType.SPHERE) | (shape[b] == ShapeType.CAPSULE))
+    round_ = _ROUND[shape[a]] | _ROUND[shape[b]]
     coefficient = world.rolling_resistance
     return np.where(round_, np.maximum(coefficient[a], coefficient[b]), 0.0)
 

@@ -30,6 +30,11 @@ class ShapeType(IntEnum):
     MESH = 4
 
 
+#: The codes as plain ints, for comparisons with a ``shape_type`` array in per-step code:
+#: numpy compares an array with an IntEnum member several times slower than with an int.
+SPHERE, CAPSULE, BOX, PLANE, MESH = (int(t) for t in ShapeType)
+
+
 #: Shapes that cannot move (no finite volume or no inertia model).
 STATIC_ONLY = frozenset({ShapeType.PLANE, ShapeType.MESH})
 
@@ -82,9 +87,8 @@ def mesh(triangle_mesh: object) -> Shape:
 
 def bounding_radius(shape_type: np.ndarray, dims: np.ndarray) -> np.ndarray:
     """Radius of a sphere around the body origin that encloses each finite shape."""
-    return np.select(
-        [shape_type == ShapeType.SPHERE, shape_type == ShapeType.CAPSULE,
-         shape_type == ShapeType.BOX],
-        [dims[:, 0], dims[:, 0] + dims[:, 1], np.linalg.norm(dims, axis=1)],
-        default=np.inf,
-    )
+    # nested ``where``s rather than ``np.select``: the same choice (the codes exclude each
+    # other) at a fraction of select's fixed cost, which dominates on a step's few bodies
+    return np.where(shape_type == SPHERE, dims[:, 0],
+                    np.where(shape_type == CAPSULE, dims[:, 0] + dims[:, 1],
+                             np.where(shape_type == BOX, np.linalg.norm(dims, axis=1), np.inf)))

@@ -19,7 +19,7 @@ import numpy as np
 
 from dve.sim.physics.geometry import norm
 from dve.sim.physics.shapes import bounding_radius
-from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.world import DYNAMIC, KINEMATIC, World
 
 
 @dataclass(frozen=True)
@@ -50,9 +50,9 @@ def wake_touched(world: World, a: np.ndarray, b: np.ndarray, config: SleepConfig
     """Wake sleeping bodies touched by an awake dynamic body or a moving kinematic one."""
     kind, awake = world.kind, world.awake
     speed = norm(world.linear_velocity) + norm(world.angular_velocity)
-    pusher = ((kind == BodyKind.DYNAMIC) & awake) | (
-        (kind == BodyKind.KINEMATIC) & (speed > config.linear_threshold))
-    sleeper = (kind == BodyKind.DYNAMIC) & ~awake
+    pusher = ((kind == DYNAMIC) & awake) | (
+        (kind == KINEMATIC) & (speed > config.linear_threshold))
+    sleeper = (kind == DYNAMIC) & ~awake
     woken = np.concatenate((b[pusher[a] & sleeper[b]], a[pusher[b] & sleeper[a]]))
     awake[woken] = True
     world.sleep_time[woken] = 0.0
@@ -63,7 +63,7 @@ def update_sleep(world: World, dt: float, a: np.ndarray, b: np.ndarray,
     """Advance quiet timers and put whole quiet islands to sleep."""
     if not config.enabled:
         return
-    dyn = world.kind == BodyKind.DYNAMIC
+    dyn = world.kind == DYNAMIC
     awake_dyn = dyn & world.awake
     turn_limit = np.maximum(config.angular_threshold, config.linear_threshold
                             / bounding_radius(world.shape_type, world.shape_dims))

@@ -30,7 +30,7 @@ from dve.sim import quat
 from dve.sim.physics.contacts import Contacts
 from dve.sim.physics.geometry import cross, dot
 from dve.sim.physics.rolling import pair_coefficients, resist_rolling
-from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.world import DYNAMIC, World
 
 _TINY = 1e-30  # N s: tangent impulses below this count as zero (no overflow in 1/mag)
 
@@ -63,6 +63,7 @@ class SolverCache:
     pair: np.ndarray
     anchor: np.ndarray  # (m, 3) contact point in the frame of body a
     impulse: np.ndarray  # (m, 3): normal, tangent 1, tangent 2
+    coloring: Coloring | None = None  # the last step's colours, with what they came from
 
     @staticmethod
     def empty() -> SolverCache:
@@ -131,7 +132,7 @@ class _Bodies:
     """
 
     def __init__(self, world: World, rows: np.ndarray) -> None:
-        moving = ((world.kind == BodyKind.DYNAMIC) & world.awake)[rows]
+        moving = ((world.kind == DYNAMIC) & world.awake)[rows]
         self.n = rows.shape[0]
         self.u = np.concatenate((world.linear_velocity[rows], world.angular_velocity[rows]),
                                 axis=1)
@@ -205,6 +206,30 @@ def color_batches(a: np.ndarray, b: np.ndarray, moving: np.ndarray) -> list[np.n
     return [np.flatnonzero(color == k) for k in range(int(color.max()) + 1)]
 
 
+@dataclass(frozen=True)
+class Coloring:
+    """The colours :func:`color_batches` gave contacts ``a``/``b`` (indices into the solve's
+    bodies) between ``moving`` bodies.
+
+    Contacts at rest or rolling steadily are the same pairs in the same order step after
+    step, so :meth:`of` hands back the last colouring for the same input (it is a function
+    of the input alone) instead of colouring again.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    moving: np.ndarray
+    colors: list[np.ndarray]
+
+    @staticmethod
+    def of(a: np.ndarray, b: np.ndarray, moving: np.ndarray,
+           last: Coloring | None) -> Coloring:
+        if (last is not None and np.array_equal(last.a, a) and np.array_equal(last.b, b)
+                and np.array_equal(last.moving, moving)):
+            return last
+        return Coloring(a, b, moving, color_batches(a, b, moving))
+
+
 class _Jacobians:
     """Per-contact Jacobian rows for the normal and both tangents, stacked as ``(m, 3, 3)``
     (contact, direction, xyz), plus the rows pre-multiplied by the inverse inertia.
@@ -254,30 +279,63 @@ class _Batch:
         # sums the same values in the same order, so the sums are the same
         self.bodies.u += np.bincount(self.bins, du.reshape(-1), n * 6).reshape(n, 6)
 
-    def sweep(self, i: slice | np.ndarray, lam: np.ndarray, target: np.ndarray,
+    def part(self, i: slice | np.ndarray) -> _Part:
+        """The rows of contacts ``i`` that a sweep reads, gathered once."""
+        j = self.j
+        # flat: take() gathers 5x faster than a 2-d index
+        return _Part(i, self.ab[i].reshape(-1), j.row[i], j.push[i], j.k[i], self.mu[i])
+
+    def sweep(self, p: _Part, lam: np.ndarray, target: np.ndarray,
               friction: bool = True) -> None:
-        """One Gauss-Seidel update of the contacts ``i`` (no moving body repeats in ``i``).
+        """One Gauss-Seidel update of the contacts of ``p`` (no moving body repeats in it).
 
         Static and sleeping bodies may repeat; their ``push`` rows are zero, so writing
-        their unchanged velocity back more than once is harmless.
+        their unchanged velocity back more than once is harmless. A step sweeps each colour
+        dozens of times: its :meth:`part` is gathered once, so each sweep is only the
+        arithmetic (most of its cost on a few contacts is per call).
         """
-        u, j = self.bodies.u, self.j
-        ab = self.ab[i].reshape(-1)  # flat: take() gathers 5x faster than a 2-d index
-        uab = u.take(ab, axis=0).reshape(-1, 12)
-        speed = np.matmul(j.row[i], uab[:, :, None])[:, :, 0]
-        speed[:, 0] -= target
-        old = lam[i].copy()  # a view when ``i`` is a slice
-        new = old - speed * j.k[i]
-        np.maximum(new[:, 0], 0.0, out=new[:, 0])
+        u = self.bodies.u
+        uab = u.take(p.ab, axis=0).reshape(-1, 12)
+        np.matmul(p.row, uab[:, :, None], out=p.speed)
+        np.subtract(p.speed_n, target, out=p.speed_n)
+        old = lam[p.rows]  # a view when ``rows`` is a slice: read before ``lam`` is written
+        new = np.multiply(p.speed[:, :, 0], p.k, out=p.new)
+        np.subtract(old, new, out=new)
+        np.maximum(p.new_n, 0.0, out=p.new_n)
         if friction:
             # Scale the tangent impulse back onto the Coulomb cone (1 inside it).
-            mag = np.maximum(np.hypot(new[:, 1], new[:, 2]), _TINY)
-            new[:, 1:] *= np.minimum(self.mu[i] * new[:, 0] / mag, 1.0)[:, None]
+            mag = np.maximum(np.hypot(p.new_t[:, 0], p.new_t[:, 1], out=p.mag), _TINY,
+                             out=p.mag)
+            scale = np.divide(np.multiply(p.mu, p.new_n, out=p.scale), mag, out=p.scale)
+            p.new_t *= np.minimum(scale, 1.0, out=scale)[:, None]
         else:
-            new[:, 1:] = old[:, 1:]
-        lam[i] = new
-        uab += np.matmul((new - old)[:, None, :], j.push[i])[:, 0]
-        u[ab] = uab.reshape(-1, 6)
+            p.new_t[...] = old[:, 1:]
+        np.subtract(new, old, out=p.change)
+        lam[p.rows] = new
+        uab += np.matmul(p.change[:, None, :], p.push, out=p.du)[:, 0]
+        u[p.ab] = uab.reshape(-1, 6)
+
+
+class _Part:
+    """One colour's contacts as a sweep reads them (see :meth:`_Batch.part`), and the
+    sweep's working arrays: written in place (``out=``), so a sweep is its arithmetic and
+    none of the indexing that would make views of fresh arrays, on a few contacts most of
+    its cost. The arithmetic is the same operations in the same order: the same bits."""
+
+    __slots__ = ("ab", "change", "du", "k", "mag", "mu", "new", "new_n", "new_t", "push", "row",
+                 "rows", "scale", "speed", "speed_n")
+
+    def __init__(self, rows: slice | np.ndarray, ab: np.ndarray, row: np.ndarray,
+                 push: np.ndarray, k: np.ndarray, mu: np.ndarray) -> None:
+        self.rows, self.ab, self.row, self.push, self.k, self.mu = rows, ab, row, push, k, mu
+        m = k.shape[0]
+        self.speed = np.empty((m, 3, 1))  # relative speed along normal, tangent 1, tangent 2
+        self.speed_n = self.speed[:, 0, 0]
+        self.new = np.empty((m, 3))  # the updated impulses
+        self.new_n, self.new_t = self.new[:, 0], self.new[:, 1:]
+        self.mag, self.scale = np.empty(m), np.empty(m)
+        self.change = np.empty((m, 3))
+        self.du = np.empty((m, 1, 12))
 
 
 class _Targets:
@@ -306,6 +364,7 @@ def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_
     """
     bodies = batch.bodies
     spans = [slice(int(idx[0]), int(idx[-1]) + 1) for idx in colors]
+    parts = [batch.part(span) for span in spans]
     total = np.zeros(lam.shape[0])
     motion = np.zeros((bodies.n, 6))  # displacement and rotation vector, laid out as ``u``
     ab = batch.ab.reshape(-1)
@@ -314,8 +373,8 @@ def _substeps(batch: _Batch, colors: list[np.ndarray], lam: np.ndarray, gravity_
         goal = target(dot(batch.j.normal, motion.take(ab, axis=0).reshape(-1, 12)))
         batch.warm_start(lam)
         for it in range(iterations):
-            for span in (spans if it % 2 == 0 else spans[::-1]):
-                batch.sweep(span, lam, goal[span])
+            for part in (parts if it % 2 == 0 else parts[::-1]):
+                batch.sweep(part, lam, goal[part.rows])
         total += lam[:, 0]
         motion += bodies.u * h
     return total, motion[:, :3], motion[:, 3:]
@@ -338,8 +397,9 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     rows = np.unique(np.concatenate((contacts.a, contacts.b)))
     bodies = _Bodies(world, rows)
     moving = bodies.inv_mass > 0.0
-    raw_colors = color_batches(np.searchsorted(rows, contacts.a),
-                               np.searchsorted(rows, contacts.b), moving)
+    coloring = Coloring.of(np.searchsorted(rows, contacts.a), np.searchsorted(rows, contacts.b),
+                           moving, cache.coloring)
+    raw_colors = coloring.colors
     order = np.concatenate(raw_colors) if raw_colors else np.zeros(0, np.int64)
     ends = np.cumsum([idx.shape[0] for idx in raw_colors]).astype(np.int64)
     colors = [np.arange(end - idx.shape[0], end) for idx, end in zip(raw_colors, ends,
@@ -381,10 +441,10 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
         goal = -e * vn_pre
         rest = np.zeros((m, 3))
         sub = [idx[bounce[idx]] for idx in colors]
-        sub = [idx for idx in sub if idx.shape[0]]
+        sub = [batch.part(idx) for idx in sub if idx.shape[0]]
         for _ in range(config.restitution_iterations):
-            for idx in sub:
-                batch.sweep(idx, rest, goal[idx], friction=False)
+            for part in sub:
+                batch.sweep(part, rest, goal[part.rows], friction=False)
         total += rest[:, 0]
         # The sub-steps stopped the body on the surface; the bounce really began at the
         # time of impact t* = gap / approach speed, so let it travel for dt - t*.
@@ -408,7 +468,7 @@ def solve(world: World, contacts: Contacts, dt: float, config: SolverConfig,
     result = SolveResult(normal_impulse, relative_velocity, motion.displacement,
                          motion.rotation, motion.linear_velocity, motion.angular_velocity)
     by_pair = np.argsort(pair, kind="stable")
-    return result, SolverCache(pair[by_pair], anchor[by_pair], lam[by_pair])
+    return result, SolverCache(pair[by_pair], anchor[by_pair], lam[by_pair], coloring)
 
 
 @dataclass
@@ -427,7 +487,7 @@ def _free_motion(world: World, dt: float, substeps: int) -> _Motion:
     contact, which in a large world are few.
     """
     h = dt / substeps
-    moving = ((world.kind == BodyKind.DYNAMIC) & world.awake)[:, None]
+    moving = ((world.kind == DYNAMIC) & world.awake)[:, None]
     v0, w0 = world.linear_velocity, world.angular_velocity
     g_h = np.where(moving, world.gravity * h, 0.0)
     return _Motion(h * (substeps * v0 + g_h * (substeps * (substeps + 1) / 2)), w0 * dt,

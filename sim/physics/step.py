@@ -20,7 +20,7 @@ from dve.sim.physics.events import CollisionEvents, begin_touch_events, touching
 from dve.sim.physics.integrate import integrate_positions, kinematic_velocities
 from dve.sim.physics.sleep import SleepConfig, update_sleep, wake_touched
 from dve.sim.physics.solver import SolverCache, SolverConfig, pair_keys, solve
-from dve.sim.physics.world import BodyKind, World
+from dve.sim.physics.world import DYNAMIC, KINEMATIC, World
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,8 @@ def _still(world: World) -> bool:
     """Nothing can move in this step: every dynamic body sleeps, and no kinematic or
     coupled body could push one (a kinematic body integrates its pose every step)."""
     kind = world.kind
-    return (not np.any(kind == BodyKind.KINEMATIC) and not np.any(world.awake[
-        kind == BodyKind.DYNAMIC]) and table(world).body.shape[0] == 0)
+    return (not np.any(kind == KINEMATIC) and not np.any(world.awake[
+        kind == DYNAMIC]) and table(world).body.shape[0] == 0)
 
 
 def _resting_result() -> StepResult:
@@ -108,7 +108,7 @@ def step(world: World, dt: float, config: StepConfig = DEFAULT_CONFIG) -> StepRe
         wake_touched(world, contacts.a, contacts.b, config.sleep)
     result, cache.solver = solve(world, contacts, dt, config.solver, cache.solver,
                                  cache.backend)
-    moving = (world.kind == BodyKind.DYNAMIC) & world.awake
+    moving = (world.kind == DYNAMIC) & world.awake
     rows = slice(None) if moving.all() else moving  # no gathers when everything moves
     world.linear_velocity[rows] = result.linear_velocity[rows]
     world.angular_velocity[rows] = result.angular_velocity[rows]

@@ -32,6 +32,10 @@ class BodyKind(IntEnum):
     KINEMATIC = 2
 
 
+#: The kinds as plain ints, for comparisons with the ``kind`` column in per-step code: numpy
+#: compares an int8 array with an IntEnum member several times slower than with an int.
+STATIC, DYNAMIC, KINEMATIC = int(BodyKind.STATIC), int(BodyKind.DYNAMIC), int(BodyKind.KINEMATIC)
+
 ALL_GROUPS = 0xFFFFFFFF
 
 #: The physics column group: name -> (dtype, per-row shape, default fill).
