@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import collections
 
-#: A sender, as the socket reports it: (IPv4 address, port); the same shape as
-#: :data:`dve.protocol.transport.Address`, which this pure module may not import.
-Address = tuple[str, int]
+from dve.protocol.address import Address
 
 #: Drop reasons (``drops`` keys).
 SOURCE_FULL = "source_full"  # the sender's own queue was full: its oldest went

@@ -45,12 +45,11 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
+from dve.protocol.address import Address
 from dve.protocol.fair_queue import FairQueue
 from dve.protocol.frames import FRAME_LENGTH
 from dve.protocol.late_join_request import SnapshotRequestError
 
-#: A socket address as asyncio reports it: (IPv4 address, port).
-Address = tuple[str, int]
 Datagram = bytes | bytearray | memoryview
 
 #: DIS's conventional UDP port.

@@ -16,12 +16,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from dve.protocol.address import Address
 from dve.protocol.bundle import unbundle
 from dve.protocol.codec import AnyPdu, decode
 from dve.protocol.errors import ProtocolError
 from dve.protocol.session.auth import AuthRejected, RateLimit, trailer_of, verify
-
-Address = tuple[str, int]
 
 
 class SessionLookup(Protocol):

@@ -17,11 +17,11 @@ import secrets
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+from dve.protocol.address import Address
 from dve.protocol.extension import WelcomePdu
 from dve.protocol.late_join_request import TOKEN_SIZE
 from dve.protocol.session.auth import RateLimit, TokenBucket
 from dve.protocol.session.id_pool import IdPool
-from dve.protocol.session.receive import Address
 
 FIRST_CLIENT_SITE = 2
 LAST_CLIENT_SITE = 65534
