@@ -83,6 +83,7 @@ def test_loadtest_help_shows_percent_signs_once() -> None:
     assert result.exit_code == 0 and "%%" not in result.output and "loss in %" in result.output
 
 
-def test_a_malformed_allow_origin_is_a_usage_error() -> None:
-    result = _run("view", "--allow-origin", "")
-    assert result.exit_code == 2 and "'' is not a host name" in result.output
+@pytest.mark.parametrize("name", ["", "a b", "''", "host/path", "user@host"])
+def test_a_malformed_allow_origin_is_a_usage_error(name: str) -> None:
+    result = _run("view", "--allow-origin", name)
+    assert result.exit_code == 2 and f"{name!r} is not a host name" in result.output

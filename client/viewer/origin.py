@@ -11,6 +11,7 @@ page itself, curl) come from no other site. Everything else gets 403.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from urllib.parse import urlsplit
@@ -20,6 +21,9 @@ from aiohttp import hdrs, web
 #: The names of this machine's loopback interface, as ``urlsplit`` spells their hosts.
 LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "::1"})
 _DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
+#: What a host name or address may hold (DNS labels, IPv4, IPv6 without its brackets): a
+#: name with a space or a quote could never match a ``Host`` header, so it is a typo.
+_HOST_CHARS = re.compile(r"[a-z0-9.:-]+")
 
 
 class AllowedNameError(ValueError):
@@ -58,7 +62,7 @@ class AllowedName:
     @classmethod
     def parse(cls, text: str) -> AllowedName:
         found = _authority(text)
-        if found is None:
+        if found is None or not _HOST_CHARS.fullmatch(found[0]):
             raise AllowedNameError(f"{text!r} is not a host name or NAME:PORT")
         return cls(*found)
 
