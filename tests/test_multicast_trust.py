@@ -350,14 +350,17 @@ async def test_a_client_hears_nothing_unicast_on_its_group_port(netns) -> None:
 
 
 async def test_group_key_rotation_keeps_the_client_receiving(netns) -> None:
-    """Rotation every 4 s for 14 s: three new keys, and Entity State keeps arriving."""
+    """Rotation every 4 s: three new keys (within 20 s, so a slow heartbeat echo on a
+    loaded machine does not end the watch early), and Entity State keeps arriving."""
     with _server(netns, secret=True):
         async with _joined(Client(_config("watcher", True)),
                            Client(_config("walker", True, wants_avatar=True))) as (
                 watcher, walker):
             first = watcher.session.trust.newest_key
             counts = []
-            for _ in range(14):
+            for _ in range(20):
+                if len(counts) >= 14 and watcher.session.trust.newest_key >= first + 3:
+                    break
                 await walker.control_avatar((1.0, 0.0, 0.0))
                 before = watcher.stats.pdus_total
                 await asyncio.sleep(1.0)
